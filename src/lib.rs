@@ -1,0 +1,9 @@
+//! FusionLoc: camera + 2D LiDAR relocalization for serving-robot fleets.
+//!
+//! Modules follow the data path:
+//! `sensor` (what a robot measures) -> `model::preprocess` -> `serve` batching ->
+//! `model` (the networks) -> a [`sensor::Pose2`] in the site's map frame.
+//! `sim` produces datasets in the `data` format; `train` fits models on them.
+
+pub mod model;
+pub mod sensor;

@@ -1,0 +1,236 @@
+//! Preprocessing owned by the model config, so the trainer and the server can
+//! never disagree about what the network sees.
+//!
+//! Image: short side resized to `image_size` (bilinear), an `image_size`^2
+//! crop (centre at inference, random offset in training), RGB scaled to [0, 1]
+//! and normalised with ImageNet mean/std, laid out CHW.
+//!
+//! Scan: the `LaserScan`'s valid returns (NaN, inf and out-of-range dropped)
+//! as robot-frame points in metres, brought to exactly `num_points` points:
+//! with `M` valid returns, point `i` is return `floor(i * M / num_points)`
+//! (an even, deterministic subsample when `M >= num_points`, a repeat of
+//! returns when `M < num_points`). The same scan always gives the same points.
+
+use crate::sensor::{LaserScan, ScanError};
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PreprocessConfig {
+    /// S: the short side is resized to S, then an S x S crop is taken.
+    pub image_size: usize,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+    /// Points per scan fed to the scan branch.
+    pub num_points: usize,
+    /// Fewest valid returns a scan must have to be accepted.
+    pub min_valid_points: usize,
+}
+
+impl Default for PreprocessConfig {
+    fn default() -> Self {
+        Self {
+            image_size: 256,
+            mean: IMAGENET_MEAN,
+            std: IMAGENET_STD,
+            num_points: 1024,
+            min_valid_points: 16,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PreprocessError {
+    #[error("invalid scan: {0}")]
+    Scan(#[from] ScanError),
+    #[error("invalid scan: only {found} valid returns, at least {needed} needed")]
+    TooFewPoints { found: usize, needed: usize },
+    #[error("invalid image: {width}x{height} is too small")]
+    ImageTooSmall { width: u32, height: u32 },
+}
+
+/// Where the square crop is taken, after the short-side resize.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Crop {
+    Center,
+    /// Offsets as fractions in [0, 1] of the free room along x and y.
+    At { fx: f32, fy: f32 },
+}
+
+/// One sample ready for the network.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PreparedSample {
+    /// `3 * S * S` normalised floats, CHW.
+    pub image: Vec<f32>,
+    /// `num_points * 2` floats, `(x, y)` pairs in metres, robot frame.
+    pub points: Vec<f32>,
+}
+
+/// Resizes so that the short side is `s` pixels, keeping the aspect ratio.
+pub fn resize_short_side(img: &RgbImage, s: usize) -> RgbImage {
+    let (w, h) = img.dimensions();
+    let s = s as u32;
+    let (nw, nh) = if w <= h {
+        (s, ((h as u64 * s as u64 + w as u64 / 2) / w as u64).max(s as u64) as u32)
+    } else {
+        (((w as u64 * s as u64 + h as u64 / 2) / h as u64).max(s as u64) as u32, s)
+    };
+    if (nw, nh) == (w, h) {
+        return img.clone();
+    }
+    image::imageops::resize(img, nw, nh, image::imageops::FilterType::Triangle)
+}
+
+/// Takes an `s` x `s` crop of an image whose sides are both at least `s`.
+pub fn crop_square(img: &RgbImage, s: usize, crop: Crop) -> RgbImage {
+    let (w, h) = img.dimensions();
+    let s = s as u32;
+    let (rx, ry) = (w.saturating_sub(s), h.saturating_sub(s));
+    let (x, y) = match crop {
+        Crop::Center => (rx / 2, ry / 2),
+        Crop::At { fx, fy } => (
+            (fx.clamp(0.0, 1.0) * rx as f32).round() as u32,
+            (fy.clamp(0.0, 1.0) * ry as f32).round() as u32,
+        ),
+    };
+    image::imageops::crop_imm(img, x, y, s.min(w), s.min(h)).to_image()
+}
+
+impl PreprocessConfig {
+    /// Normalises an already cropped `S x S` RGB image into CHW floats.
+    pub fn normalize(&self, img: &RgbImage) -> Vec<f32> {
+        let (w, h) = img.dimensions();
+        let plane = (w * h) as usize;
+        let mut out = vec![0f32; 3 * plane];
+        for (i, p) in img.pixels().enumerate() {
+            for c in 0..3 {
+                out[c * plane + i] = (p.0[c] as f32 / 255.0 - self.mean[c]) / self.std[c];
+            }
+        }
+        out
+    }
+
+    /// Resize, crop and normalise. Training passes a random `Crop::At`.
+    pub fn prepare_image_with(
+        &self,
+        img: &RgbImage,
+        crop: Crop,
+    ) -> Result<Vec<f32>, PreprocessError> {
+        let (width, height) = img.dimensions();
+        if width < 8 || height < 8 {
+            return Err(PreprocessError::ImageTooSmall { width, height });
+        }
+        let resized = resize_short_side(img, self.image_size);
+        Ok(self.normalize(&crop_square(&resized, self.image_size, crop)))
+    }
+
+    /// The inference image path: resize, centre crop, normalise.
+    pub fn prepare_image(&self, img: &RgbImage) -> Result<Vec<f32>, PreprocessError> {
+        self.prepare_image_with(img, Crop::Center)
+    }
+
+    /// A scan as exactly `num_points` robot-frame points, `(x, y)` interleaved.
+    pub fn prepare_scan(&self, scan: &LaserScan) -> Result<Vec<f32>, PreprocessError> {
+        scan.validate()?;
+        let pts = scan.points();
+        let m = pts.len();
+        if m == 0 {
+            return Err(ScanError::NoValidReturns(scan.ranges.len()).into());
+        }
+        if m < self.min_valid_points {
+            return Err(PreprocessError::TooFewPoints {
+                found: m,
+                needed: self.min_valid_points,
+            });
+        }
+        let n = self.num_points;
+        let mut out = Vec::with_capacity(2 * n);
+        for i in 0..n {
+            let p = pts[i * m / n];
+            out.extend_from_slice(&p);
+        }
+        Ok(out)
+    }
+
+    /// Both inputs of one inference sample.
+    pub fn prepare(
+        &self,
+        img: &RgbImage,
+        scan: &LaserScan,
+    ) -> Result<PreparedSample, PreprocessError> {
+        Ok(PreparedSample {
+            points: self.prepare_scan(scan)?,
+            image: self.prepare_image(img)?,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn image_is_resized_cropped_and_normalised() {
+        let cfg = PreprocessConfig {
+            image_size: 32,
+            ..Default::default()
+        };
+        let img = RgbImage::from_pixel(105, 60, image::Rgb([255, 0, 128]));
+        let v = cfg.prepare_image(&img).unwrap();
+        assert_eq!(v.len(), 3 * 32 * 32);
+        let r = (1.0 - IMAGENET_MEAN[0]) / IMAGENET_STD[0];
+        assert!((v[0] - r).abs() < 1e-4);
+        let g = (0.0 - IMAGENET_MEAN[1]) / IMAGENET_STD[1];
+        assert!((v[32 * 32] - g).abs() < 1e-4);
+    }
+
+    #[test]
+    fn resize_keeps_aspect() {
+        let img = RgbImage::new(420, 240);
+        assert_eq!(resize_short_side(&img, 256).dimensions(), (448, 256));
+        let c = crop_square(&resize_short_side(&img, 256), 256, Crop::At { fx: 1.0, fy: 0.0 });
+        assert_eq!(c.dimensions(), (256, 256));
+    }
+
+    #[test]
+    fn scan_points_fixed_count_and_deterministic() {
+        let cfg = PreprocessConfig {
+            num_points: 100,
+            min_valid_points: 4,
+            ..Default::default()
+        };
+        let mut ranges = vec![2.0f32; 360];
+        ranges[5] = f32::NAN;
+        ranges[6] = 50.0;
+        let scan = LaserScan {
+            angle_min: 0.0,
+            angle_increment: 1f32.to_radians(),
+            range_min: 0.1,
+            range_max: 12.0,
+            ranges,
+        };
+        let a = cfg.prepare_scan(&scan).unwrap();
+        assert_eq!(a.len(), 200);
+        assert_eq!(a, cfg.prepare_scan(&scan).unwrap());
+        for p in a.chunks(2) {
+            assert!(((p[0] * p[0] + p[1] * p[1]).sqrt() - 2.0).abs() < 1e-4);
+        }
+        // Fewer returns than points: repeated, still exactly num_points.
+        let few = LaserScan {
+            ranges: vec![1.0; 10],
+            ..scan.clone()
+        };
+        assert_eq!(cfg.prepare_scan(&few).unwrap().len(), 200);
+        let none = LaserScan {
+            ranges: vec![f32::NAN; 10],
+            ..scan
+        };
+        assert!(matches!(
+            cfg.prepare_scan(&none),
+            Err(PreprocessError::Scan(ScanError::NoValidReturns(10)))
+        ));
+    }
+}
