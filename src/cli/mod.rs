@@ -3,7 +3,11 @@
 use clap::{Parser, Subcommand};
 
 #[derive(Debug, Parser)]
-#[command(name = "fusionloc", version, about = "FusionLoc fleet relocalization: model, simulator, trainer and service")]
+#[command(
+    name = "fusionloc",
+    version,
+    about = "FusionLoc fleet relocalization: model, simulator, trainer and service"
+)]
 pub struct Cli {
     /// Log filter (tracing EnvFilter syntax), e.g. `info` or `fusionloc=debug`.
     #[arg(long, global = true, env = "FUSIONLOC_LOG", default_value = "info")]

@@ -57,7 +57,10 @@ pub enum PreprocessError {
 pub enum Crop {
     Center,
     /// Offsets as fractions in [0, 1] of the free room along x and y.
-    At { fx: f32, fy: f32 },
+    At {
+        fx: f32,
+        fy: f32,
+    },
 }
 
 /// One sample ready for the network.
@@ -74,9 +77,15 @@ pub fn resize_short_side(img: &RgbImage, s: usize) -> RgbImage {
     let (w, h) = img.dimensions();
     let s = s as u32;
     let (nw, nh) = if w <= h {
-        (s, ((h as u64 * s as u64 + w as u64 / 2) / w as u64).max(s as u64) as u32)
+        (
+            s,
+            ((h as u64 * s as u64 + w as u64 / 2) / w as u64).max(s as u64) as u32,
+        )
     } else {
-        (((w as u64 * s as u64 + h as u64 / 2) / h as u64).max(s as u64) as u32, s)
+        (
+            ((w as u64 * s as u64 + h as u64 / 2) / h as u64).max(s as u64) as u32,
+            s,
+        )
     };
     if (nw, nh) == (w, h) {
         return img.clone();
@@ -191,7 +200,11 @@ mod tests {
     fn resize_keeps_aspect() {
         let img = RgbImage::new(420, 240);
         assert_eq!(resize_short_side(&img, 256).dimensions(), (448, 256));
-        let c = crop_square(&resize_short_side(&img, 256), 256, Crop::At { fx: 1.0, fy: 0.0 });
+        let c = crop_square(
+            &resize_short_side(&img, 256),
+            256,
+            Crop::At { fx: 1.0, fy: 0.0 },
+        );
         assert_eq!(c.dimensions(), (256, 256));
     }
 

@@ -123,7 +123,10 @@ mod tests {
     #[test]
     fn rejects_garbage_truncation_and_oversize() {
         let l = ImageLimits::default();
-        assert!(matches!(decode_image(&[], None, &l), Err(ImageDecodeError::Empty)));
+        assert!(matches!(
+            decode_image(&[], None, &l),
+            Err(ImageDecodeError::Empty)
+        ));
         assert!(matches!(
             decode_image(b"hello world", None, &l),
             Err(ImageDecodeError::UnknownFormat)
@@ -133,10 +136,7 @@ mod tests {
             decode_image(&b[..b.len() / 2], None, &l),
             Err(ImageDecodeError::Decode(_))
         ));
-        let small = ImageLimits {
-            max_width: 8,
-            ..l
-        };
+        let small = ImageLimits { max_width: 8, ..l };
         assert!(decode_image(&b, None, &small).is_err());
         let tiny = ImageLimits { max_bytes: 10, ..l };
         assert!(matches!(

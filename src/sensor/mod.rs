@@ -12,4 +12,4 @@ mod scan;
 
 pub use self::image::{decode_image, ImageDecodeError, ImageFormat, ImageLimits};
 pub use self::pose::{angle_diff, quaternion_from_yaw, wrap_angle, yaw_from_quaternion, Pose2};
-pub use self::scan::{LaserScan, ScanError, MAX_BEAMS};
+pub use self::scan::{LaserScan, ScanError, ScanFileError, MAX_BEAMS};

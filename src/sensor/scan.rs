@@ -124,3 +124,190 @@ mod tests {
         assert!(scan(vec![1.0]).validate().is_ok());
     }
 }
+
+/// Errors reading a scan file (CSV or the compact binary `.scan` format).
+#[derive(Debug, thiserror::Error)]
+pub enum ScanFileError {
+    #[error("scan file I/O: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("malformed scan file: {0}")]
+    Malformed(String),
+    #[error(transparent)]
+    Invalid(#[from] ScanError),
+}
+
+const BINARY_MAGIC: &[u8; 8] = b"FLSCAN01";
+
+impl LaserScan {
+    /// CSV form: a header line `angle_min,angle_increment,range_min,range_max`,
+    /// a line with those four values, then one range per line (metres; `nan`
+    /// or `inf` for no return).
+    pub fn to_csv(&self) -> String {
+        let mut s = String::with_capacity(16 * self.ranges.len() + 80);
+        s.push_str("angle_min,angle_increment,range_min,range_max\n");
+        s.push_str(&format!(
+            "{},{},{},{}\n",
+            self.angle_min, self.angle_increment, self.range_min, self.range_max
+        ));
+        for r in &self.ranges {
+            s.push_str(&format!("{r}\n"));
+        }
+        s
+    }
+
+    /// Parses the CSV form written by [`LaserScan::to_csv`] and validates it.
+    pub fn from_csv(text: &str) -> Result<Self, ScanFileError> {
+        let mut lines = text.lines().map(str::trim).filter(|l| !l.is_empty());
+        let header = lines
+            .next()
+            .ok_or_else(|| ScanFileError::Malformed("empty file".into()))?;
+        if !header.starts_with("angle_min") {
+            return Err(ScanFileError::Malformed(format!(
+                "expected header 'angle_min,angle_increment,range_min,range_max', found '{header}'"
+            )));
+        }
+        let values = lines
+            .next()
+            .ok_or_else(|| ScanFileError::Malformed("missing header values".into()))?;
+        let v: Vec<f32> = values
+            .split(',')
+            .map(|x| x.trim().parse::<f32>())
+            .collect::<Result<_, _>>()
+            .map_err(|e| ScanFileError::Malformed(format!("header values '{values}': {e}")))?;
+        if v.len() != 4 {
+            return Err(ScanFileError::Malformed(format!(
+                "expected 4 header values, found {}",
+                v.len()
+            )));
+        }
+        let mut ranges = Vec::new();
+        for (i, l) in lines.enumerate() {
+            if ranges.len() >= MAX_BEAMS {
+                return Err(ScanError::TooManyBeams(MAX_BEAMS + 1).into());
+            }
+            let r = l
+                .parse::<f32>()
+                .map_err(|e| ScanFileError::Malformed(format!("range {i} '{l}': {e}")))?;
+            ranges.push(r);
+        }
+        let scan = LaserScan {
+            angle_min: v[0],
+            angle_increment: v[1],
+            range_min: v[2],
+            range_max: v[3],
+            ranges,
+        };
+        scan.validate()?;
+        Ok(scan)
+    }
+
+    /// Compact binary form: `FLSCAN01`, u32 beam count, four f32 header
+    /// values, then the ranges as f32; all little-endian.
+    pub fn to_binary(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(28 + 4 * self.ranges.len());
+        out.extend_from_slice(BINARY_MAGIC);
+        out.extend_from_slice(&(self.ranges.len() as u32).to_le_bytes());
+        for v in [
+            self.angle_min,
+            self.angle_increment,
+            self.range_min,
+            self.range_max,
+        ] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        for r in &self.ranges {
+            out.extend_from_slice(&r.to_le_bytes());
+        }
+        out
+    }
+
+    /// Parses [`LaserScan::to_binary`] output and validates it; a truncated
+    /// or foreign file is an error.
+    pub fn from_binary(bytes: &[u8]) -> Result<Self, ScanFileError> {
+        if bytes.len() < 28 || &bytes[..8] != BINARY_MAGIC {
+            return Err(ScanFileError::Malformed(
+                "not a FLSCAN01 binary scan".into(),
+            ));
+        }
+        let u32_at =
+            |o: usize| u32::from_le_bytes([bytes[o], bytes[o + 1], bytes[o + 2], bytes[o + 3]]);
+        let f32_at = |o: usize| f32::from_bits(u32_at(o));
+        let n = u32_at(8) as usize;
+        if n > MAX_BEAMS {
+            return Err(ScanError::TooManyBeams(n).into());
+        }
+        let expected = 28 + 4 * n;
+        if bytes.len() != expected {
+            return Err(ScanFileError::Malformed(format!(
+                "binary scan declares {n} beams ({expected} bytes) but has {} bytes",
+                bytes.len()
+            )));
+        }
+        let scan = LaserScan {
+            angle_min: f32_at(12),
+            angle_increment: f32_at(16),
+            range_min: f32_at(20),
+            range_max: f32_at(24),
+            ranges: (0..n).map(|i| f32_at(28 + 4 * i)).collect(),
+        };
+        scan.validate()?;
+        Ok(scan)
+    }
+
+    /// Reads a scan file: binary when it starts with the binary magic, CSV otherwise.
+    pub fn read_file(path: &std::path::Path) -> Result<Self, ScanFileError> {
+        let bytes = std::fs::read(path)?;
+        if bytes.starts_with(BINARY_MAGIC) {
+            Self::from_binary(&bytes)
+        } else {
+            let text = std::str::from_utf8(&bytes)
+                .map_err(|_| ScanFileError::Malformed("neither binary nor UTF-8 CSV".into()))?;
+            Self::from_csv(text)
+        }
+    }
+}
+
+#[cfg(test)]
+mod file_tests {
+    use super::*;
+
+    fn sample() -> LaserScan {
+        LaserScan {
+            angle_min: -std::f32::consts::PI,
+            angle_increment: 0.313f32.to_radians(),
+            range_min: 0.15,
+            range_max: 12.0,
+            ranges: vec![1.5, f32::NAN, f32::INFINITY, 11.9, 0.2],
+        }
+    }
+
+    fn same(a: &LaserScan, b: &LaserScan) -> bool {
+        a.angle_min == b.angle_min
+            && a.angle_increment == b.angle_increment
+            && a.ranges.len() == b.ranges.len()
+            && a.ranges
+                .iter()
+                .zip(&b.ranges)
+                .all(|(x, y)| x == y || (x.is_nan() && y.is_nan()))
+    }
+
+    #[test]
+    fn csv_and_binary_round_trip() {
+        let s = sample();
+        assert!(same(&s, &LaserScan::from_csv(&s.to_csv()).unwrap()));
+        assert!(same(&s, &LaserScan::from_binary(&s.to_binary()).unwrap()));
+    }
+
+    #[test]
+    fn truncated_and_foreign_files_are_errors() {
+        let b = sample().to_binary();
+        assert!(LaserScan::from_binary(&b[..b.len() - 2]).is_err());
+        assert!(LaserScan::from_binary(b"FLSCAN01").is_err());
+        assert!(LaserScan::from_binary(&[0u8; 64]).is_err());
+        assert!(LaserScan::from_csv("").is_err());
+        assert!(
+            LaserScan::from_csv("angle_min,angle_increment,range_min,range_max\n1,2\n").is_err()
+        );
+        assert!(LaserScan::from_csv("angle_min,a,b,c\n0,0.1,0.1,12\nabc\n").is_err());
+    }
+}
