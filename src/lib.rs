@@ -5,5 +5,8 @@
 //! `model` (the networks) -> a [`sensor::Pose2`] in the site's map frame.
 //! `sim` produces datasets in the `data` format; `train` fits models on them.
 
+pub mod client;
 pub mod model;
+pub mod proto;
 pub mod sensor;
+pub mod serve;

@@ -1,0 +1,63 @@
+//! What the service needs from a model: its preprocessing and a batched forward pass.
+
+use crate::model::preprocess::{PreparedSample, PreprocessConfig};
+use crate::sensor::Pose2;
+use std::sync::Arc;
+
+#[derive(Debug, thiserror::Error)]
+pub enum BackendError {
+    #[error("cannot load model: {0}")]
+    Load(String),
+    #[error("inference failed: {0}")]
+    Inference(String),
+    #[error("backend returned {got} poses for a batch of {expected}")]
+    WrongCount { expected: usize, got: usize },
+}
+
+/// A model the service can run. Implementations must be deterministic per
+/// sample: a batch of N gives the same poses as N single calls, which is what
+/// makes dynamic batching invisible to robots.
+pub trait PoseBackend: Send + Sync + 'static {
+    /// The preprocessing this model was trained with; the service prepares
+    /// every request with it before batching.
+    fn preprocess(&self) -> &PreprocessConfig;
+    /// One pose per sample, in order, in the site's map frame. Blocking: the
+    /// service calls it on its dedicated inference threads only.
+    fn infer(&self, batch: &[PreparedSample]) -> Result<Vec<Pose2>, BackendError>;
+}
+
+/// A loaded model version, as held in a site's model slot.
+pub struct ActiveModel {
+    /// The version name reported in every response (e.g. `3` or `2026-12-14a`).
+    pub version: String,
+    pub backend: Arc<dyn PoseBackend>,
+}
+
+impl ActiveModel {
+    pub fn new(version: impl Into<String>, backend: Arc<dyn PoseBackend>) -> Arc<Self> {
+        Arc::new(Self {
+            version: version.into(),
+            backend,
+        })
+    }
+}
+
+impl std::fmt::Debug for ActiveModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ActiveModel")
+            .field("version", &self.version)
+            .field("preprocess", self.backend.preprocess())
+            .finish()
+    }
+}
+
+/// Turns stored model bytes into a backend. The CLI uses the FusionLoc
+/// predictor; tests plug in small deterministic backends.
+pub trait ModelLoader: Send + Sync + 'static {
+    fn load(
+        &self,
+        site: &str,
+        version: &str,
+        bytes: &[u8],
+    ) -> Result<Arc<dyn PoseBackend>, BackendError>;
+}

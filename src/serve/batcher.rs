@@ -1,0 +1,192 @@
+//! The per-site dynamic batcher (Triton style): an inference thread takes the
+//! oldest queued request, waits at most `max_queue_delay` (counted from that
+//! request's arrival in the queue) for up to `max_batch_size - 1` more, then
+//! runs one forward pass on the model read from the slot at batch start.
+
+use super::backend::{ActiveModel, BackendError};
+use super::config::BatchConfig;
+use super::site::SiteShared;
+use crate::model::preprocess::PreparedSample;
+use crate::proto::Status;
+use crate::sensor::Pose2;
+use crossbeam_channel::{Receiver, RecvTimeoutError};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::sync::oneshot;
+
+/// One prepared request waiting for its batch.
+pub(crate) struct Job {
+    pub(crate) sample: PreparedSample,
+    /// The model whose preprocessing produced `sample`.
+    pub(crate) prepared_for: Arc<ActiveModel>,
+    pub(crate) enqueued: Instant,
+    pub(crate) deadline: Option<Instant>,
+    pub(crate) reply: oneshot::Sender<Outcome>,
+}
+
+/// What the batcher answers for one job.
+#[derive(Debug)]
+pub(crate) struct Outcome {
+    pub(crate) result: Result<Pose2, (Status, String)>,
+    pub(crate) model_version: String,
+    pub(crate) queue: Duration,
+    pub(crate) inference: Duration,
+    pub(crate) batch_size: usize,
+    pub(crate) batch_id: u64,
+}
+
+/// Collects one batch: blocks for the first job, then fills up until the
+/// batch is full or the first job has waited `max_queue_delay`. `None` when
+/// the queue is closed and empty.
+pub(crate) fn collect_batch(rx: &Receiver<Job>, cfg: &BatchConfig) -> Option<Vec<Job>> {
+    let first = rx.recv().ok()?;
+    let until = first.enqueued + cfg.max_queue_delay();
+    let max = cfg.max_batch_size.max(1);
+    let mut batch = Vec::with_capacity(max);
+    batch.push(first);
+    while batch.len() < max {
+        // Whatever is already queued joins without waiting.
+        match rx.try_recv() {
+            Ok(j) => {
+                batch.push(j);
+                continue;
+            }
+            Err(crossbeam_channel::TryRecvError::Disconnected) => break,
+            Err(crossbeam_channel::TryRecvError::Empty) => {}
+        }
+        match rx.recv_deadline(until) {
+            Ok(j) => batch.push(j),
+            Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => break,
+        }
+    }
+    Some(batch)
+}
+
+pub(crate) fn run_worker(shared: &SiteShared, cfg: &BatchConfig, rx: &Receiver<Job>) {
+    while let Some(batch) = collect_batch(rx, cfg) {
+        run_batch(shared, batch);
+    }
+    tracing::debug!(site = %shared.name, "inference thread exits");
+}
+
+fn fail(job: Job, status: Status, msg: String, now: Instant) {
+    let _ = job.reply.send(Outcome {
+        result: Err((status, msg)),
+        model_version: String::new(),
+        queue: now.saturating_duration_since(job.enqueued),
+        inference: Duration::ZERO,
+        batch_size: 0,
+        batch_id: 0,
+    });
+}
+
+/// Runs one collected batch and answers each job exactly once.
+fn run_batch(shared: &SiteShared, batch: Vec<Job>) {
+    let start = Instant::now();
+    let Some(current) = shared.slot.current() else {
+        for j in batch {
+            fail(
+                j,
+                Status::NoActiveModel,
+                format!("site {} has no active model", shared.name),
+                start,
+            );
+        }
+        return;
+    };
+    // Jobs prepared with the current model's preprocessing run on it; jobs
+    // prepared for a model since swapped out with different preprocessing run
+    // on the model they were prepared for (still alive through their Arc).
+    let mut groups: Vec<(Arc<ActiveModel>, Vec<Job>)> = Vec::new();
+    for j in batch {
+        if j.deadline.is_some_and(|d| d <= start) {
+            let waited = start.saturating_duration_since(j.enqueued);
+            fail(
+                j,
+                Status::DeadlineExceeded,
+                format!(
+                    "deadline passed after {} ms in the queue",
+                    waited.as_millis()
+                ),
+                start,
+            );
+            continue;
+        }
+        let model = if Arc::ptr_eq(&j.prepared_for, &current)
+            || j.prepared_for.backend.preprocess() == current.backend.preprocess()
+        {
+            current.clone()
+        } else {
+            j.prepared_for.clone()
+        };
+        match groups.iter_mut().find(|(m, _)| Arc::ptr_eq(m, &model)) {
+            Some((_, g)) => g.push(j),
+            None => groups.push((model, vec![j])),
+        }
+    }
+    for (model, jobs) in groups {
+        run_group(shared, &model, jobs, start);
+    }
+}
+
+fn run_group(shared: &SiteShared, model: &ActiveModel, jobs: Vec<Job>, start: Instant) {
+    let batch_id = shared.batch_ids.fetch_add(1, Ordering::Relaxed) + 1;
+    let n = jobs.len();
+    let mut samples = Vec::with_capacity(n);
+    let mut rest = Vec::with_capacity(n);
+    for j in jobs {
+        let Job {
+            sample,
+            enqueued,
+            reply,
+            ..
+        } = j;
+        samples.push(sample);
+        rest.push((enqueued, reply));
+    }
+    let t0 = Instant::now();
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        model.backend.infer(&samples)
+    }))
+    .unwrap_or_else(|_| Err(BackendError::Inference("model panicked".into())))
+    .and_then(|poses| {
+        if poses.len() == n {
+            Ok(poses)
+        } else {
+            Err(BackendError::WrongCount {
+                expected: n,
+                got: poses.len(),
+            })
+        }
+    });
+    let inference = t0.elapsed();
+    shared.stats.record_batch(n, inference);
+    match result {
+        Ok(poses) => {
+            for ((enqueued, reply), pose) in rest.into_iter().zip(poses) {
+                let _ = reply.send(Outcome {
+                    result: Ok(pose),
+                    model_version: model.version.clone(),
+                    queue: start.saturating_duration_since(enqueued),
+                    inference,
+                    batch_size: n,
+                    batch_id,
+                });
+            }
+        }
+        Err(e) => {
+            tracing::error!(site = %shared.name, version = %model.version, error = %e, "batch failed");
+            for (enqueued, reply) in rest {
+                let _ = reply.send(Outcome {
+                    result: Err((Status::Internal, e.to_string())),
+                    model_version: model.version.clone(),
+                    queue: start.saturating_duration_since(enqueued),
+                    inference,
+                    batch_size: n,
+                    batch_id,
+                });
+            }
+        }
+    }
+}

@@ -1,0 +1,251 @@
+//! `fusionloc.toml`: the service's configuration (every field has a default).
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// Triton-style dynamic batching of one site.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BatchConfig {
+    /// Most requests in one forward pass. 1 turns batching off.
+    pub max_batch_size: usize,
+    /// How long the oldest queued request may wait for others to join its
+    /// batch, milliseconds. A batch starts as soon as it is full or this passes.
+    pub max_queue_delay_ms: u64,
+    /// Most requests a site holds at once (being preprocessed or queued);
+    /// beyond it requests are answered OVERLOADED at once.
+    pub queue_capacity: usize,
+    /// Dedicated inference threads (std threads) of the site, each running
+    /// its own batches.
+    pub inference_threads: usize,
+}
+
+impl Default for BatchConfig {
+    fn default() -> Self {
+        Self {
+            max_batch_size: 8,
+            max_queue_delay_ms: 5,
+            queue_capacity: 64,
+            inference_threads: 1,
+        }
+    }
+}
+
+impl BatchConfig {
+    pub fn max_queue_delay(&self) -> Duration {
+        Duration::from_millis(self.max_queue_delay_ms)
+    }
+
+    /// The same with batching off (one request per forward pass).
+    pub fn unbatched(&self) -> Self {
+        Self {
+            max_batch_size: 1,
+            max_queue_delay_ms: 0,
+            ..self.clone()
+        }
+    }
+}
+
+/// Bounds that keep memory and work per request bounded.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Limits {
+    /// Largest request message, bytes; larger ones get PAYLOAD_TOO_LARGE before
+    /// any decoding. The Zenoh transport of the embedded session drops messages
+    /// above `4 x` this (see docs/PROTOCOL.md).
+    pub max_message_bytes: usize,
+    /// Largest encoded image, bytes.
+    pub max_image_bytes: usize,
+    pub max_image_width: u32,
+    pub max_image_height: u32,
+    /// Most requests being handled at once over all sites (admission control
+    /// in front of the per-site queues).
+    pub max_inflight: usize,
+    /// Budget of a request that names none, milliseconds (0 = none).
+    pub default_deadline_ms: u32,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_message_bytes: 16 * 1024 * 1024,
+            max_image_bytes: 8 * 1024 * 1024,
+            max_image_width: 4096,
+            max_image_height: 4096,
+            max_inflight: 1024,
+            default_deadline_ms: 10_000,
+        }
+    }
+}
+
+/// How the server joins Zenoh.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ZenohSettings {
+    /// `peer` (default; robots connect to the server directly) or `router`.
+    pub mode: String,
+    /// Endpoints to listen on; empty with `connect` set means listen nowhere.
+    pub listen: Vec<String>,
+    /// Routers (or peers) to join.
+    pub connect: Vec<String>,
+    /// Multicast scouting (off by default: explicit endpoints only).
+    pub multicast_scouting: bool,
+    /// A Zenoh JSON5 config file to start from (TLS, access control, ...);
+    /// the fields above are applied on top of it.
+    pub config_file: Option<PathBuf>,
+}
+
+impl Default for ZenohSettings {
+    fn default() -> Self {
+        Self {
+            mode: "peer".into(),
+            listen: vec!["tcp/127.0.0.1:7447".into()],
+            connect: vec![],
+            multicast_scouting: false,
+            config_file: None,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SiteSettings {
+    /// Overrides `[batching]` for this site.
+    pub batching: Option<BatchConfig>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServeConfig {
+    /// Name of the liveliness token `fusionloc/@server/<server_id>`;
+    /// default: `fl-` and the Zenoh session id.
+    pub server_id: Option<String>,
+    /// Model registry folder (see [`super::store::FolderStore`]).
+    pub registry: PathBuf,
+    /// Threads decoding and preprocessing requests (0: one per core).
+    pub preprocess_threads: usize,
+    pub zenoh: ZenohSettings,
+    pub limits: Limits,
+    /// Default batching of every site.
+    pub batching: BatchConfig,
+    /// Sites served even before they have a model (NO_ACTIVE_MODEL until
+    /// then), with optional per-site settings. Sites found in the registry are
+    /// served too.
+    pub sites: BTreeMap<String, SiteSettings>,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        Self {
+            server_id: None,
+            registry: PathBuf::from("var/registry"),
+            preprocess_threads: 0,
+            zenoh: ZenohSettings::default(),
+            limits: Limits::default(),
+            batching: BatchConfig::default(),
+            sites: BTreeMap::new(),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read {path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("invalid config {path}: {source}")]
+    Parse {
+        path: PathBuf,
+        source: toml::de::Error,
+    },
+    #[error("invalid config: {0}")]
+    Invalid(String),
+}
+
+impl ServeConfig {
+    pub fn from_file(path: &std::path::Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let cfg: Self = toml::from_str(&text).map_err(|source| ConfigError::Parse {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Rejects settings the service cannot run with.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |m: String| Err(ConfigError::Invalid(m));
+        for (name, b) in std::iter::once(("[batching]".to_string(), &self.batching)).chain(
+            self.sites
+                .iter()
+                .filter_map(|(s, v)| v.batching.as_ref().map(|b| (format!("[sites.{s}]"), b))),
+        ) {
+            if b.max_batch_size == 0 || b.queue_capacity == 0 || b.inference_threads == 0 {
+                return bad(format!(
+                    "{name}: max_batch_size, queue_capacity and inference_threads must be >= 1"
+                ));
+            }
+        }
+        for s in self.sites.keys() {
+            if let Err(e) = super::keys::validate_id(s) {
+                return bad(format!("site {s:?}: {e}"));
+            }
+        }
+        if let Some(id) = &self.server_id {
+            if let Err(e) = super::keys::validate_id(id) {
+                return bad(format!("server_id {id:?}: {e}"));
+            }
+        }
+        if self.limits.max_inflight == 0 || self.limits.max_message_bytes == 0 {
+            return bad("limits.max_inflight and limits.max_message_bytes must be >= 1".into());
+        }
+        Ok(())
+    }
+
+    /// The batching of `site`: its own section, else the default.
+    pub fn batching_for(&self, site: &str) -> BatchConfig {
+        self.sites
+            .get(site)
+            .and_then(|s| s.batching.clone())
+            .unwrap_or_else(|| self.batching.clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_partial_toml_and_validates() {
+        let cfg: ServeConfig = toml::from_str(
+            r#"
+            registry = "/tmp/reg"
+            [batching]
+            max_batch_size = 4
+            [sites.cafe]
+            batching = { max_batch_size = 1 }
+            "#,
+        )
+        .unwrap();
+        cfg.validate().unwrap();
+        assert_eq!(cfg.batching.max_batch_size, 4);
+        assert_eq!(cfg.batching.queue_capacity, 64);
+        assert_eq!(cfg.batching_for("cafe").max_batch_size, 1);
+        assert_eq!(cfg.batching_for("other").max_batch_size, 4);
+        assert!(toml::from_str::<ServeConfig>("nope = 1").is_err());
+        let mut bad = cfg.clone();
+        bad.batching.max_batch_size = 0;
+        assert!(bad.validate().is_err());
+        let mut bad = cfg;
+        bad.sites.insert("a/b".into(), SiteSettings::default());
+        assert!(bad.validate().is_err());
+    }
+}

@@ -1,0 +1,104 @@
+//! The Zenoh key space (docs/PROTOCOL.md) and validation of the ids robots put in it.
+
+/// First chunk of every FusionLoc key.
+pub const PREFIX: &str = "fusionloc";
+/// Key expression the server subscribes to for pub/sub requests.
+pub const REQUEST_SUBSCRIPTION: &str = "fusionloc/*/*/request";
+/// Key expression the server's queryable answers.
+pub const QUERY_SUBSCRIPTION: &str = "fusionloc/*/*/relocalize";
+/// Key expression matching every server's liveliness token.
+pub const SERVER_TOKENS: &str = "fusionloc/@server/*";
+
+/// Longest site or robot id accepted, bytes.
+pub const MAX_ID_LEN: usize = 64;
+
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum KeyError {
+    #[error("id is empty")]
+    Empty,
+    #[error("id is {0} bytes long, more than {MAX_ID_LEN}")]
+    TooLong(usize),
+    #[error("id {0:?} may only contain ASCII letters, digits, '-' and '_'")]
+    BadChar(String),
+    #[error("key {0:?} is not fusionloc/<site>/<robot>/<request|relocalize>")]
+    BadShape(String),
+}
+
+/// Site, robot and server ids: 1 to 64 ASCII letters, digits, `-` or `_`.
+/// This keeps them single, literal key-expression chunks (no `*`, `$`, `@`, `/`).
+pub fn validate_id(id: &str) -> Result<(), KeyError> {
+    if id.is_empty() {
+        return Err(KeyError::Empty);
+    }
+    if id.len() > MAX_ID_LEN {
+        return Err(KeyError::TooLong(id.len()));
+    }
+    if !id
+        .bytes()
+        .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+    {
+        return Err(KeyError::BadChar(id.to_string()));
+    }
+    Ok(())
+}
+
+/// `fusionloc/<site>/<robot>/request`: where a robot publishes requests.
+pub fn request_key(site: &str, robot: &str) -> String {
+    format!("{PREFIX}/{site}/{robot}/request")
+}
+
+/// `fusionloc/<site>/<robot>/pose`: where the server publishes responses.
+pub fn pose_key(site: &str, robot: &str) -> String {
+    format!("{PREFIX}/{site}/{robot}/pose")
+}
+
+/// `fusionloc/<site>/<robot>/relocalize`: the query form of a request.
+pub fn query_key(site: &str, robot: &str) -> String {
+    format!("{PREFIX}/{site}/{robot}/relocalize")
+}
+
+/// `fusionloc/@server/<id>`: a server's liveliness token.
+pub fn server_token_key(server_id: &str) -> String {
+    format!("{PREFIX}/@server/{server_id}")
+}
+
+/// Splits `fusionloc/<site>/<robot>/<leaf>` into validated `(site, robot)`.
+pub fn parse_robot_key<'a>(key: &'a str, leaf: &str) -> Result<(&'a str, &'a str), KeyError> {
+    let bad = || KeyError::BadShape(key.chars().take(200).collect());
+    let mut it = key.split('/');
+    let (Some(p), Some(site), Some(robot), Some(l), None) =
+        (it.next(), it.next(), it.next(), it.next(), it.next())
+    else {
+        return Err(bad());
+    };
+    if p != PREFIX || l != leaf {
+        return Err(bad());
+    }
+    validate_id(site)?;
+    validate_id(robot)?;
+    Ok((site, robot))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ids_and_keys() {
+        assert!(validate_id("cafe-1_B").is_ok());
+        assert_eq!(validate_id(""), Err(KeyError::Empty));
+        assert!(validate_id("a*").is_err());
+        assert!(validate_id("@x").is_err());
+        assert!(validate_id("a/b").is_err());
+        assert!(validate_id(&"x".repeat(65)).is_err());
+        assert_eq!(
+            parse_robot_key("fusionloc/s1/r2/request", "request"),
+            Ok(("s1", "r2"))
+        );
+        assert!(parse_robot_key("fusionloc/s1/r2/pose", "request").is_err());
+        assert!(parse_robot_key("fusionloc/s1/r2/request/x", "request").is_err());
+        assert!(parse_robot_key("fusionloc/s$1/r2/request", "request").is_err());
+        assert!(parse_robot_key("other/s1/r2/request", "request").is_err());
+        assert_eq!(request_key("a", "b"), "fusionloc/a/b/request");
+    }
+}
