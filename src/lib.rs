@@ -6,4 +6,5 @@
 //! `sim` produces datasets in the `data` format; `train` fits models on them.
 
 pub mod model;
+pub mod registry;
 pub mod sensor;
