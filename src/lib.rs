@@ -8,5 +8,6 @@
 pub mod client;
 pub mod model;
 pub mod proto;
+pub mod registry;
 pub mod sensor;
 pub mod serve;
