@@ -13,6 +13,8 @@
 //! # Ok(()) }
 //! ```
 
+pub mod fleet;
+
 use crate::proto::{self, RangeEncoding, RelocalizeRequest, RelocalizeResponse, Status};
 use crate::sensor::{ImageFormat, LaserScan, Pose2};
 use crate::serve::keys;

@@ -122,7 +122,7 @@ pub struct ServeConfig {
     /// Name of the liveliness token `fusionloc/@server/<server_id>`;
     /// default: `fl-` and the Zenoh session id.
     pub server_id: Option<String>,
-    /// Model registry folder (see [`super::store::FolderStore`]).
+    /// The durable model registry folder ([`crate::registry::Registry`]).
     pub registry: PathBuf,
     /// Threads decoding and preprocessing requests (0: one per core).
     pub preprocess_threads: usize,

@@ -23,4 +23,4 @@ pub use endpoint::{Server, ServerError};
 pub use service::{Reply, Service, ServiceError};
 pub use site::{ModelSlot, Site};
 pub use stats::{SiteStats, SiteStatsSnapshot};
-pub use store::{FolderStore, ModelStore, StoreError, StoredModel};
+pub use store::{ModelStore, StoreError, StoredModel};

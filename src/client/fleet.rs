@@ -1,0 +1,372 @@
+//! A simulated fleet: N robots, each replaying recorded frames through its own
+//! [`RobotClient`] at a fixed rate, and the report of what came back.
+
+use super::{ClientError, RequestOptions, RobotClient};
+use crate::sensor::{ImageFormat, LaserScan, Pose2};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// One recorded frame: what the robot sends, and where it really was.
+#[derive(Debug, Clone)]
+pub struct FleetFrame {
+    pub image: Arc<Vec<u8>>,
+    pub format: ImageFormat,
+    pub scan: Arc<LaserScan>,
+    /// Ground truth, map frame (metres, radians).
+    pub truth: Option<Pose2>,
+}
+
+#[derive(Debug, Clone)]
+pub struct FleetConfig {
+    pub endpoints: Vec<String>,
+    pub site: String,
+    /// Robot `i` is named `<robot_prefix><i>`.
+    pub robot_prefix: String,
+    pub count: usize,
+    /// Requests per second per robot (the paper's robots: 1.5 Hz).
+    pub rate_hz: f64,
+    pub duration: Duration,
+    /// Per-request reply timeout.
+    pub timeout: Duration,
+    pub options: RequestOptions,
+}
+
+/// One request's fate.
+#[derive(Debug, Clone)]
+struct Sample {
+    round_trip: Duration,
+    result: Result<Relocated, String>,
+}
+
+#[derive(Debug, Clone)]
+struct Relocated {
+    pose: Pose2,
+    truth: Option<Pose2>,
+    server_total: Duration,
+    preprocess: Duration,
+    queue: Duration,
+    inference: Duration,
+    batch_size: u32,
+}
+
+/// Percentiles and means of a set of durations, milliseconds.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct LatencySummary {
+    pub count: usize,
+    pub p50_ms: f64,
+    pub p95_ms: f64,
+    pub p99_ms: f64,
+    pub mean_ms: f64,
+    pub max_ms: f64,
+}
+
+/// Pose errors against ground truth, as in evaluation.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct PoseErrorSummary {
+    pub count: usize,
+    pub median_position_m: f64,
+    pub mean_position_m: f64,
+    pub median_orientation_deg: f64,
+    pub mean_orientation_deg: f64,
+}
+
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct FleetReport {
+    pub robots: usize,
+    pub rate_hz: f64,
+    pub duration_s: f64,
+    pub requests: usize,
+    pub ok: usize,
+    /// Error replies by status name, plus `timeout` and `transport`.
+    pub errors: BTreeMap<String, usize>,
+    /// Successful replies per second over the run.
+    pub throughput_rps: f64,
+    /// Robot-side round trip of successful requests.
+    pub latency: LatencySummary,
+    /// Server-side receipt-to-reply time of successful requests.
+    pub server_latency: LatencySummary,
+    /// Mean per-request server stages, milliseconds.
+    pub mean_preprocess_ms: f64,
+    pub mean_queue_ms: f64,
+    pub mean_inference_ms: f64,
+    pub mean_batch_size: f64,
+    /// Mean model forward time over mean round trip (how much of the
+    /// end-to-end time is the model).
+    pub model_share: f64,
+    pub pose_error: PoseErrorSummary,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let i = ((sorted.len() as f64 - 1.0) * q).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        return 0.0;
+    }
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    }
+}
+
+fn mean(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        0.0
+    } else {
+        v.iter().sum::<f64>() / v.len() as f64
+    }
+}
+
+/// Latency summary of durations.
+pub fn summarize_latency(d: &[Duration]) -> LatencySummary {
+    let mut ms: Vec<f64> = d.iter().map(|d| d.as_secs_f64() * 1e3).collect();
+    ms.sort_by(f64::total_cmp);
+    LatencySummary {
+        count: ms.len(),
+        p50_ms: percentile(&ms, 0.50),
+        p95_ms: percentile(&ms, 0.95),
+        p99_ms: percentile(&ms, 0.99),
+        mean_ms: mean(&ms),
+        max_ms: ms.last().copied().unwrap_or(0.0),
+    }
+}
+
+/// Position (m) and orientation (deg) errors of `(estimate, truth)` pairs.
+pub fn summarize_pose_errors(pairs: &[(Pose2, Pose2)]) -> PoseErrorSummary {
+    let mut pos: Vec<f64> = pairs.iter().map(|(e, t)| e.position_error(t)).collect();
+    let mut ori: Vec<f64> = pairs
+        .iter()
+        .map(|(e, t)| e.orientation_error_deg(t))
+        .collect();
+    PoseErrorSummary {
+        count: pairs.len(),
+        mean_position_m: mean(&pos),
+        mean_orientation_deg: mean(&ori),
+        median_position_m: median(&mut pos),
+        median_orientation_deg: median(&mut ori),
+    }
+}
+
+fn error_name(e: &ClientError) -> String {
+    match e {
+        ClientError::Server { status, .. } => status.code_name().to_string(),
+        ClientError::Timeout(_) => "timeout".into(),
+        ClientError::Transport(_) => "transport".into(),
+        ClientError::InvalidId(_) => "invalid_id".into(),
+        ClientError::BadReply(_) => "bad_reply".into(),
+    }
+}
+
+/// Runs the fleet: robot `i` replays `sequences[i % len]` (cycling) at
+/// `rate_hz`, starting at a stagger of `i / count` of the period, with at most
+/// one request outstanding (a late reply delays the robot's next request).
+pub async fn run_fleet(
+    cfg: &FleetConfig,
+    sequences: &[Vec<FleetFrame>],
+) -> Result<FleetReport, ClientError> {
+    let sequences: Vec<Vec<FleetFrame>> = sequences
+        .iter()
+        .filter(|s| !s.is_empty())
+        .cloned()
+        .collect();
+    if sequences.is_empty() || cfg.count == 0 || cfg.rate_hz <= 0.0 {
+        return Ok(FleetReport {
+            robots: cfg.count,
+            rate_hz: cfg.rate_hz,
+            ..Default::default()
+        });
+    }
+    let mut clients = Vec::with_capacity(cfg.count);
+    for i in 0..cfg.count {
+        let c = RobotClient::connect(
+            &cfg.endpoints,
+            &cfg.site,
+            &format!("{}{i}", cfg.robot_prefix),
+        )
+        .await?;
+        clients.push(c);
+    }
+    clients[0].wait_for_server(Duration::from_secs(10)).await?;
+    let period = Duration::from_secs_f64(1.0 / cfg.rate_hz);
+    let start = Instant::now();
+    let end = start + cfg.duration;
+    let mut tasks = Vec::with_capacity(cfg.count);
+    for (i, client) in clients.into_iter().enumerate() {
+        let frames = sequences[i % sequences.len()].clone();
+        let offset = period.mul_f64(i as f64 / cfg.count as f64);
+        let (timeout, options) = (cfg.timeout, cfg.options);
+        tasks.push(tokio::spawn(async move {
+            let mut out = Vec::new();
+            let first = tokio::time::Instant::from_std(start + offset);
+            let mut tick = tokio::time::interval_at(first, period);
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            let mut k = 0usize;
+            loop {
+                tick.tick().await;
+                if Instant::now() >= end {
+                    break;
+                }
+                let f = &frames[k % frames.len()];
+                k += 1;
+                let t0 = Instant::now();
+                let r = client
+                    .relocalize_with(&f.image, f.format, &f.scan, timeout, options)
+                    .await;
+                let round_trip = t0.elapsed();
+                out.push(Sample {
+                    round_trip,
+                    result: r
+                        .map(|r| Relocated {
+                            pose: r.pose,
+                            truth: f.truth,
+                            server_total: r.timings.total,
+                            preprocess: r.timings.preprocess,
+                            queue: r.timings.queue,
+                            inference: r.timings.inference,
+                            batch_size: r.timings.batch_size,
+                        })
+                        .map_err(|e| error_name(&e)),
+                });
+            }
+            let _ = client.close().await;
+            out
+        }));
+    }
+    let mut samples = Vec::new();
+    for t in tasks {
+        match t.await {
+            Ok(s) => samples.extend(s),
+            Err(e) => return Err(ClientError::Transport(format!("robot task failed: {e}"))),
+        }
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+    Ok(report(cfg, &samples, elapsed))
+}
+
+fn report(cfg: &FleetConfig, samples: &[Sample], elapsed_s: f64) -> FleetReport {
+    let mut errors = BTreeMap::new();
+    let mut rtt = Vec::new();
+    let mut server = Vec::new();
+    let (mut pre, mut queue, mut inf, mut bs) = (vec![], vec![], vec![], vec![]);
+    let mut pairs = Vec::new();
+    for s in samples {
+        match &s.result {
+            Ok(r) => {
+                rtt.push(s.round_trip);
+                server.push(r.server_total);
+                pre.push(r.preprocess.as_secs_f64() * 1e3);
+                queue.push(r.queue.as_secs_f64() * 1e3);
+                inf.push(r.inference.as_secs_f64() * 1e3);
+                bs.push(r.batch_size as f64);
+                if let Some(t) = r.truth {
+                    pairs.push((r.pose, t));
+                }
+            }
+            Err(name) => *errors.entry(name.clone()).or_default() += 1,
+        }
+    }
+    let latency = summarize_latency(&rtt);
+    let mean_inference_ms = mean(&inf);
+    FleetReport {
+        robots: cfg.count,
+        rate_hz: cfg.rate_hz,
+        duration_s: elapsed_s,
+        requests: samples.len(),
+        ok: rtt.len(),
+        errors,
+        throughput_rps: if elapsed_s > 0.0 {
+            rtt.len() as f64 / elapsed_s
+        } else {
+            0.0
+        },
+        model_share: if latency.mean_ms > 0.0 {
+            mean_inference_ms / latency.mean_ms
+        } else {
+            0.0
+        },
+        latency,
+        server_latency: summarize_latency(&server),
+        mean_preprocess_ms: mean(&pre),
+        mean_queue_ms: mean(&queue),
+        mean_inference_ms,
+        mean_batch_size: mean(&bs),
+        pose_error: summarize_pose_errors(&pairs),
+    }
+}
+
+impl FleetReport {
+    /// Human-readable lines for the terminal.
+    pub fn to_text(&self) -> String {
+        let mut s = format!(
+            "{} robots at {:.2} Hz for {:.1} s: {} requests, {} ok, {:.2} ok/s\n",
+            self.robots, self.rate_hz, self.duration_s, self.requests, self.ok, self.throughput_rps
+        );
+        let l = &self.latency;
+        s += &format!(
+            "latency (robot round trip) p50 {:.1} ms, p95 {:.1} ms, p99 {:.1} ms, mean {:.1} ms, max {:.1} ms\n",
+            l.p50_ms, l.p95_ms, l.p99_ms, l.mean_ms, l.max_ms
+        );
+        s += &format!(
+            "server: total mean {:.1} ms = preprocess {:.2} + queue {:.2} + inference {:.1} ms (mean batch {:.2}); model share of round trip {:.1}%\n",
+            self.server_latency.mean_ms,
+            self.mean_preprocess_ms,
+            self.mean_queue_ms,
+            self.mean_inference_ms,
+            self.mean_batch_size,
+            self.model_share * 100.0
+        );
+        if self.errors.is_empty() {
+            s += "errors: none\n";
+        } else {
+            let e: Vec<String> = self
+                .errors
+                .iter()
+                .map(|(k, v)| format!("{k} {v}"))
+                .collect();
+            s += &format!("errors: {}\n", e.join(", "));
+        }
+        let p = &self.pose_error;
+        if p.count > 0 {
+            s += &format!(
+                "pose error over {} answers: position median {:.3} m, mean {:.3} m; orientation median {:.2} deg, mean {:.2} deg\n",
+                p.count, p.median_position_m, p.mean_position_m, p.median_orientation_deg, p.mean_orientation_deg
+            );
+        }
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn summaries() {
+        let d: Vec<Duration> = (1..=100).map(Duration::from_millis).collect();
+        let l = summarize_latency(&d);
+        assert_eq!(l.count, 100);
+        assert!((l.p50_ms - 51.0).abs() < 1e-9 || (l.p50_ms - 50.0).abs() < 1e-9);
+        assert!((l.p99_ms - 99.0).abs() < 1e-9);
+        assert!((l.mean_ms - 50.5).abs() < 1e-9);
+        let t = Pose2::new(0.0, 0.0, 0.0);
+        let pairs = vec![
+            (Pose2::new(3.0, 4.0, 0.1), t),
+            (Pose2::new(1.0, 0.0, -0.2), t),
+            (Pose2::new(0.0, 0.0, 0.0), t),
+        ];
+        let p = summarize_pose_errors(&pairs);
+        assert!((p.median_position_m - 1.0).abs() < 1e-9);
+        assert!((p.mean_position_m - 2.0).abs() < 1e-9);
+        assert!((p.median_orientation_deg - 0.1f64.to_degrees()).abs() < 1e-9);
+    }
+}
