@@ -21,6 +21,16 @@ pub trait PoseBackend: Send + Sync + 'static {
     /// The preprocessing this model was trained with; the service prepares
     /// every request with it before batching.
     fn preprocess(&self) -> &PreprocessConfig;
+    /// Whether the model looks at the image (false for scan-only models: the
+    /// image is then neither required nor decoded, and `sample.image` is empty).
+    fn uses_image(&self) -> bool {
+        true
+    }
+    /// Whether the model looks at the scan (false for image-only models:
+    /// `sample.points` is then empty).
+    fn uses_scan(&self) -> bool {
+        true
+    }
     /// One pose per sample, in order, in the site's map frame. Blocking: the
     /// service calls it on its dedicated inference threads only.
     fn infer(&self, batch: &[PreparedSample]) -> Result<Vec<Pose2>, BackendError>;

@@ -113,9 +113,11 @@ fn run_batch(shared: &SiteShared, batch: Vec<Job>) {
             );
             continue;
         }
-        let model = if Arc::ptr_eq(&j.prepared_for, &current)
-            || j.prepared_for.backend.preprocess() == current.backend.preprocess()
-        {
+        let (p, c) = (&j.prepared_for.backend, &current.backend);
+        let compatible = p.preprocess() == c.preprocess()
+            && p.uses_image() == c.uses_image()
+            && p.uses_scan() == c.uses_scan();
+        let model = if Arc::ptr_eq(&j.prepared_for, &current) || compatible {
             current.clone()
         } else {
             j.prepared_for.clone()

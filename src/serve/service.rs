@@ -9,7 +9,7 @@ use super::keys;
 use super::site::{Site, SiteError};
 use super::stats::{SiteStats, SiteStatsSnapshot};
 use super::store::{ModelStore, StoreError};
-use crate::model::preprocess::{PreparedSample, PreprocessError};
+use crate::model::preprocess::PreparedSample;
 use crate::proto::{self, RelocalizeRequest, RelocalizeResponse, Status, Timings};
 use crate::sensor::{decode_image, ImageLimits};
 use parking_lot::RwLock;
@@ -300,12 +300,21 @@ impl Service {
                 ),
             ));
         };
-        let image = req
-            .image
-            .ok_or_else(|| reject(Status::MalformedMessage, "request has no image"))?;
-        let scan = req
-            .scan
-            .ok_or_else(|| reject(Status::MalformedMessage, "request has no scan"))?;
+        let (uses_image, uses_scan) = (model.backend.uses_image(), model.backend.uses_scan());
+        let image = match req.image {
+            Some(i) => Some(i),
+            None if uses_image => {
+                return Err(reject(Status::MalformedMessage, "request has no image"))
+            }
+            None => None,
+        };
+        let scan = match req.scan {
+            Some(s) => Some(s),
+            None if uses_scan => {
+                return Err(reject(Status::MalformedMessage, "request has no scan"))
+            }
+            None => None,
+        };
         let budget_ms = match req.deadline_ms {
             Some(ms) if ms > 0 => ms,
             _ => self.limits.default_deadline_ms,
@@ -322,7 +331,7 @@ impl Service {
         let prep_model = model.clone();
         self.pool.spawn(move || {
             let t0 = Instant::now();
-            let r = prepare(&prep_model, &image, &scan, &limits);
+            let r = prepare(&prep_model, image.as_ref(), scan.as_ref(), &limits);
             let _ = tx.send((r, t0.elapsed()));
         });
         let (prepared, preprocess_time) = rx
@@ -389,31 +398,40 @@ impl Service {
     }
 }
 
-/// Scan first (cheap), then the image. Errors map to their wire status.
+/// Scan first (cheap), then the image; only the inputs the model uses (the
+/// caller has checked those are present). Errors map to their wire status.
 fn prepare(
     model: &ActiveModel,
-    image: &proto::Image,
-    scan: &proto::LaserScan,
+    image: Option<&proto::Image>,
+    scan: Option<&proto::LaserScan>,
     limits: &ImageLimits,
 ) -> Result<PreparedSample, Rejection> {
-    let cfg = model.backend.preprocess();
-    let scan = scan
-        .to_sensor()
-        .map_err(|e| reject(Status::InvalidScan, e.to_string()))?;
-    let points = cfg.prepare_scan(&scan).map_err(|e| match e {
-        PreprocessError::ImageTooSmall { .. } => reject(Status::UndecodableImage, e.to_string()),
-        other => reject(Status::InvalidScan, other.to_string()),
-    })?;
-    let format = proto::ImageFormat::try_from(image.format).map_err(|_| {
-        reject(
-            Status::MalformedMessage,
-            format!("unknown image format {}", image.format),
-        )
-    })?;
-    let img = decode_image(&image.data, format.to_sensor(), limits)
-        .map_err(|e| reject(Status::UndecodableImage, e.to_string()))?;
-    let image = cfg
-        .prepare_image(&img)
-        .map_err(|e| reject(Status::UndecodableImage, e.to_string()))?;
+    let backend = &model.backend;
+    let cfg = backend.preprocess();
+    let points = match scan {
+        Some(scan) if backend.uses_scan() => {
+            let scan = scan
+                .to_sensor()
+                .map_err(|e| reject(Status::InvalidScan, e.to_string()))?;
+            cfg.prepare_scan(&scan)
+                .map_err(|e| reject(Status::InvalidScan, e.to_string()))?
+        }
+        _ => Vec::new(),
+    };
+    let image = match image {
+        Some(image) if backend.uses_image() => {
+            let format = proto::ImageFormat::try_from(image.format).map_err(|_| {
+                reject(
+                    Status::MalformedMessage,
+                    format!("unknown image format {}", image.format),
+                )
+            })?;
+            let img = decode_image(&image.data, format.to_sensor(), limits)
+                .map_err(|e| reject(Status::UndecodableImage, e.to_string()))?;
+            cfg.prepare_image(&img)
+                .map_err(|e| reject(Status::UndecodableImage, e.to_string()))?
+        }
+        _ => Vec::new(),
+    };
     Ok(PreparedSample { image, points })
 }
