@@ -1,0 +1,220 @@
+//! ResNet-18/34 (and a small ResNet-shaped CNN) with torchvision's module
+//! layout and tensor names, so a torchvision `state_dict` saved as
+//! safetensors loads unchanged (minus `fc.*` and `*.num_batches_tracked`).
+//!
+//! Input `(B, 3, S, S)`, output the global-average-pooled `(B, C)` with
+//! `C = widths[3]` (512 for ResNet-18/34, 64 for `small`).
+
+use super::config::Backbone;
+use super::layers::BatchNorm;
+use candle_core::{Result, Tensor};
+use candle_nn::{Conv2d, Conv2dConfig, Module, VarBuilder};
+
+fn conv(
+    cin: usize,
+    cout: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    vb: VarBuilder,
+) -> Result<Conv2d> {
+    let cfg = Conv2dConfig {
+        padding: pad,
+        stride,
+        ..Default::default()
+    };
+    // torchvision's ResNet init: kaiming_normal_(mode="fan_out", relu).
+    let init = candle_nn::Init::Kaiming {
+        dist: candle_nn::init::NormalOrUniform::Normal,
+        fan: candle_nn::init::FanInOut::FanOut,
+        non_linearity: candle_nn::init::NonLinearity::ReLU,
+    };
+    let w = vb.get_with_hints((cout, cin, k, k), "weight", init)?;
+    Ok(Conv2d::new(w, None, cfg))
+}
+
+/// torchvision `BasicBlock`: conv3x3(s) - bn - relu - conv3x3 - bn, + identity
+/// or `downsample` (= `0`: conv1x1(s), `1`: bn), relu.
+#[derive(Debug, Clone)]
+struct BasicBlock {
+    conv1: Conv2d,
+    bn1: BatchNorm,
+    conv2: Conv2d,
+    bn2: BatchNorm,
+    downsample: Option<(Conv2d, BatchNorm)>,
+}
+
+impl BasicBlock {
+    fn new(cin: usize, cout: usize, stride: usize, vb: VarBuilder) -> Result<Self> {
+        let downsample = if stride != 1 || cin != cout {
+            let d = vb.pp("downsample");
+            Some((
+                conv(cin, cout, 1, stride, 0, d.pp("0"))?,
+                BatchNorm::new(cout, d.pp("1"))?,
+            ))
+        } else {
+            None
+        };
+        Ok(Self {
+            conv1: conv(cin, cout, 3, stride, 1, vb.pp("conv1"))?,
+            bn1: BatchNorm::new(cout, vb.pp("bn1"))?,
+            conv2: conv(cout, cout, 3, 1, 1, vb.pp("conv2"))?,
+            bn2: BatchNorm::new(cout, vb.pp("bn2"))?,
+            downsample,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let y = self
+            .bn1
+            .forward_axis(&self.conv1.forward(x)?, 1, train)?
+            .relu()?;
+        let y = self.bn2.forward_axis(&self.conv2.forward(&y)?, 1, train)?;
+        let id = match &self.downsample {
+            Some((c, bn)) => bn.forward_axis(&c.forward(x)?, 1, train)?,
+            None => x.clone(),
+        };
+        (y + id)?.relu()
+    }
+}
+
+/// The image CNN, fc dropped.
+#[derive(Debug, Clone)]
+pub struct ResNet {
+    conv1: Conv2d,
+    bn1: BatchNorm,
+    layers: Vec<Vec<BasicBlock>>,
+    out_channels: usize,
+}
+
+impl ResNet {
+    /// Tensors under `vb` use torchvision names (`conv1.weight`,
+    /// `layer2.0.downsample.0.weight`, ...).
+    pub fn new(kind: Backbone, vb: VarBuilder) -> Result<Self> {
+        let widths = kind.widths();
+        let blocks = kind.blocks();
+        let stem = widths[0];
+        let conv1 = conv(3, stem, 7, 2, 3, vb.pp("conv1"))?;
+        let bn1 = BatchNorm::new(stem, vb.pp("bn1"))?;
+        let mut layers = Vec::new();
+        let mut cin = stem;
+        for (i, (&w, &n)) in widths.iter().zip(blocks.iter()).enumerate() {
+            let lvb = vb.pp(format!("layer{}", i + 1));
+            let mut stage = Vec::new();
+            for j in 0..n {
+                let stride = if i > 0 && j == 0 { 2 } else { 1 };
+                stage.push(BasicBlock::new(cin, w, stride, lvb.pp(j.to_string()))?);
+                cin = w;
+            }
+            layers.push(stage);
+        }
+        Ok(Self {
+            conv1,
+            bn1,
+            layers,
+            out_channels: cin,
+        })
+    }
+
+    pub fn out_channels(&self) -> usize {
+        self.out_channels
+    }
+
+    /// `(B, 3, S, S)` -> `(B, C)` (global average pool of the last stage).
+    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let x = self
+            .bn1
+            .forward_axis(&self.conv1.forward(x)?, 1, train)?
+            .relu()?;
+        // torch MaxPool2d(3, 2, padding=1): inputs are >= 0 after the ReLU, so
+        // zero padding is equivalent to torch's -inf padding.
+        let x = x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
+        let mut x = if train {
+            max_pool_3x3_s2_diff(&x)?
+        } else {
+            x.max_pool2d_with_stride(3, 2)?
+        };
+        for stage in &self.layers {
+            for b in stage {
+                x = b.forward(&x, train)?;
+            }
+        }
+        x.mean((2, 3))
+    }
+}
+
+/// 3x3 / stride-2 max pool of an already padded `(B, C, H, W)` from
+/// differentiable ops (candle's `max_pool2d` has no backward pass when the
+/// kernel and stride differ): rows then columns, each the elementwise max of
+/// three strided index selections. Same values as `max_pool2d_with_stride(3, 2)`.
+fn max_pool_3x3_s2_diff(x: &Tensor) -> Result<Tensor> {
+    let pool = |x: &Tensor, dim: usize| -> Result<Tensor> {
+        let n = x.dim(dim)?;
+        let out = (n - 3) / 2 + 1;
+        let pick = |d: u32| -> Result<Tensor> {
+            let idx: Vec<u32> = (0..out as u32).map(|i| 2 * i + d).collect();
+            x.index_select(&Tensor::new(idx.as_slice(), x.device())?, dim)
+        };
+        pick(0)?.maximum(&pick(1)?)?.maximum(&pick(2)?)
+    };
+    pool(&pool(x, 2)?, 3)
+}
+
+/// Multiply-accumulates of the backbone for one `s x s` image.
+pub fn backbone_macs(kind: Backbone, s: usize) -> u64 {
+    let out = |h: usize, k: usize, st: usize, p: usize| (h + 2 * p - k) / st + 1;
+    let widths = kind.widths();
+    let mut h = out(s, 7, 2, 3);
+    let mut macs = (h * h * widths[0] * 3 * 49) as u64;
+    h = out(h, 3, 2, 1);
+    let mut cin = widths[0];
+    for (i, (&w, &n)) in widths.iter().zip(kind.blocks().iter()).enumerate() {
+        for j in 0..n {
+            let st = if i > 0 && j == 0 { 2 } else { 1 };
+            let ho = out(h, 3, st, 1);
+            macs += (ho * ho * w * cin * 9) as u64 + (ho * ho * w * w * 9) as u64;
+            if st != 1 || cin != w {
+                macs += (ho * ho * w * cin) as u64;
+            }
+            h = ho;
+            cin = w;
+        }
+    }
+    macs
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn differentiable_max_pool_matches_candle() {
+        let x = Tensor::arange(0f32, 2.0 * 3.0 * 11.0 * 9.0, &candle_core::Device::Cpu)
+            .unwrap()
+            .reshape((2, 3, 11, 9))
+            .unwrap()
+            .sin()
+            .unwrap();
+        let a = x.max_pool2d_with_stride(3, 2).unwrap();
+        let b = max_pool_3x3_s2_diff(&x).unwrap();
+        assert_eq!(a.dims(), b.dims());
+        let d = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(d, 0.0);
+    }
+
+    #[test]
+    fn resnet34_macs_match_the_known_figure() {
+        // torchvision ResNet-34 at 224x224: 3.6 GMACs (fc excluded).
+        let g = backbone_macs(Backbone::Resnet34, 224) as f64 / 1e9;
+        assert!((g - 3.67).abs() < 0.05, "{g}");
+        let g18 = backbone_macs(Backbone::Resnet18, 224) as f64 / 1e9;
+        assert!((g18 - 1.82).abs() < 0.05, "{g18}");
+    }
+}

@@ -1,0 +1,425 @@
+//! The model configuration: everything needed to rebuild the network and to
+//! prepare its inputs. Stored as JSON in every model file.
+
+use super::error::ModelError;
+use super::preprocess::PreprocessConfig;
+use serde::{Deserialize, Serialize};
+
+/// Which network of the family.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Variant {
+    /// Image only: ResNet + AtLoc attention.
+    AtLoc,
+    /// Scan only: PointLoc (2D).
+    PointLoc,
+    /// Both branches, features concatenated, regressed directly.
+    Concat,
+    /// Both branches, concatenated, then `layers` pre-norm MHSA blocks.
+    FusionLoc,
+}
+
+impl std::fmt::Display for Variant {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Variant::AtLoc => "atloc",
+            Variant::PointLoc => "pointloc",
+            Variant::Concat => "concat",
+            Variant::FusionLoc => "fusionloc",
+        })
+    }
+}
+
+impl std::str::FromStr for Variant {
+    type Err = ModelError;
+    fn from_str(s: &str) -> Result<Self, ModelError> {
+        match s.to_ascii_lowercase().as_str() {
+            "atloc" => Ok(Variant::AtLoc),
+            "pointloc" => Ok(Variant::PointLoc),
+            "concat" => Ok(Variant::Concat),
+            "fusionloc" => Ok(Variant::FusionLoc),
+            _ => Err(ModelError::Config(format!(
+                "unknown variant `{s}` (atloc|pointloc|concat|fusionloc)"
+            ))),
+        }
+    }
+}
+
+/// Normalisation in the FusionLoc MHSA blocks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Norm {
+    /// BatchNorm1d over the d fusion features (the paper's default).
+    Bn,
+    /// LayerNorm over the d fusion features (the paper's ablation).
+    Ln,
+}
+
+impl std::str::FromStr for Norm {
+    type Err = ModelError;
+    fn from_str(s: &str) -> Result<Self, ModelError> {
+        match s.to_ascii_lowercase().as_str() {
+            "bn" => Ok(Norm::Bn),
+            "ln" => Ok(Norm::Ln),
+            _ => Err(ModelError::Config(format!("unknown norm `{s}` (bn|ln)"))),
+        }
+    }
+}
+
+/// The image branch's CNN.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Backbone {
+    Resnet18,
+    Resnet34,
+    /// ResNet-shaped, widths 8-16-32-64, one BasicBlock per stage (tests, CPU experiments).
+    Small,
+}
+
+impl std::str::FromStr for Backbone {
+    type Err = ModelError;
+    fn from_str(s: &str) -> Result<Self, ModelError> {
+        match s.to_ascii_lowercase().as_str() {
+            "resnet18" => Ok(Backbone::Resnet18),
+            "resnet34" => Ok(Backbone::Resnet34),
+            "small" => Ok(Backbone::Small),
+            _ => Err(ModelError::Config(format!(
+                "unknown backbone `{s}` (resnet18|resnet34|small)"
+            ))),
+        }
+    }
+}
+
+impl Backbone {
+    /// Output channels of stem and the four stages.
+    pub fn widths(&self) -> [usize; 4] {
+        match self {
+            Backbone::Resnet18 | Backbone::Resnet34 => [64, 128, 256, 512],
+            Backbone::Small => [8, 16, 32, 64],
+        }
+    }
+
+    /// BasicBlocks per stage.
+    pub fn blocks(&self) -> [usize; 4] {
+        match self {
+            Backbone::Resnet18 => [2, 2, 2, 2],
+            Backbone::Resnet34 => [3, 4, 6, 3],
+            Backbone::Small => [1, 1, 1, 1],
+        }
+    }
+
+    /// Channels of the final feature map (input of the GAP).
+    pub fn out_channels(&self) -> usize {
+        self.widths()[3]
+    }
+}
+
+/// Position normalisation (AtLoc's pose_stats): the network regresses
+/// `(p - mean) / std`, p in metres in the map frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PoseStats {
+    pub mean: [f32; 2],
+    pub std: [f32; 2],
+}
+
+impl Default for PoseStats {
+    fn default() -> Self {
+        Self {
+            mean: [0.0, 0.0],
+            std: [1.0, 1.0],
+        }
+    }
+}
+
+/// One PointNet++ set-abstraction layer (2D).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SaConfig {
+    /// Centroids picked by farthest point sampling.
+    pub npoint: usize,
+    /// Ball-query radius in metres.
+    pub radius: f32,
+    /// Neighbours per centroid.
+    pub nsample: usize,
+    /// Output widths of the shared MLP layers.
+    pub mlp: Vec<usize>,
+}
+
+/// The paper's Table II.
+pub fn default_sa() -> Vec<SaConfig> {
+    vec![
+        SaConfig {
+            npoint: 256,
+            radius: 0.2,
+            nsample: 32,
+            mlp: vec![16, 16, 32],
+        },
+        SaConfig {
+            npoint: 128,
+            radius: 0.4,
+            nsample: 16,
+            mlp: vec![32, 32, 64],
+        },
+        SaConfig {
+            npoint: 64,
+            radius: 0.8,
+            nsample: 8,
+            mlp: vec![64, 64, 64],
+        },
+    ]
+}
+
+fn default_group_all() -> Vec<usize> {
+    vec![128, 256]
+}
+
+fn default_head_hidden() -> Vec<usize> {
+    vec![128]
+}
+
+fn default_dropout() -> f32 {
+    0.5
+}
+
+/// The full model configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    pub variant: Variant,
+    /// Norm of the FusionLoc MHSA blocks (ignored by other variants).
+    pub norm: Norm,
+    pub backbone: Backbone,
+    /// d_I: image feature width.
+    pub d_img: usize,
+    /// d_P: scan feature width.
+    pub d_scan: usize,
+    /// N_h: heads per MHSA block.
+    pub heads: usize,
+    /// N_l: MHSA blocks (FusionLoc only).
+    pub layers: usize,
+    /// Dropout probability before the heads; applied only when the fusion
+    /// does not use batch norm (see [`ModelConfig::effective_dropout`]).
+    #[serde(default = "default_dropout")]
+    pub dropout: f32,
+    /// Hidden widths of each regression branch (Linear + ReLU each), then Linear to 2.
+    #[serde(default = "default_head_hidden")]
+    pub head_hidden: Vec<usize>,
+    /// Set-abstraction layers of the scan branch.
+    #[serde(default = "default_sa")]
+    pub sa: Vec<SaConfig>,
+    /// Hidden widths of the group-all MLP; a last layer to `d_scan` follows.
+    #[serde(default = "default_group_all")]
+    pub group_all: Vec<usize>,
+    pub preprocess: PreprocessConfig,
+    #[serde(default)]
+    pub pose_stats: PoseStats,
+    #[serde(default)]
+    pub site_id: Option<String>,
+    /// Training summary written by the trainer.
+    #[serde(default)]
+    pub training: Option<serde_json::Value>,
+}
+
+impl ModelConfig {
+    /// A config with the paper's defaults for the given variant
+    /// (ResNet-34, 256x256 images, 1024 points, d = 256, N_h = 2, N_l = 6, BN).
+    pub fn new(variant: Variant) -> Self {
+        Self {
+            variant,
+            norm: Norm::Bn,
+            backbone: Backbone::Resnet34,
+            d_img: 256,
+            d_scan: 256,
+            heads: 2,
+            layers: 6,
+            dropout: default_dropout(),
+            head_hidden: default_head_hidden(),
+            sa: default_sa(),
+            group_all: default_group_all(),
+            preprocess: PreprocessConfig::default(),
+            pose_stats: PoseStats::default(),
+            site_id: None,
+            training: None,
+        }
+    }
+
+    /// A small config for tests and CPU experiments: small backbone,
+    /// `image_size` images, `num_points` points and SA centroids scaled down
+    /// to 1/2, 1/4, 1/8 of `num_points` (radii and sample counts of Table II).
+    pub fn tiny(variant: Variant, image_size: usize, num_points: usize) -> Self {
+        let mut c = Self::new(variant);
+        c.backbone = Backbone::Small;
+        c.d_img = 64;
+        c.d_scan = 64;
+        c.heads = 2;
+        c.layers = 2;
+        c.group_all = vec![64];
+        c.head_hidden = vec![32];
+        c.preprocess.image_size = image_size;
+        c.preprocess.num_points = num_points;
+        c.preprocess.min_valid_points = 4.min(num_points);
+        for (i, sa) in c.sa.iter_mut().enumerate() {
+            sa.npoint = (num_points >> (i + 1)).max(1);
+            sa.nsample = sa.nsample.min(8);
+        }
+        c
+    }
+
+    pub fn uses_image(&self) -> bool {
+        !matches!(self.variant, Variant::PointLoc)
+    }
+
+    pub fn uses_scan(&self) -> bool {
+        !matches!(self.variant, Variant::AtLoc)
+    }
+
+    /// Width of the feature entering the heads.
+    pub fn feature_dim(&self) -> usize {
+        match self.variant {
+            Variant::AtLoc => self.d_img,
+            Variant::PointLoc => self.d_scan,
+            Variant::Concat | Variant::FusionLoc => self.d_img + self.d_scan,
+        }
+    }
+
+    /// The paper's rule (Sec. IV-B): dropout before the heads unless the
+    /// fusion uses batch norm (FusionLoc + BN has none).
+    pub fn effective_dropout(&self) -> f32 {
+        if self.variant == Variant::FusionLoc && self.norm == Norm::Bn {
+            0.0
+        } else {
+            self.dropout
+        }
+    }
+
+    /// Checks every constraint; the message names the offending field.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let err = |m: String| Err(ModelError::Config(m));
+        if self.heads == 0 {
+            return err("heads must be >= 1".into());
+        }
+        let unit = 8 * self.heads;
+        if self.uses_image() && (self.d_img == 0 || self.d_img % 8 != 0) {
+            return err(format!(
+                "d_img = {} must be a positive multiple of 8",
+                self.d_img
+            ));
+        }
+        if self.uses_scan() && self.d_scan == 0 {
+            return err("d_scan must be positive".into());
+        }
+        if self.variant == Variant::PointLoc && self.d_scan % 8 != 0 {
+            return err(format!(
+                "d_scan = {} must be a positive multiple of 8",
+                self.d_scan
+            ));
+        }
+        if self.variant == Variant::FusionLoc {
+            if self.layers == 0 {
+                return err("layers must be >= 1 for fusionloc".into());
+            }
+            for (name, d) in [("d_img", self.d_img), ("d_scan", self.d_scan)] {
+                if d % unit != 0 {
+                    return err(format!(
+                        "{name} = {d} must be a positive multiple of 8 * heads = {unit}"
+                    ));
+                }
+            }
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return err(format!("dropout = {} must be in [0, 1)", self.dropout));
+        }
+        if self.head_hidden.contains(&0) {
+            return err("head_hidden widths must be positive".into());
+        }
+        let pp = &self.preprocess;
+        if self.uses_image() && pp.image_size < 32 {
+            return err(format!(
+                "image_size = {} must be at least 32 (the backbone downsamples 32x)",
+                pp.image_size
+            ));
+        }
+        if pp.std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+            return err("preprocess.std must be positive".into());
+        }
+        if self
+            .pose_stats
+            .std
+            .iter()
+            .any(|s| !(s.is_finite() && *s > 0.0))
+            || self.pose_stats.mean.iter().any(|m| !m.is_finite())
+        {
+            return err("pose_stats.std must be positive and mean finite".into());
+        }
+        if self.uses_scan() {
+            if self.sa.is_empty() {
+                return err("sa must have at least one set-abstraction layer".into());
+            }
+            let mut prev = pp.num_points;
+            for (i, sa) in self.sa.iter().enumerate() {
+                if sa.npoint == 0 || sa.npoint > prev {
+                    return err(format!(
+                        "sa[{i}].npoint = {} must be in 1..={prev} (points available)",
+                        sa.npoint
+                    ));
+                }
+                if sa.nsample == 0 || !(sa.radius.is_finite() && sa.radius > 0.0) {
+                    return err(format!("sa[{i}]: nsample and radius must be positive"));
+                }
+                if sa.mlp.is_empty() || sa.mlp.contains(&0) {
+                    return err(format!("sa[{i}].mlp must be non-empty positive widths"));
+                }
+                prev = sa.npoint;
+            }
+            if self.group_all.contains(&0) {
+                return err("group_all widths must be positive".into());
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn serde_names_are_lowercase() {
+        let c = ModelConfig::new(Variant::FusionLoc);
+        let j = serde_json::to_value(&c).unwrap();
+        assert_eq!(j["variant"], "fusionloc");
+        assert_eq!(j["norm"], "bn");
+        assert_eq!(j["backbone"], "resnet34");
+        let back: ModelConfig = serde_json::from_value(j).unwrap();
+        assert_eq!(back, c);
+        assert!(c.validate().is_ok());
+    }
+
+    #[test]
+    fn validate_rejects_bad_dims() {
+        let mut c = ModelConfig::new(Variant::FusionLoc);
+        c.heads = 8;
+        c.d_img = 96; // multiple of 8, not of 64
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("d_img") && e.contains("64"), "{e}");
+        c.d_img = 128;
+        c.d_scan = 2048;
+        assert!(c.validate().is_ok());
+        c.layers = 0;
+        assert!(c.validate().is_err());
+        let mut p = ModelConfig::new(Variant::PointLoc);
+        p.preprocess.num_points = 100;
+        assert!(p
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("sa[0].npoint"));
+    }
+
+    #[test]
+    fn dropout_rule() {
+        let mut c = ModelConfig::new(Variant::FusionLoc);
+        assert_eq!(c.effective_dropout(), 0.0);
+        c.norm = Norm::Ln;
+        assert_eq!(c.effective_dropout(), 0.5);
+        assert_eq!(ModelConfig::new(Variant::Concat).effective_dropout(), 0.5);
+    }
+}

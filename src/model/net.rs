@@ -1,0 +1,235 @@
+//! `PoseNet`: the whole family behind one type, chosen by [`ModelConfig`].
+//!
+//! Tensor name prefixes: `image.backbone.` (torchvision ResNet names),
+//! `image.fc.`, `image.attention.`, `scan.`, `fusion.{i}.`, `heads.`.
+
+use super::attention::SelfAttention;
+use super::backbone::{backbone_macs, ResNet};
+use super::config::{ModelConfig, Variant};
+use super::fusion::FusionBlock;
+use super::heads::{Branch, PoseHeads};
+use super::layers::{dropout, linear};
+use super::pointnet::ScanBranch;
+use candle_core::{Result, Tensor, D};
+use candle_nn::{Linear, Module, VarBuilder};
+
+/// Prefix of the image backbone's tensors in a model file.
+pub const BACKBONE_PREFIX: &str = "image.backbone.";
+
+/// Network output (both `(B, 2)`): normalised position `(p - mean) / std`
+/// and orientation `(cos theta, sin theta)` (not unit-normalised).
+#[derive(Debug, Clone)]
+pub struct PoseOutput {
+    pub position: Tensor,
+    pub orientation: Tensor,
+}
+
+/// AtLoc's image feature extractor: ResNet -> GAP -> Linear(C, d_img) ->
+/// ReLU -> `x + attention(x)`.
+#[derive(Debug, Clone)]
+pub struct ImageBranch {
+    backbone: ResNet,
+    fc: Linear,
+    attention: SelfAttention,
+}
+
+impl ImageBranch {
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        let backbone = ResNet::new(cfg.backbone, vb.pp("backbone"))?;
+        Ok(Self {
+            fc: linear(backbone.out_channels(), cfg.d_img, vb.pp("fc"))?,
+            attention: SelfAttention::new(cfg.d_img, 1, vb.pp("attention"))?,
+            backbone,
+        })
+    }
+
+    /// `(B, 3, S, S)` -> `(B, d_img)`.
+    pub fn forward(&self, images: &Tensor, train: bool) -> Result<Tensor> {
+        let x = self
+            .fc
+            .forward(&self.backbone.forward(images, train)?)?
+            .relu()?;
+        &x + self.attention.forward(&x, train)?
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct PoseNet {
+    cfg: ModelConfig,
+    image: Option<ImageBranch>,
+    scan: Option<ScanBranch>,
+    fusion: Vec<FusionBlock>,
+    heads: PoseHeads,
+}
+
+impl PoseNet {
+    /// Builds (or, with a loaded `VarBuilder`, restores) the network of `cfg`.
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        if let Err(e) = cfg.validate() {
+            candle_core::bail!("{e}");
+        }
+        let image = if cfg.uses_image() {
+            Some(ImageBranch::new(cfg, vb.pp("image"))?)
+        } else {
+            None
+        };
+        let scan = if cfg.uses_scan() {
+            Some(ScanBranch::new(
+                &cfg.sa,
+                &cfg.group_all,
+                cfg.d_scan,
+                vb.pp("scan"),
+            )?)
+        } else {
+            None
+        };
+        let d = cfg.feature_dim();
+        let mut fusion = Vec::new();
+        if cfg.variant == Variant::FusionLoc {
+            for i in 0..cfg.layers {
+                fusion.push(FusionBlock::new(
+                    d,
+                    cfg.heads,
+                    cfg.norm,
+                    vb.pp(format!("fusion.{i}")),
+                )?);
+            }
+        }
+        Ok(Self {
+            cfg: cfg.clone(),
+            image,
+            scan,
+            fusion,
+            heads: PoseHeads::new(d, &cfg.head_hidden, vb.pp("heads"))?,
+        })
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    /// images: `(B, 3, S, S)` normalised; points: `(B, N, 2)` metres, robot
+    /// frame. Each may be absent when the variant does not use it. `train`:
+    /// batch-norm batch statistics (+ running-stat update) and dropout.
+    pub fn forward(
+        &self,
+        images: Option<&Tensor>,
+        points: Option<&Tensor>,
+        train: bool,
+    ) -> Result<PoseOutput> {
+        let f = self.features(images, points, train)?;
+        let f = dropout(&f, self.cfg.effective_dropout(), train)?;
+        Ok(PoseOutput {
+            position: self.heads.position.forward(&f)?,
+            orientation: self.heads.orientation.forward(&f)?,
+        })
+    }
+
+    /// The feature entering the heads, `(B, feature_dim)`.
+    pub fn features(
+        &self,
+        images: Option<&Tensor>,
+        points: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
+        let fi = match (&self.image, images) {
+            (Some(b), Some(x)) => Some(self.image_features_of(b, x, train)?),
+            (Some(_), None) => candle_core::bail!("variant {} needs images", self.cfg.variant),
+            (None, _) => None,
+        };
+        let fp = match (&self.scan, points) {
+            (Some(b), Some(p)) => Some(self.scan_features_of(b, p, train)?),
+            (Some(_), None) => candle_core::bail!("variant {} needs scan points", self.cfg.variant),
+            (None, _) => None,
+        };
+        let mut x = match (fi, fp) {
+            (Some(a), Some(b)) => {
+                if a.dim(0)? != b.dim(0)? {
+                    candle_core::bail!(
+                        "batch sizes differ: {} images, {} scans",
+                        a.dim(0)?,
+                        b.dim(0)?
+                    );
+                }
+                Tensor::cat(&[&a, &b], D::Minus1)?
+            }
+            (Some(a), None) => a,
+            (None, Some(b)) => b,
+            (None, None) => candle_core::bail!("no input"),
+        };
+        for blk in &self.fusion {
+            x = blk.forward(&x, train)?;
+        }
+        Ok(x)
+    }
+
+    fn image_features_of(&self, b: &ImageBranch, x: &Tensor, train: bool) -> Result<Tensor> {
+        let s = self.cfg.preprocess.image_size;
+        let (_, c, h, w) = x.dims4()?;
+        if (c, h, w) != (3, s, s) {
+            candle_core::bail!("images must be (B, 3, {s}, {s}), got {:?}", x.dims());
+        }
+        b.forward(x, train)
+    }
+
+    fn scan_features_of(&self, b: &ScanBranch, p: &Tensor, train: bool) -> Result<Tensor> {
+        let n = self.cfg.preprocess.num_points;
+        let (_, pn, two) = p.dims3()?;
+        if (pn, two) != (n, 2) {
+            candle_core::bail!("points must be (B, {n}, 2), got {:?}", p.dims());
+        }
+        b.forward(p, train)
+    }
+
+    /// The image branch alone, `(B, d_img)` (benchmarks, analysis).
+    pub fn image_features(&self, images: &Tensor, train: bool) -> Result<Tensor> {
+        match &self.image {
+            Some(b) => self.image_features_of(b, images, train),
+            None => candle_core::bail!("variant {} has no image branch", self.cfg.variant),
+        }
+    }
+
+    /// The scan branch alone, `(B, d_scan)`.
+    pub fn scan_features(&self, points: &Tensor, train: bool) -> Result<Tensor> {
+        match &self.scan {
+            Some(b) => self.scan_features_of(b, points, train),
+            None => candle_core::bail!("variant {} has no scan branch", self.cfg.variant),
+        }
+    }
+}
+
+/// Multiply-accumulates per sample by part, counted from the config.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct MacCount {
+    pub image: u64,
+    pub scan: u64,
+    pub fusion: u64,
+    pub heads: u64,
+}
+
+impl MacCount {
+    pub fn total(&self) -> u64 {
+        self.image + self.scan + self.fusion + self.heads
+    }
+}
+
+/// MACs per sample (FLOPs ~ 2 x MACs); elementwise ops, norms and pooling
+/// are not counted.
+pub fn count_macs(cfg: &ModelConfig) -> MacCount {
+    let mut m = MacCount::default();
+    if cfg.uses_image() {
+        let c = cfg.backbone.out_channels() as u64;
+        m.image = backbone_macs(cfg.backbone, cfg.preprocess.image_size)
+            + c * cfg.d_img as u64
+            + SelfAttention::macs(cfg.d_img, 1);
+    }
+    if cfg.uses_scan() {
+        m.scan = ScanBranch::macs(&cfg.sa, &cfg.group_all, cfg.d_scan);
+    }
+    let d = cfg.feature_dim();
+    if cfg.variant == Variant::FusionLoc {
+        m.fusion = cfg.layers as u64 * SelfAttention::macs(d, cfg.heads);
+    }
+    m.heads = 2 * Branch::macs(d, &cfg.head_hidden);
+    m
+}

@@ -1,0 +1,130 @@
+//! Eval-mode inference on prepared samples: what the server and `predict` use.
+
+use super::config::ModelConfig;
+use super::error::ModelError;
+use super::io::load_model_bytes;
+use super::net::PoseNet;
+use super::preprocess::PreparedSample;
+use crate::sensor::{wrap_angle, Pose2};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use std::collections::HashMap;
+use std::path::Path;
+
+/// A loaded model ready to answer. Cheap to share behind an `Arc`.
+#[derive(Debug, Clone)]
+pub struct Predictor {
+    cfg: ModelConfig,
+    net: PoseNet,
+    device: Device,
+}
+
+impl Predictor {
+    pub fn load(path: &Path, device: &Device) -> Result<Self, ModelError> {
+        let bytes = std::fs::read(path)?;
+        Self::from_bytes(&bytes, device)
+    }
+
+    /// Parses and fully checks a model file's bytes (used to validate uploads).
+    pub fn from_bytes(bytes: &[u8], device: &Device) -> Result<Self, ModelError> {
+        let (cfg, tensors) = load_model_bytes(bytes, device)?;
+        Self::from_tensors(cfg, tensors, device)
+    }
+
+    /// From already checked tensors (see [`load_model_bytes`]).
+    pub fn from_tensors(
+        cfg: ModelConfig,
+        tensors: HashMap<String, Tensor>,
+        device: &Device,
+    ) -> Result<Self, ModelError> {
+        let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
+        let net = PoseNet::new(vb, &cfg)?;
+        Ok(Self {
+            cfg,
+            net,
+            device: device.clone(),
+        })
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    pub fn net(&self) -> &PoseNet {
+        &self.net
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Stacks samples into the network's inputs: images `(B, 3, S, S)` and
+    /// points `(B, N, 2)`, each only when the variant uses it.
+    pub fn batch_tensors(
+        &self,
+        batch: &[PreparedSample],
+    ) -> Result<(Option<Tensor>, Option<Tensor>), ModelError> {
+        let b = batch.len();
+        let s = self.cfg.preprocess.image_size;
+        let n = self.cfg.preprocess.num_points;
+        let images = if self.cfg.uses_image() {
+            let mut v = Vec::with_capacity(b * 3 * s * s);
+            for (i, x) in batch.iter().enumerate() {
+                if x.image.len() != 3 * s * s {
+                    return Err(ModelError::Input(format!(
+                        "sample {i}: image has {} values, the model needs 3*{s}*{s}",
+                        x.image.len()
+                    )));
+                }
+                v.extend_from_slice(&x.image);
+            }
+            Some(Tensor::from_vec(v, (b, 3, s, s), &self.device)?)
+        } else {
+            None
+        };
+        let points = if self.cfg.uses_scan() {
+            let mut v = Vec::with_capacity(b * n * 2);
+            for (i, x) in batch.iter().enumerate() {
+                if x.points.len() != 2 * n {
+                    return Err(ModelError::Input(format!(
+                        "sample {i}: scan has {} values, the model needs {n} points (x, y)",
+                        x.points.len()
+                    )));
+                }
+                if x.points.iter().any(|p| !p.is_finite()) {
+                    return Err(ModelError::Input(format!(
+                        "sample {i}: non-finite scan point"
+                    )));
+                }
+                v.extend_from_slice(&x.points);
+            }
+            Some(Tensor::from_vec(v, (b, n, 2), &self.device)?)
+        } else {
+            None
+        };
+        Ok((images, points))
+    }
+
+    /// Eval mode, any batch size; result `i` is for sample `i`: position
+    /// de-normalised with `pose_stats` (metres, map frame), theta =
+    /// atan2(sin, cos) (radians).
+    pub fn predict(&self, batch: &[PreparedSample]) -> Result<Vec<Pose2>, ModelError> {
+        if batch.is_empty() {
+            return Ok(Vec::new());
+        }
+        let (images, points) = self.batch_tensors(batch)?;
+        let out = self.net.forward(images.as_ref(), points.as_ref(), false)?;
+        let p = out.position.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let q = out.orientation.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let st = &self.cfg.pose_stats;
+        Ok(p.iter()
+            .zip(q.iter())
+            .map(|(p, q)| {
+                let x = p[0] as f64 * st.std[0] as f64 + st.mean[0] as f64;
+                let y = p[1] as f64 * st.std[1] as f64 + st.mean[1] as f64;
+                let theta = wrap_angle((q[1] as f64).atan2(q[0] as f64));
+                Pose2::new(x, y, theta)
+            })
+            .collect())
+    }
+}
