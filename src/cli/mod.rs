@@ -2,6 +2,9 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod model;
+pub mod predict;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "fusionloc",
@@ -19,8 +22,15 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     // Each subcommand module adds its variant here.
+    /// Create, inspect, import into and benchmark model files.
+    Model(model::ModelArgs),
+    /// Predict a pose from an image and a scan with a model file.
+    Predict(predict::PredictArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    match cli.command {}
+    match cli.command {
+        Command::Model(a) => model::run(a),
+        Command::Predict(a) => predict::run(a),
+    }
 }

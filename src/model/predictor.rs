@@ -128,3 +128,34 @@ impl Predictor {
             .collect())
     }
 }
+
+/// A deterministic synthetic input for benchmarks and smoke tests: a fixed
+/// image pattern and the scan of an 8 m x 5 m room (`k` varies both slightly).
+/// Inputs the variant does not use are left empty.
+pub fn synthetic_sample(cfg: &ModelConfig, k: usize) -> PreparedSample {
+    let s = cfg.preprocess.image_size;
+    let image = if cfg.uses_image() {
+        (0..3 * s * s)
+            .map(|i| ((i * 31 + k * 17) % 97) as f32 / 48.0 - 1.0)
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let n = cfg.preprocess.num_points;
+    let points = if cfg.uses_scan() {
+        (0..n)
+            .flat_map(|i| {
+                let a = i as f32 / n as f32 * std::f32::consts::TAU + k as f32 * 0.01;
+                let (c, si) = (a.cos(), a.sin());
+                // distance to the walls of a 8 m x 5 m room, robot off-centre
+                let tx = if c > 0.0 { 5.0 / c } else { -3.0 / c };
+                let ty = if si > 0.0 { 2.0 / si } else { -3.0 / si };
+                let r = tx.abs().min(ty.abs()).min(12.0);
+                [r * c, r * si]
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
+    PreparedSample { image, points }
+}

@@ -1,0 +1,268 @@
+//! `fusionloc model ...`: create, inspect, import into and time model files.
+
+use anyhow::{bail, Context};
+use candle_core::Device;
+use clap::{Args, Subcommand};
+use fusionloc::model::predictor::synthetic_sample;
+use fusionloc::model::preprocess::PreparedSample;
+use fusionloc::model::{
+    build_model, count_macs, import_torchvision, parameter_count, read_config, save_model,
+    Backbone, ModelConfig, Norm, Predictor, Variant,
+};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Debug, Args)]
+pub struct ModelArgs {
+    #[command(subcommand)]
+    pub command: ModelCommand,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum ModelCommand {
+    /// Create a freshly initialised (seeded) model file.
+    Init(InitArgs),
+    /// Print a model file's config, parameter count and FLOPs per sample.
+    Summary {
+        model: PathBuf,
+        /// Print one JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Load a torchvision ResNet state_dict (safetensors) into the image backbone.
+    ImportBackbone {
+        /// torchvision `resnet18`/`resnet34` state_dict saved with safetensors.
+        #[arg(long)]
+        torchvision: PathBuf,
+        /// Model file to update in place (atomic rewrite).
+        #[arg(long)]
+        into: PathBuf,
+    },
+    /// Time eval-mode inference (ms per sample) on synthetic inputs.
+    Bench(BenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct InitArgs {
+    /// atloc | pointloc | concat | fusionloc
+    #[arg(long, default_value = "fusionloc")]
+    pub variant: Variant,
+    #[arg(long, default_value_t = 256)]
+    pub d_img: usize,
+    #[arg(long, default_value_t = 256)]
+    pub d_scan: usize,
+    #[arg(long, default_value_t = 2)]
+    pub heads: usize,
+    #[arg(long, default_value_t = 6)]
+    pub layers: usize,
+    /// bn | ln (FusionLoc MHSA blocks)
+    #[arg(long, default_value = "bn")]
+    pub norm: Norm,
+    /// resnet18 | resnet34 | small
+    #[arg(long, default_value = "resnet34")]
+    pub backbone: Backbone,
+    /// Square input side S (short side resized to S, S x S crop).
+    #[arg(long, default_value_t = 256)]
+    pub image_size: usize,
+    /// Points per scan.
+    #[arg(long, default_value_t = 1024)]
+    pub points: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long)]
+    pub site_id: Option<String>,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Debug, Args)]
+pub struct BenchArgs {
+    pub model: PathBuf,
+    /// Comma-separated batch sizes.
+    #[arg(long, value_delimiter = ',', default_value = "1,8")]
+    pub batch: Vec<usize>,
+    /// Timed iterations per batch size (after one warm-up).
+    #[arg(long, default_value_t = 5)]
+    pub iters: usize,
+    /// Run on CUDA device 0 (needs the `cuda` feature).
+    #[arg(long)]
+    pub cuda: bool,
+}
+
+pub fn device(cuda: bool) -> anyhow::Result<Device> {
+    if cuda {
+        Device::new_cuda(0).context("CUDA device 0 (was fusionloc built with --features cuda?)")
+    } else {
+        Ok(Device::Cpu)
+    }
+}
+
+pub fn run(args: ModelArgs) -> anyhow::Result<()> {
+    match args.command {
+        ModelCommand::Init(a) => init(a),
+        ModelCommand::Summary { model, json } => summary(&model, json),
+        ModelCommand::ImportBackbone { torchvision, into } => {
+            let model =
+                std::fs::read(&into).with_context(|| format!("reading {}", into.display()))?;
+            let tv = std::fs::read(&torchvision)
+                .with_context(|| format!("reading {}", torchvision.display()))?;
+            let (bytes, report) = import_torchvision(&model, &tv)?;
+            fusionloc::model::io::write_atomic(&into, &bytes)?;
+            println!(
+                "imported {} tensors into {} (skipped {}: fc.* and num_batches_tracked)",
+                report.imported,
+                into.display(),
+                report.skipped.len()
+            );
+            Ok(())
+        }
+        ModelCommand::Bench(a) => bench(a),
+    }
+}
+
+fn init(a: InitArgs) -> anyhow::Result<()> {
+    let mut cfg = ModelConfig::new(a.variant);
+    cfg.d_img = a.d_img;
+    cfg.d_scan = a.d_scan;
+    cfg.heads = a.heads;
+    cfg.layers = a.layers;
+    cfg.norm = a.norm;
+    cfg.backbone = a.backbone;
+    cfg.preprocess.image_size = a.image_size;
+    cfg.preprocess.num_points = a.points;
+    cfg.site_id = a.site_id;
+    cfg.validate()?;
+    let (varmap, _net, _loss) = build_model(&cfg, a.seed, &Device::Cpu)?;
+    save_model(&a.out, &varmap, &cfg)?;
+    println!(
+        "wrote {} ({} {}, {} parameters)",
+        a.out.display(),
+        cfg.variant,
+        if cfg.uses_image() {
+            format!("{:?}", cfg.backbone).to_lowercase()
+        } else {
+            "no image".into()
+        },
+        parameter_count(&cfg)?
+    );
+    Ok(())
+}
+
+fn summary(path: &PathBuf, json: bool) -> anyhow::Result<()> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    // Full check of every tensor, not just the header.
+    let p = Predictor::from_bytes(&bytes, &Device::Cpu)?;
+    let cfg = p.config();
+    debug_assert_eq!(&read_config(&bytes)?, cfg);
+    let params = parameter_count(cfg)?;
+    let macs = count_macs(cfg);
+    if json {
+        let v = serde_json::json!({
+            "config": cfg,
+            "parameters": params,
+            "macs_per_sample": macs,
+            "gflops_per_sample": 2.0 * macs.total() as f64 / 1e9,
+            "file_bytes": bytes.len(),
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!(
+        "model file   {} ({:.1} MB)",
+        path.display(),
+        bytes.len() as f64 / 1e6
+    );
+    println!("variant      {}", cfg.variant);
+    if cfg.uses_image() {
+        println!(
+            "image        {:?} backbone, {}x{} input, d_img = {}",
+            cfg.backbone, cfg.preprocess.image_size, cfg.preprocess.image_size, cfg.d_img
+        );
+    }
+    if cfg.uses_scan() {
+        let sa: Vec<String> = cfg
+            .sa
+            .iter()
+            .map(|s| format!("{}/{}/{}/{:?}", s.npoint, s.radius, s.nsample, s.mlp))
+            .collect();
+        println!(
+            "scan         {} points, SA {}, group-all {:?} -> d_scan = {}",
+            cfg.preprocess.num_points,
+            sa.join(" "),
+            cfg.group_all,
+            cfg.d_scan
+        );
+    }
+    if cfg.variant == Variant::FusionLoc {
+        println!(
+            "fusion       {} MHSA blocks, {} heads, norm {:?}",
+            cfg.layers, cfg.heads, cfg.norm
+        );
+    }
+    println!(
+        "heads        {:?} -> 2 (x2), dropout {}",
+        cfg.head_hidden,
+        cfg.effective_dropout()
+    );
+    println!(
+        "pose stats   mean {:?} std {:?}; site {}",
+        cfg.pose_stats.mean,
+        cfg.pose_stats.std,
+        cfg.site_id.as_deref().unwrap_or("-")
+    );
+    println!("parameters   {params}");
+    println!(
+        "FLOPs/sample {:.3} G (image {:.3}, scan {:.4}, fusion {:.4}, heads {:.5}; 2 x MACs)",
+        2.0 * macs.total() as f64 / 1e9,
+        2.0 * macs.image as f64 / 1e9,
+        2.0 * macs.scan as f64 / 1e9,
+        2.0 * macs.fusion as f64 / 1e9,
+        2.0 * macs.heads as f64 / 1e9
+    );
+    if let Some(t) = &cfg.training {
+        println!("training     {}", serde_json::to_string(t)?);
+    }
+    Ok(())
+}
+
+fn bench(a: BenchArgs) -> anyhow::Result<()> {
+    if a.batch.is_empty() || a.batch.contains(&0) || a.iters == 0 {
+        bail!("--batch sizes and --iters must be positive");
+    }
+    let dev = device(a.cuda)?;
+    let p = Predictor::load(&a.model, &dev)?;
+    let cfg = p.config().clone();
+    println!(
+        "{} ({}, {}x{}, {} points), device {:?}, {} threads",
+        a.model.display(),
+        cfg.variant,
+        cfg.preprocess.image_size,
+        cfg.preprocess.image_size,
+        cfg.preprocess.num_points,
+        dev,
+        candle_core::utils::get_num_threads()
+    );
+    let mut results = Vec::new();
+    for &b in &a.batch {
+        let batch: Vec<PreparedSample> = (0..b).map(|k| synthetic_sample(&cfg, k)).collect();
+        p.predict(&batch)?; // warm-up
+        let mut times = Vec::with_capacity(a.iters);
+        for _ in 0..a.iters {
+            let t = Instant::now();
+            p.predict(&batch)?;
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        times.sort_by(f64::total_cmp);
+        let median = times[times.len() / 2];
+        let per = median / b as f64;
+        println!(
+            "batch {b:>3}: {per:8.2} ms/sample  ({median:.1} ms/batch median of {}, min {:.1}, max {:.1})",
+            a.iters,
+            times[0],
+            times[times.len() - 1]
+        );
+        results.push(serde_json::json!({"batch": b, "ms_per_sample": per, "ms_per_batch": median}));
+    }
+    println!("{}", serde_json::json!({ "bench": results }));
+    Ok(())
+}

@@ -1,0 +1,59 @@
+//! `fusionloc predict`: one pose from an image and a scan file.
+
+use anyhow::{bail, Context};
+use clap::Args;
+use fusionloc::model::preprocess::PreparedSample;
+use fusionloc::model::Predictor;
+use fusionloc::sensor::{decode_image, ImageLimits, LaserScan};
+use std::path::PathBuf;
+
+#[derive(Debug, Args)]
+pub struct PredictArgs {
+    /// Model file (safetensors with FusionLoc metadata).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Camera frame, JPEG or PNG (needed unless the model is pointloc).
+    #[arg(long)]
+    pub image: Option<PathBuf>,
+    /// Laser scan file, CSV or binary (needed unless the model is atloc).
+    #[arg(long)]
+    pub scan: Option<PathBuf>,
+    /// Run on CUDA device 0 (needs the `cuda` feature).
+    #[arg(long)]
+    pub cuda: bool,
+}
+
+pub fn run(a: PredictArgs) -> anyhow::Result<()> {
+    let dev = super::model::device(a.cuda)?;
+    let p = Predictor::load(&a.model, &dev)
+        .with_context(|| format!("loading {}", a.model.display()))?;
+    let cfg = p.config();
+    let pp = &cfg.preprocess;
+    let image = match (&a.image, cfg.uses_image()) {
+        (Some(path), true) => {
+            let bytes =
+                std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+            let img = decode_image(&bytes, None, &ImageLimits::default())
+                .with_context(|| format!("decoding {}", path.display()))?;
+            pp.prepare_image(&img)?
+        }
+        (None, true) => bail!("this {} model needs --image", cfg.variant),
+        (_, false) => Vec::new(),
+    };
+    let points = match (&a.scan, cfg.uses_scan()) {
+        (Some(path), true) => {
+            let scan = LaserScan::read_file(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            pp.prepare_scan(&scan)?
+        }
+        (None, true) => bail!("this {} model needs --scan", cfg.variant),
+        (_, false) => Vec::new(),
+    };
+    let pose = p.predict(&[PreparedSample { image, points }])?;
+    let pose = pose.first().context("no prediction")?;
+    println!(
+        "{}",
+        serde_json::json!({ "x": pose.x, "y": pose.y, "theta": pose.theta })
+    );
+    Ok(())
+}
