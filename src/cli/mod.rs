@@ -4,6 +4,7 @@ use clap::{Parser, Subcommand};
 
 pub mod model;
 pub mod predict;
+pub mod serve;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -26,11 +27,14 @@ pub enum Command {
     Model(model::ModelArgs),
     /// Predict a pose from an image and a scan with a model file.
     Predict(predict::PredictArgs),
+    /// Run the fleet relocalization server over Zenoh.
+    Serve(serve::ServeArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Model(a) => model::run(a),
         Command::Predict(a) => predict::run(a),
+        Command::Serve(a) => serve::run(a),
     }
 }

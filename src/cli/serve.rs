@@ -1,0 +1,250 @@
+//! `fusionloc serve`: the fleet relocalization server over Zenoh.
+
+use anyhow::{bail, Context};
+use clap::Args;
+use fusionloc::registry::Registry;
+use fusionloc::serve::endpoint::server_zenoh_config;
+use fusionloc::serve::{ActiveModel, ModelLoader, PredictorLoader, ServeConfig, Server, Service};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// TOML config (see docs/PROTOCOL.md and `ServeConfig`); flags override it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Zenoh endpoint to listen on (repeatable). Default tcp/127.0.0.1:7447,
+    /// or none when --zenoh-connect is given.
+    #[arg(long = "zenoh-listen")]
+    pub zenoh_listen: Vec<String>,
+    /// Zenoh router (or peer) to join (repeatable).
+    #[arg(long = "zenoh-connect")]
+    pub zenoh_connect: Vec<String>,
+    /// Durable model registry folder: every site in it is served with its
+    /// active version.
+    #[arg(long)]
+    pub registry: Option<PathBuf>,
+    /// Serve a model file directly for a site, `SITE=PATH` (repeatable);
+    /// overrides the registry's active version for that site.
+    #[arg(long = "model", value_name = "SITE=PATH")]
+    pub models: Vec<String>,
+    /// Also serve this site before it has a model (repeatable).
+    #[arg(long = "site")]
+    pub sites: Vec<String>,
+    /// Name of the liveliness token fusionloc/@server/<ID>.
+    #[arg(long)]
+    pub server_id: Option<String>,
+    /// Largest batch per forward pass (overrides the config's [batching]).
+    #[arg(long)]
+    pub max_batch: Option<usize>,
+    /// Longest wait for a batch to fill, milliseconds.
+    #[arg(long)]
+    pub max_queue_delay_ms: Option<u64>,
+    /// Requests a site may hold before answering OVERLOADED.
+    #[arg(long)]
+    pub queue_capacity: Option<usize>,
+    /// Inference threads per site.
+    #[arg(long)]
+    pub inference_threads: Option<usize>,
+    /// One request per forward pass (same as --max-batch 1 --max-queue-delay-ms 0).
+    #[arg(long)]
+    pub no_batching: bool,
+    /// Seconds between per-site stats log lines (0: never).
+    #[arg(long, default_value_t = 30)]
+    pub stats_interval: u64,
+    /// How long shutdown waits for accepted requests, seconds.
+    #[arg(long, default_value_t = 30)]
+    pub drain_timeout: u64,
+    /// Run models on CUDA device 0 (needs the `cuda` feature).
+    #[arg(long)]
+    pub cuda: bool,
+}
+
+fn config_from(a: &ServeArgs) -> anyhow::Result<ServeConfig> {
+    let mut cfg = match &a.config {
+        Some(p) => ServeConfig::from_file(p)?,
+        None => ServeConfig::default(),
+    };
+    if !a.zenoh_listen.is_empty() {
+        cfg.zenoh.listen = a.zenoh_listen.clone();
+    } else if !a.zenoh_connect.is_empty() {
+        cfg.zenoh.listen.clear();
+    }
+    if !a.zenoh_connect.is_empty() {
+        cfg.zenoh.connect = a.zenoh_connect.clone();
+    }
+    if let Some(r) = &a.registry {
+        cfg.registry = r.clone();
+    }
+    if let Some(id) = &a.server_id {
+        cfg.server_id = Some(id.clone());
+    }
+    let b = &mut cfg.batching;
+    if let Some(v) = a.max_batch {
+        b.max_batch_size = v;
+    }
+    if let Some(v) = a.max_queue_delay_ms {
+        b.max_queue_delay_ms = v;
+    }
+    if let Some(v) = a.queue_capacity {
+        b.queue_capacity = v;
+    }
+    if let Some(v) = a.inference_threads {
+        b.inference_threads = v;
+    }
+    if a.no_batching {
+        *b = b.unbatched();
+        for s in cfg.sites.values_mut() {
+            s.batching = s.batching.as_ref().map(|b| b.unbatched());
+        }
+    }
+    for s in &a.sites {
+        cfg.sites.entry(s.clone()).or_default();
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+pub fn run(a: ServeArgs) -> anyhow::Result<()> {
+    let cfg = config_from(&a)?;
+    let device = super::model::device(a.cuda)?;
+    let loader = PredictorLoader { device };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("serve-io")
+        .build()?;
+    rt.block_on(serve(a, cfg, loader))
+}
+
+async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyhow::Result<()> {
+    let service = Service::new(
+        cfg.batching.clone(),
+        cfg.limits.clone(),
+        cfg.preprocess_threads,
+    )?;
+    for name in cfg.sites.keys() {
+        service.add_site(name, Some(cfg.batching_for(name)))?;
+    }
+    if cfg.registry.exists() {
+        let registry = Registry::open(&cfg.registry)
+            .with_context(|| format!("opening registry {}", cfg.registry.display()))?;
+        for p in registry.problems() {
+            tracing::error!(site = %p.site, version = ?p.version, detail = %p.detail, "registry problem");
+        }
+        let failures =
+            service.load_from_store(&registry, &loader, &|s: &str| cfg.batching_for(s))?;
+        for (site, e) in failures {
+            tracing::error!(site = %site, error = %e, "site served without a model");
+        }
+    } else if a.registry.is_some() {
+        bail!("registry folder {} does not exist", cfg.registry.display());
+    }
+    for spec in &a.models {
+        let (site, path) = spec
+            .split_once('=')
+            .with_context(|| format!("--model {spec:?}: expected SITE=PATH"))?;
+        let bytes = std::fs::read(path).with_context(|| format!("reading model file {path}"))?;
+        let digest = fusionloc::registry::sha256_hex(&bytes);
+        let version = format!("file-{}", &digest[..12]);
+        let backend = loader
+            .load(site, &version, &bytes)
+            .with_context(|| format!("loading {path}"))?;
+        let s = service.add_site(site, Some(cfg.batching_for(site)))?;
+        s.activate(ActiveModel::new(version, backend));
+    }
+    if service.site_names().is_empty() {
+        bail!("no site to serve: give --registry with sites, --model SITE=PATH or --site SITE");
+    }
+    let zcfg = server_zenoh_config(&cfg.zenoh, &cfg.limits)?;
+    let server = Server::start(service.clone(), zcfg, cfg.server_id.clone()).await?;
+    for s in service.site_names() {
+        let site = service.site(&s).context("site vanished")?;
+        let b = site.batch_config();
+        tracing::info!(
+            site = %s,
+            version = ?site.active_model().map(|m| m.version.clone()),
+            max_batch = b.max_batch_size,
+            max_queue_delay_ms = b.max_queue_delay_ms,
+            queue_capacity = b.queue_capacity,
+            inference_threads = b.inference_threads,
+            "site ready"
+        );
+    }
+    eprintln!(
+        "fusionloc serve: server {} listening on {:?}{}; Ctrl-C to stop",
+        server.server_id(),
+        cfg.zenoh.listen,
+        if cfg.zenoh.connect.is_empty() {
+            String::new()
+        } else {
+            format!(", joined {:?}", cfg.zenoh.connect)
+        }
+    );
+    let stats_service = service.clone();
+    let interval = a.stats_interval;
+    let stats_task = tokio::spawn(async move {
+        if interval == 0 {
+            return;
+        }
+        let mut t = tokio::time::interval(Duration::from_secs(interval));
+        t.tick().await;
+        loop {
+            t.tick().await;
+            log_stats(&stats_service);
+        }
+    });
+    wait_for_signal().await;
+    eprintln!("fusionloc serve: stopping, answering accepted requests...");
+    stats_task.abort();
+    let drained = server.shutdown(Duration::from_secs(a.drain_timeout)).await;
+    log_stats(&service);
+    if !drained {
+        bail!(
+            "some accepted requests were not answered within {} s",
+            a.drain_timeout
+        );
+    }
+    Ok(())
+}
+
+fn log_stats(service: &Arc<Service>) {
+    for s in service.stats() {
+        if s.requests == 0 && s.site == fusionloc::serve::service::UNROUTED {
+            continue;
+        }
+        tracing::info!(
+            site = %s.site,
+            version = ?s.active_version,
+            requests = s.requests,
+            ok = s.ok,
+            errors = ?s.errors,
+            latency_mean_ms = format!("{:.1}", s.latency_mean_ms),
+            batches = s.batches,
+            batch_sizes = ?s.batch_sizes,
+            "stats"
+        );
+    }
+}
+
+async fn wait_for_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = term.recv() => {}
+                }
+            }
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
