@@ -216,7 +216,8 @@ async fn fusionloc_serve_binary_answers_like_fusionloc_predict_and_stops_on_sigi
         // The server takes a moment to load and listen: retry connecting.
         let mut client = None;
         for _ in 0..200 {
-            if let Ok(c) = RobotClient::connect(std::slice::from_ref(&endpoint), "cafe", "r1").await {
+            if let Ok(c) = RobotClient::connect(std::slice::from_ref(&endpoint), "cafe", "r1").await
+            {
                 if c.wait_for_server(Duration::from_secs(2)).await.is_ok() {
                     client = Some(c);
                     break;

@@ -192,3 +192,67 @@ fn run_group(shared: &SiteShared, model: &ActiveModel, jobs: Vec<Job>, start: In
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::preprocess::PreprocessConfig;
+    use crate::serve::backend::PoseBackend;
+
+    struct Null(PreprocessConfig);
+
+    impl PoseBackend for Null {
+        fn preprocess(&self) -> &PreprocessConfig {
+            &self.0
+        }
+        fn infer(&self, b: &[PreparedSample]) -> Result<Vec<Pose2>, BackendError> {
+            Ok(vec![Pose2::default(); b.len()])
+        }
+    }
+
+    fn job(model: &Arc<ActiveModel>, enqueued: Instant) -> (Job, oneshot::Receiver<Outcome>) {
+        let (tx, rx) = oneshot::channel();
+        let j = Job {
+            sample: PreparedSample {
+                image: vec![],
+                points: vec![],
+            },
+            prepared_for: model.clone(),
+            enqueued,
+            deadline: None,
+            reply: tx,
+        };
+        (j, rx)
+    }
+
+    #[test]
+    fn takes_what_is_queued_up_to_the_max_and_stops_at_the_delay() {
+        let m = ActiveModel::new("v", Arc::new(Null(PreprocessConfig::default())));
+        let (tx, rx) = crossbeam_channel::unbounded();
+        let cfg = BatchConfig {
+            max_batch_size: 3,
+            max_queue_delay_ms: 1,
+            ..Default::default()
+        };
+        let mut keep = Vec::new();
+        for _ in 0..5 {
+            let (j, r) = job(&m, Instant::now());
+            tx.send(j).map_err(|_| ()).unwrap();
+            keep.push(r);
+        }
+        assert_eq!(collect_batch(&rx, &cfg).unwrap().len(), 3);
+        // Two left: the batch closes after the oldest one's delay, not full.
+        assert_eq!(collect_batch(&rx, &cfg).unwrap().len(), 2);
+        // Batching off: one at a time.
+        for _ in 0..2 {
+            let (j, r) = job(&m, Instant::now());
+            tx.send(j).map_err(|_| ()).unwrap();
+            keep.push(r);
+        }
+        let off = cfg.unbatched();
+        assert_eq!(collect_batch(&rx, &off).unwrap().len(), 1);
+        assert_eq!(collect_batch(&rx, &off).unwrap().len(), 1);
+        drop(tx);
+        assert!(collect_batch(&rx, &cfg).is_none());
+    }
+}
