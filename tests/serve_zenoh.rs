@@ -541,3 +541,90 @@ async fn graceful_shutdown_answers_what_it_accepted() {
     })
     .await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_servers_behind_a_router_split_the_sites() {
+    bounded(async {
+        use fusionloc::serve::endpoint::server_zenoh_config;
+        use fusionloc::serve::{Server, ServerOptions, Service, ZenohSettings};
+        // An in-process Zenoh router, as `zenohd` would be in production.
+        let router_ep = free_endpoint();
+        let mut rc = zenoh::Config::default();
+        rc.insert_json5("mode", "\"router\"").unwrap();
+        rc.insert_json5(
+            "listen/endpoints",
+            &serde_json::json!([router_ep]).to_string(),
+        )
+        .unwrap();
+        rc.insert_json5("scouting/multicast/enabled", "false")
+            .unwrap();
+        let router = zenoh::open(rc).await.unwrap();
+
+        let mut servers = Vec::new();
+        for (site, offset) in [("north", 0.0), ("south", 500.0)] {
+            let svc = Service::new(BatchConfig::default(), Limits::default(), 1).unwrap();
+            svc.add_site(site, None)
+                .unwrap()
+                .activate(ActiveModel::new("v1", TestBackend::new(offset)));
+            let settings = ZenohSettings {
+                listen: vec![],
+                connect: vec![router_ep.clone()],
+                answer_unknown_sites: false,
+                ..Default::default()
+            };
+            let cfg = server_zenoh_config(&settings, svc.limits()).unwrap();
+            let opts = ServerOptions {
+                server_id: Some(format!("srv-{site}")),
+                only_own_sites: true,
+            };
+            servers.push(Server::start_with(svc, cfg, opts).await.unwrap());
+        }
+        // A site added later is served once declared.
+        let late = servers[1].service().add_site("east", None).unwrap();
+        late.activate(ActiveModel::new("v9", TestBackend::new(900.0)));
+        servers[1].serve_site("east").await.unwrap();
+
+        let image = png(30, 30, 2);
+        let s = scan(2);
+        for (site, offset, version) in [
+            ("north", 0.0, "v1"),
+            ("south", 500.0, "v1"),
+            ("east", 900.0, "v9"),
+        ] {
+            let c = fusionloc::client::RobotClient::connect(&[router_ep.clone()], site, "r1")
+                .await
+                .unwrap();
+            let mut seen = c.wait_for_server(T).await.unwrap();
+            while seen.len() < 2 {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+                seen = c.servers(T).await.unwrap();
+            }
+            seen.sort();
+            assert_eq!(seen, vec!["srv-north".to_string(), "srv-south".to_string()]);
+            for transport in [Transport::Query, Transport::PubSub] {
+                let opts = RequestOptions {
+                    transport,
+                    ..Default::default()
+                };
+                let r = c
+                    .relocalize_with(&image, ImageFormat::Png, &s, T, opts)
+                    .await
+                    .unwrap();
+                assert_eq!(r.model_version, version);
+                assert_pose_eq(&r.pose, &expected_pose(&image, &s, offset));
+            }
+            c.close().await.unwrap();
+        }
+        // Neither server answers "unknown site" for the other's site.
+        for srv in &servers {
+            for st in srv.service().stats() {
+                assert!(st.errors.is_empty(), "{st:?}");
+            }
+        }
+        for srv in servers {
+            assert!(srv.shutdown(T).await);
+        }
+        router.close().await.unwrap();
+    })
+    .await;
+}

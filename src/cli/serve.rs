@@ -4,7 +4,9 @@ use anyhow::{bail, Context};
 use clap::Args;
 use fusionloc::registry::Registry;
 use fusionloc::serve::endpoint::server_zenoh_config;
-use fusionloc::serve::{ActiveModel, ModelLoader, PredictorLoader, ServeConfig, Server, Service};
+use fusionloc::serve::{
+    ActiveModel, ModelLoader, PredictorLoader, ServeConfig, Server, ServerOptions, Service,
+};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -157,7 +159,11 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
         bail!("no site to serve: give --registry with sites, --model SITE=PATH or --site SITE");
     }
     let zcfg = server_zenoh_config(&cfg.zenoh, &cfg.limits)?;
-    let server = Server::start(service.clone(), zcfg, cfg.server_id.clone()).await?;
+    let opts = ServerOptions {
+        server_id: cfg.server_id.clone(),
+        only_own_sites: !cfg.zenoh.answer_unknown_sites,
+    };
+    let server = Server::start_with(service.clone(), zcfg, opts).await?;
     for s in service.site_names() {
         let site = service.site(&s).context("site vanished")?;
         let b = site.batch_config();

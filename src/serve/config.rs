@@ -92,6 +92,12 @@ pub struct ZenohSettings {
     pub connect: Vec<String>,
     /// Multicast scouting (off by default: explicit endpoints only).
     pub multicast_scouting: bool,
+    /// true (default): subscribe to every site's keys and answer requests for
+    /// sites this server does not serve with UNKNOWN_SITE. false: subscribe
+    /// only to the served sites' keys, so that several servers can split the
+    /// sites of one Zenoh network (requests for a site nobody serves then get
+    /// no reply).
+    pub answer_unknown_sites: bool,
     /// A Zenoh JSON5 config file to start from (TLS, access control, ...);
     /// the fields above are applied on top of it.
     pub config_file: Option<PathBuf>,
@@ -104,6 +110,7 @@ impl Default for ZenohSettings {
             listen: vec!["tcp/127.0.0.1:7447".into()],
             connect: vec![],
             multicast_scouting: false,
+            answer_unknown_sites: true,
             config_file: None,
         }
     }

@@ -6,6 +6,7 @@ use super::keys;
 use super::service::Service;
 use crate::proto::{RelocalizeResponse, Status};
 use prost::Message;
+use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Duration;
 use zenoh::liveliness::LivelinessToken;
@@ -65,61 +66,134 @@ pub fn server_zenoh_config(
     Ok(c)
 }
 
+/// How a [`Server`] presents itself on Zenoh.
+#[derive(Debug, Clone, Default)]
+pub struct ServerOptions {
+    /// Liveliness token name; default `fl-<zenoh session id>`.
+    pub server_id: Option<String>,
+    /// Declare the subscriber and queryable per served site instead of for
+    /// every site (see [`ZenohSettings::answer_unknown_sites`]).
+    pub only_own_sites: bool,
+}
+
+struct Declarations {
+    subscriber: Subscriber<()>,
+    queryable: Queryable<()>,
+}
+
 /// A running server: the service behind a Zenoh session.
 pub struct Server {
     service: Arc<Service>,
     session: zenoh::Session,
     server_id: String,
+    only_own_sites: bool,
+    runtime: tokio::runtime::Handle,
     token: Option<LivelinessToken>,
-    subscriber: Option<Subscriber<()>>,
-    queryable: Option<Queryable<()>>,
+    /// Key expression prefix (`*` or a site id) -> its declarations.
+    declared: tokio::sync::Mutex<BTreeMap<String, Declarations>>,
 }
 
 impl Server {
-    /// Opens the Zenoh session, declares the subscriber, the queryable and the
-    /// liveliness token `fusionloc/@server/<server_id>`. Must be called inside
-    /// a tokio runtime; request handling runs on that runtime.
+    /// Opens the Zenoh session, declares the subscriber and queryable for
+    /// every site and the liveliness token `fusionloc/@server/<server_id>`.
+    /// Must be called inside a tokio runtime; request handling runs on it.
     pub async fn start(
         service: Arc<Service>,
         config: zenoh::Config,
         server_id: Option<String>,
     ) -> Result<Self, ServerError> {
-        let session = zenoh::open(config).await.map_err(zerr)?;
-        let server_id = server_id.unwrap_or_else(|| format!("fl-{}", session.zid()));
-        keys::validate_id(&server_id).map_err(|_| ServerError::ServerId(server_id.clone()))?;
-        let rt = tokio::runtime::Handle::current();
+        let opts = ServerOptions {
+            server_id,
+            only_own_sites: false,
+        };
+        Self::start_with(service, config, opts).await
+    }
 
-        let (svc, sess, handle) = (service.clone(), session.clone(), rt.clone());
-        let subscriber = session
-            .declare_subscriber(keys::REQUEST_SUBSCRIPTION)
+    pub async fn start_with(
+        service: Arc<Service>,
+        config: zenoh::Config,
+        opts: ServerOptions,
+    ) -> Result<Self, ServerError> {
+        let session = zenoh::open(config).await.map_err(zerr)?;
+        let server_id = opts
+            .server_id
+            .unwrap_or_else(|| format!("fl-{}", session.zid()));
+        keys::validate_id(&server_id).map_err(|_| ServerError::ServerId(server_id.clone()))?;
+        let server = Self {
+            service: service.clone(),
+            session,
+            server_id,
+            only_own_sites: opts.only_own_sites,
+            runtime: tokio::runtime::Handle::current(),
+            token: None,
+            declared: tokio::sync::Mutex::new(BTreeMap::new()),
+        };
+        if server.only_own_sites {
+            for site in service.site_names() {
+                server.serve_site(&site).await?;
+            }
+        } else {
+            server.declare("*").await?;
+        }
+        let token = server
+            .session
+            .liveliness()
+            .declare_token(keys::server_token_key(&server.server_id))
+            .await
+            .map_err(zerr)?;
+        tracing::info!(server_id = %server.server_id, zid = %server.session.zid(), sites = ?service.site_names(), only_own_sites = server.only_own_sites, "serving");
+        Ok(Self {
+            token: Some(token),
+            ..server
+        })
+    }
+
+    /// With `only_own_sites`, starts listening for a site added to the
+    /// service after start (e.g. by the admin API); otherwise a no-op.
+    pub async fn serve_site(&self, site: &str) -> Result<(), ServerError> {
+        if !self.only_own_sites {
+            return Ok(());
+        }
+        keys::validate_id(site).map_err(|e| ServerError::Config(format!("site {site:?}: {e}")))?;
+        self.declare(site).await
+    }
+
+    async fn declare(&self, site: &str) -> Result<(), ServerError> {
+        let mut declared = self.declared.lock().await;
+        if declared.contains_key(site) {
+            return Ok(());
+        }
+        let (svc, sess, handle) = (
+            self.service.clone(),
+            self.session.clone(),
+            self.runtime.clone(),
+        );
+        let subscriber = self
+            .session
+            .declare_subscriber(format!("{}/{site}/*/request", keys::PREFIX))
             .callback(move |sample: Sample| {
                 let (svc, sess) = (svc.clone(), sess.clone());
                 handle.spawn(on_sample(svc, sess, sample));
             })
             .await
             .map_err(zerr)?;
-        let (svc, handle) = (service.clone(), rt.clone());
-        let queryable = session
-            .declare_queryable(keys::QUERY_SUBSCRIPTION)
+        let (svc, handle) = (self.service.clone(), self.runtime.clone());
+        let queryable = self
+            .session
+            .declare_queryable(format!("{}/{site}/*/relocalize", keys::PREFIX))
             .callback(move |query: Query| {
                 handle.spawn(on_query(svc.clone(), query));
             })
             .await
             .map_err(zerr)?;
-        let token = session
-            .liveliness()
-            .declare_token(keys::server_token_key(&server_id))
-            .await
-            .map_err(zerr)?;
-        tracing::info!(server_id = %server_id, zid = %session.zid(), sites = ?service.site_names(), "serving");
-        Ok(Self {
-            service,
-            session,
-            server_id,
-            token: Some(token),
-            subscriber: Some(subscriber),
-            queryable: Some(queryable),
-        })
+        declared.insert(
+            site.to_string(),
+            Declarations {
+                subscriber,
+                queryable,
+            },
+        );
+        Ok(())
     }
 
     pub fn service(&self) -> &Arc<Service> {
@@ -144,11 +218,10 @@ impl Server {
             }
         }
         let drained = self.service.shutdown(timeout).await;
-        if let Some(s) = self.subscriber.take() {
-            let _ = s.undeclare().await;
-        }
-        if let Some(q) = self.queryable.take() {
-            let _ = q.undeclare().await;
+        let declared = std::mem::take(&mut *self.declared.lock().await);
+        for (_, d) in declared {
+            let _ = d.subscriber.undeclare().await;
+            let _ = d.queryable.undeclare().await;
         }
         if let Err(e) = self.session.close().await {
             tracing::warn!(error = %e, "closing zenoh session");

@@ -2,10 +2,6 @@
 
 /// First chunk of every FusionLoc key.
 pub const PREFIX: &str = "fusionloc";
-/// Key expression the server subscribes to for pub/sub requests.
-pub const REQUEST_SUBSCRIPTION: &str = "fusionloc/*/*/request";
-/// Key expression the server's queryable answers.
-pub const QUERY_SUBSCRIPTION: &str = "fusionloc/*/*/relocalize";
 /// Key expression matching every server's liveliness token.
 pub const SERVER_TOKENS: &str = "fusionloc/@server/*";
 
