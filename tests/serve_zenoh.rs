@@ -591,9 +591,13 @@ async fn two_servers_behind_a_router_split_the_sites() {
             ("south", 500.0, "v1"),
             ("east", 900.0, "v9"),
         ] {
-            let c = fusionloc::client::RobotClient::connect(&[router_ep.clone()], site, "r1")
-                .await
-                .unwrap();
+            let c = fusionloc::client::RobotClient::connect(
+                std::slice::from_ref(&router_ep),
+                site,
+                "r1",
+            )
+            .await
+            .unwrap();
             let mut seen = c.wait_for_server(T).await.unwrap();
             while seen.len() < 2 {
                 tokio::time::sleep(Duration::from_millis(20)).await;
