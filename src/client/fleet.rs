@@ -95,6 +95,11 @@ pub struct FleetReport {
     /// Mean model forward time over mean round trip (how much of the
     /// end-to-end time is the model).
     pub model_share: f64,
+    /// Mean round trip minus mean forward time: decode, preprocessing,
+    /// queueing and Zenoh, milliseconds.
+    pub service_overhead_ms: f64,
+    /// `service_overhead_ms / mean_inference_ms`.
+    pub overhead_vs_model: f64,
     pub pose_error: PoseErrorSummary,
 }
 
@@ -294,6 +299,12 @@ fn report(cfg: &FleetConfig, samples: &[Sample], elapsed_s: f64) -> FleetReport 
         } else {
             0.0
         },
+        service_overhead_ms: latency.mean_ms - mean_inference_ms,
+        overhead_vs_model: if mean_inference_ms > 0.0 {
+            (latency.mean_ms - mean_inference_ms) / mean_inference_ms
+        } else {
+            0.0
+        },
         latency,
         server_latency: summarize_latency(&server),
         mean_preprocess_ms: mean(&pre),
@@ -317,13 +328,15 @@ impl FleetReport {
             l.p50_ms, l.p95_ms, l.p99_ms, l.mean_ms, l.max_ms
         );
         s += &format!(
-            "server: total mean {:.1} ms = preprocess {:.2} + queue {:.2} + inference {:.1} ms (mean batch {:.2}); model share of round trip {:.1}%\n",
+            "server: total mean {:.1} ms = preprocess {:.2} + queue {:.2} + inference {:.1} ms (mean batch {:.2}); model share of round trip {:.1}%, service overhead {:.2} ms = {:.1}% of model time\n",
             self.server_latency.mean_ms,
             self.mean_preprocess_ms,
             self.mean_queue_ms,
             self.mean_inference_ms,
             self.mean_batch_size,
-            self.model_share * 100.0
+            self.model_share * 100.0,
+            self.service_overhead_ms,
+            self.overhead_vs_model * 100.0
         );
         if self.errors.is_empty() {
             s += "errors: none\n";
