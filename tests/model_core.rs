@@ -132,7 +132,11 @@ fn predictor_for(cfg: &ModelConfig, seed: u64) -> (Predictor, Vec<u8>) {
 
 #[test]
 fn batch_equals_single_calls_and_is_deterministic() {
-    for cfg in all_variants() {
+    let mut r18 = ModelConfig::tiny(Variant::FusionLoc, 96, N);
+    r18.backbone = fusionloc::model::Backbone::Resnet18;
+    let mut cfgs = all_variants();
+    cfgs.push(r18);
+    for cfg in cfgs {
         let (p, _) = predictor_for(&cfg, 5);
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let batch: Vec<PreparedSample> = (0..5).map(|_| sample(&mut rng, &cfg)).collect();
@@ -383,4 +387,27 @@ fn running_stats_are_saved_but_not_trained() {
     assert!(read(&vm, k2).iter().any(|x| *x != 1.0));
     let (_, t) = load_model_bytes(&model_to_bytes(&vm, &cfg).unwrap(), &Device::Cpu).unwrap();
     assert_eq!(t[k].to_vec1::<f32>().unwrap(), read(&vm, k));
+}
+
+#[test]
+fn cpu_fast_path_matches_reference_backbone() {
+    for backbone in [fusionloc::model::Backbone::Small, fusionloc::model::Backbone::Resnet18] {
+        let mut cfg = ModelConfig::tiny(Variant::AtLoc, 64, N);
+        cfg.backbone = backbone;
+        let (_vm, mut net, _) = build_model(&cfg, 6, &Device::Cpu).unwrap();
+        let (img, _) = inputs(&cfg, 3, 4);
+        // non-trivial running statistics
+        net.forward(Some(&img), None, true).unwrap();
+        let reference = net.image_features(&img, false).unwrap();
+        assert!(!net.is_frozen());
+        net.freeze_for_inference(&Device::Cpu).unwrap();
+        assert!(net.is_frozen());
+        let fast = net.image_features(&img, false).unwrap();
+        let scale = reference.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let d = max_abs_diff(&reference, &fast);
+        assert!(d <= 1e-4 * scale.max(1.0), "{backbone:?}: {d} (scale {scale})");
+        // train mode still uses the differentiable path
+        let t = net.image_features(&img, true).unwrap();
+        assert_eq!(t.dims(), reference.dims());
+    }
 }

@@ -6,6 +6,7 @@
 //! `C = widths[3]` (512 for ResNet-18/34, 64 for `small`).
 
 use super::config::Backbone;
+use super::fast::{FusedBlock, FusedConv, FusedResNet};
 use super::layers::BatchNorm;
 use candle_core::{Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Module, VarBuilder};
@@ -64,6 +65,17 @@ impl BasicBlock {
         })
     }
 
+    fn fuse(&self) -> Result<FusedBlock> {
+        Ok(FusedBlock {
+            conv1: FusedConv::new(&self.conv1, &self.bn1)?,
+            conv2: FusedConv::new(&self.conv2, &self.bn2)?,
+            downsample: match &self.downsample {
+                Some((c, bn)) => Some(FusedConv::new(c, bn)?),
+                None => None,
+            },
+        })
+    }
+
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let y = self
             .bn1
@@ -118,6 +130,15 @@ impl ResNet {
 
     pub fn out_channels(&self) -> usize {
         self.out_channels
+    }
+
+    /// The eval-mode CPU fast path with the current weights and running
+    /// statistics folded in (see `fast.rs`); rebuild it after weights change.
+    pub fn fuse(&self) -> Result<FusedResNet> {
+        Ok(FusedResNet {
+            stem: FusedConv::new(&self.conv1, &self.bn1)?,
+            blocks: self.layers.iter().flatten().map(|b| b.fuse()).collect::<Result<_>>()?,
+        })
     }
 
     /// `(B, 3, S, S)` -> `(B, C)` (global average pool of the last stage).

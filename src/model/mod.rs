@@ -5,6 +5,7 @@ pub mod attention;
 pub mod backbone;
 pub mod config;
 pub mod error;
+pub mod fast;
 pub mod fusion;
 pub mod heads;
 pub mod io;

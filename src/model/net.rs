@@ -6,6 +6,7 @@
 use super::attention::SelfAttention;
 use super::backbone::{backbone_macs, ResNet};
 use super::config::{ModelConfig, Variant};
+use super::fast::FusedResNet;
 use super::fusion::FusionBlock;
 use super::heads::{Branch, PoseHeads};
 use super::layers::{dropout, linear};
@@ -29,6 +30,8 @@ pub struct PoseOutput {
 #[derive(Debug, Clone)]
 pub struct ImageBranch {
     backbone: ResNet,
+    /// Eval-only CPU fast path (frozen weights), see [`PoseNet::freeze_for_inference`].
+    fused: Option<FusedResNet>,
     fc: Linear,
     attention: SelfAttention,
 }
@@ -40,15 +43,17 @@ impl ImageBranch {
             fc: linear(backbone.out_channels(), cfg.d_img, vb.pp("fc"))?,
             attention: SelfAttention::new(cfg.d_img, 1, vb.pp("attention"))?,
             backbone,
+            fused: None,
         })
     }
 
     /// `(B, 3, S, S)` -> `(B, d_img)`.
     pub fn forward(&self, images: &Tensor, train: bool) -> Result<Tensor> {
-        let x = self
-            .fc
-            .forward(&self.backbone.forward(images, train)?)?
-            .relu()?;
+        let g = match (&self.fused, train) {
+            (Some(f), false) => f.forward(images)?,
+            _ => self.backbone.forward(images, train)?,
+        };
+        let x = self.fc.forward(&g)?.relu()?;
         &x + self.attention.forward(&x, train)?
     }
 }
@@ -106,6 +111,24 @@ impl PoseNet {
 
     pub fn config(&self) -> &ModelConfig {
         &self.cfg
+    }
+
+    /// Switches eval-mode forwards of the image backbone to the CPU fast
+    /// path (batch norm folded into the convs, NHWC, one GEMM per conv). It
+    /// snapshots the current weights: only for networks whose weights no
+    /// longer change (the `Predictor` calls it; the trainer must not). No-op
+    /// on non-CPU devices or without an image branch. Train-mode forwards are
+    /// unaffected.
+    pub fn freeze_for_inference(&mut self, device: &candle_core::Device) -> Result<()> {
+        if let (Some(b), true) = (self.image.as_mut(), device.is_cpu()) {
+            b.fused = Some(b.backbone.fuse()?);
+        }
+        Ok(())
+    }
+
+    /// Whether [`PoseNet::freeze_for_inference`] is in effect.
+    pub fn is_frozen(&self) -> bool {
+        self.image.as_ref().is_some_and(|b| b.fused.is_some())
     }
 
     /// images: `(B, 3, S, S)` normalised; points: `(B, N, 2)` metres, robot

@@ -38,7 +38,8 @@ impl Predictor {
         device: &Device,
     ) -> Result<Self, ModelError> {
         let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
-        let net = PoseNet::new(vb, &cfg)?;
+        let mut net = PoseNet::new(vb, &cfg)?;
+        net.freeze_for_inference(device)?;
         Ok(Self {
             cfg,
             net,

@@ -1,0 +1,212 @@
+//! Eval-only CPU fast path for the ResNet backbone.
+//!
+//! candle's CPU conv2d builds its im2col tile by tile with strided scalar
+//! copies and runs many small GEMMs. For inference we instead keep
+//! activations channel-last (NHWC), fold every batch norm into its conv
+//! (`w' = w * scale`, `b' = shift`), build the whole im2col matrix with
+//! contiguous channel-run copies in parallel, and do one large GEMM per conv.
+//! The result equals the reference path up to float summation order
+//! (checked in the tests). Training never uses this path.
+
+use super::layers::BatchNorm;
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use candle_nn::Conv2d;
+use rayon::prelude::*;
+
+/// im2col of a contiguous NHWC `(B, H, W, C)` f32 tensor: rows
+/// `(b, oy, ox)`, columns `(kh, kw, c)`; zero padding.
+struct Im2ColNhwc {
+    k: usize,
+    stride: usize,
+    pad: usize,
+}
+
+impl Im2ColNhwc {
+    fn out_hw(&self, h: usize, w: usize) -> (usize, usize) {
+        (
+            (h + 2 * self.pad - self.k) / self.stride + 1,
+            (w + 2 * self.pad - self.k) / self.stride + 1,
+        )
+    }
+}
+
+fn f32_contiguous<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
+    let data = s.as_slice::<f32>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("fast path needs a contiguous tensor"),
+    }
+}
+
+impl CustomOp1 for Im2ColNhwc {
+    fn name(&self) -> &'static str {
+        "im2col-nhwc"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_contiguous(s, l)?;
+        let (b, h, w, c) = l.shape().dims4()?;
+        let (ho, wo) = self.out_hw(h, w);
+        let (k, st, pad) = (self.k, self.stride, self.pad);
+        let row = k * k * c;
+        let mut out = vec![0f32; b * ho * wo * row];
+        out.par_chunks_mut(row).enumerate().for_each(|(r, dst)| {
+            let bi = r / (ho * wo);
+            let oy = (r / wo) % ho;
+            let ox = r % wo;
+            for kh in 0..k {
+                let iy = (oy * st + kh) as isize - pad as isize;
+                if iy < 0 || iy >= h as isize {
+                    continue;
+                }
+                for kw in 0..k {
+                    let ix = (ox * st + kw) as isize - pad as isize;
+                    if ix < 0 || ix >= w as isize {
+                        continue;
+                    }
+                    let src = ((bi * h + iy as usize) * w + ix as usize) * c;
+                    let d = (kh * k + kw) * c;
+                    dst[d..d + c].copy_from_slice(&x[src..src + c]);
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b * ho * wo, row))))
+    }
+}
+
+/// torch `MaxPool2d(3, 2, padding=1)` on contiguous NHWC (padding ignored, as -inf).
+struct MaxPool3x3s2Nhwc;
+
+impl CustomOp1 for MaxPool3x3s2Nhwc {
+    fn name(&self) -> &'static str {
+        "maxpool3x3s2-nhwc"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_contiguous(s, l)?;
+        let (b, h, w, c) = l.shape().dims4()?;
+        let ho = (h + 2 - 3) / 2 + 1;
+        let wo = (w + 2 - 3) / 2 + 1;
+        let mut out = vec![f32::NEG_INFINITY; b * ho * wo * c];
+        out.par_chunks_mut(c).enumerate().for_each(|(r, dst)| {
+            let bi = r / (ho * wo);
+            let oy = (r / wo) % ho;
+            let ox = r % wo;
+            for kh in 0..3 {
+                let iy = (oy * 2 + kh) as isize - 1;
+                if iy < 0 || iy >= h as isize {
+                    continue;
+                }
+                for kw in 0..3 {
+                    let ix = (ox * 2 + kw) as isize - 1;
+                    if ix < 0 || ix >= w as isize {
+                        continue;
+                    }
+                    let src = ((bi * h + iy as usize) * w + ix as usize) * c;
+                    for (d, v) in dst.iter_mut().zip(&x[src..src + c]) {
+                        if *v > *d {
+                            *d = *v;
+                        }
+                    }
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, ho, wo, c))))
+    }
+}
+
+/// A conv with its batch norm folded in, on NHWC activations.
+#[derive(Debug, Clone)]
+pub struct FusedConv {
+    /// `(k*k*C_in, C_out)`, rows ordered `(kh, kw, c)`.
+    w: Tensor,
+    /// `(C_out,)`.
+    b: Tensor,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    cout: usize,
+}
+
+impl FusedConv {
+    pub fn new(conv: &Conv2d, bn: &BatchNorm) -> Result<Self> {
+        let w = conv.weight();
+        let (cout, cin, k, k2) = w.dims4()?;
+        if k != k2 {
+            candle_core::bail!("fast path needs square kernels");
+        }
+        let (scale, shift) = bn.eval_scale_shift()?;
+        let w = w
+            .permute((0, 2, 3, 1))?
+            .reshape((cout, k * k * cin))?
+            .broadcast_mul(&scale.reshape((cout, 1))?)?
+            .t()?
+            .contiguous()?;
+        let cfg = conv.config();
+        Ok(Self {
+            w,
+            b: shift.contiguous()?,
+            k,
+            stride: cfg.stride,
+            pad: cfg.padding,
+            cout,
+        })
+    }
+
+    /// `(B, H, W, C_in)` -> `(B, H', W', C_out)`.
+    pub fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+        let (b, h, w, c) = x.dims4()?;
+        let op = Im2ColNhwc {
+            k: self.k,
+            stride: self.stride,
+            pad: self.pad,
+        };
+        let (ho, wo) = op.out_hw(h, w);
+        let cols = if self.k == 1 && self.stride == 1 && self.pad == 0 {
+            x.reshape((b * h * w, c))?
+        } else {
+            x.contiguous()?.apply_op1_no_bwd(&op)?
+        };
+        let y = cols.matmul(&self.w)?.broadcast_add(&self.b)?;
+        let y = if relu { y.relu()? } else { y };
+        y.reshape((b, ho, wo, self.cout))
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct FusedBlock {
+    pub conv1: FusedConv,
+    pub conv2: FusedConv,
+    pub downsample: Option<FusedConv>,
+}
+
+impl FusedBlock {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = self.conv2.forward(&self.conv1.forward(x, true)?, false)?;
+        let id = match &self.downsample {
+            Some(d) => d.forward(x, false)?,
+            None => x.clone(),
+        };
+        (y + id)?.relu()
+    }
+}
+
+/// The whole backbone, eval mode, NHWC inside.
+#[derive(Debug, Clone)]
+pub struct FusedResNet {
+    pub stem: FusedConv,
+    pub blocks: Vec<FusedBlock>,
+}
+
+impl FusedResNet {
+    /// `(B, 3, S, S)` NCHW -> `(B, C)` global average pool.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let x = x.permute((0, 2, 3, 1))?.contiguous()?;
+        let x = self.stem.forward(&x, true)?;
+        let mut x = x.apply_op1_no_bwd(&MaxPool3x3s2Nhwc)?;
+        for b in &self.blocks {
+            x = b.forward(&x)?;
+        }
+        x.mean((1, 2))
+    }
+}
