@@ -142,3 +142,75 @@ fn invalid_init_is_refused() {
     let (ok, _, err) = fusionloc(&["model", "init", "--variant", "nope", "--out", p(&m)]);
     assert!(!ok && err.contains("unknown variant"), "{err}");
 }
+
+#[test]
+fn import_backbone_command() {
+    use candle_core::{Device, Tensor};
+    use fusionloc::model::{expected_tensors, read_config};
+    let dir = tempfile::tempdir().unwrap();
+    let m = dir.path().join("m.safetensors");
+    let (ok, _, err) = fusionloc(&[
+        "model",
+        "init",
+        "--variant",
+        "atloc",
+        "--backbone",
+        "small",
+        "--d-img",
+        "64",
+        "--image-size",
+        "32",
+        "--out",
+        p(&m),
+    ]);
+    assert!(ok, "{err}");
+    let cfg = read_config(&std::fs::read(&m).unwrap()).unwrap();
+    let mut tv: Vec<(String, Tensor)> = expected_tensors(&cfg)
+        .unwrap()
+        .into_iter()
+        .filter_map(|(k, s)| {
+            k.strip_prefix("image.backbone.")
+                .map(|t| (t.to_string(), s))
+        })
+        .map(|(k, s)| (k, Tensor::full(0.25f32, s, &Device::Cpu).unwrap()))
+        .collect();
+    tv.push((
+        "bn1.num_batches_tracked".into(),
+        Tensor::new(7i64, &Device::Cpu).unwrap(),
+    ));
+    tv.push((
+        "fc.weight".into(),
+        Tensor::zeros((1000, 64), candle_core::DType::F32, &Device::Cpu).unwrap(),
+    ));
+    let tvp = dir.path().join("tv.safetensors");
+    std::fs::write(&tvp, safetensors::serialize(tv, None).unwrap()).unwrap();
+    let (ok, out, err) = fusionloc(&[
+        "model",
+        "import-backbone",
+        "--torchvision",
+        p(&tvp),
+        "--into",
+        p(&m),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("imported"), "{out}");
+    let (_, t) = fusionloc::model::load_model_file(&m, &Device::Cpu).unwrap();
+    let v: Vec<f32> = t["image.backbone.layer2.0.downsample.0.weight"]
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    assert!(v.iter().all(|x| *x == 0.25));
+    // a wrong file is refused and the model is left intact
+    let before = std::fs::read(&m).unwrap();
+    let (ok, _, err) = fusionloc(&[
+        "model",
+        "import-backbone",
+        "--torchvision",
+        p(&m),
+        "--into",
+        p(&m),
+    ]);
+    assert!(!ok && err.contains("no such tensor"), "{err}");
+    assert_eq!(std::fs::read(&m).unwrap(), before);
+}

@@ -391,7 +391,10 @@ fn running_stats_are_saved_but_not_trained() {
 
 #[test]
 fn cpu_fast_path_matches_reference_backbone() {
-    for backbone in [fusionloc::model::Backbone::Small, fusionloc::model::Backbone::Resnet18] {
+    for backbone in [
+        fusionloc::model::Backbone::Small,
+        fusionloc::model::Backbone::Resnet18,
+    ] {
         let mut cfg = ModelConfig::tiny(Variant::AtLoc, 64, N);
         cfg.backbone = backbone;
         let (_vm, mut net, _) = build_model(&cfg, 6, &Device::Cpu).unwrap();
@@ -403,11 +406,40 @@ fn cpu_fast_path_matches_reference_backbone() {
         net.freeze_for_inference(&Device::Cpu).unwrap();
         assert!(net.is_frozen());
         let fast = net.image_features(&img, false).unwrap();
-        let scale = reference.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let scale = reference
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         let d = max_abs_diff(&reference, &fast);
-        assert!(d <= 1e-4 * scale.max(1.0), "{backbone:?}: {d} (scale {scale})");
-        // train mode still uses the differentiable path
-        let t = net.image_features(&img, true).unwrap();
-        assert_eq!(t.dims(), reference.dims());
+        assert!(
+            d <= 1e-4 * scale.max(1.0),
+            "{backbone:?}: {d} (scale {scale})"
+        );
+        // an inference-only network refuses to train
+        assert!(net.image_features(&img, true).is_err());
+    }
+}
+
+#[test]
+fn predictor_is_shareable_between_threads() {
+    fn check<T: Send + Sync + Clone>() {}
+    check::<Predictor>();
+    let cfg = ModelConfig::tiny(Variant::FusionLoc, S, N);
+    let (p, _) = predictor_for(&cfg, 1);
+    let p = std::sync::Arc::new(p);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let s = sample(&mut rng, &cfg);
+    let want = p.predict(std::slice::from_ref(&s)).unwrap();
+    let handles: Vec<_> = (0..3)
+        .map(|_| {
+            let (p, s) = (p.clone(), s.clone());
+            std::thread::spawn(move || p.predict(&[s]).unwrap())
+        })
+        .collect();
+    for h in handles {
+        assert_eq!(h.join().unwrap(), want);
     }
 }

@@ -137,7 +137,12 @@ impl ResNet {
     pub fn fuse(&self) -> Result<FusedResNet> {
         Ok(FusedResNet {
             stem: FusedConv::new(&self.conv1, &self.bn1)?,
-            blocks: self.layers.iter().flatten().map(|b| b.fuse()).collect::<Result<_>>()?,
+            blocks: self
+                .layers
+                .iter()
+                .flatten()
+                .map(|b| b.fuse())
+                .collect::<Result<_>>()?,
         })
     }
 

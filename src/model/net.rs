@@ -29,7 +29,9 @@ pub struct PoseOutput {
 /// ReLU -> `x + attention(x)`.
 #[derive(Debug, Clone)]
 pub struct ImageBranch {
-    backbone: ResNet,
+    /// The reference (differentiable) backbone; dropped by
+    /// [`PoseNet::freeze_for_inference`] to halve the memory of served models.
+    backbone: Option<ResNet>,
     /// Eval-only CPU fast path (frozen weights), see [`PoseNet::freeze_for_inference`].
     fused: Option<FusedResNet>,
     fc: Linear,
@@ -42,16 +44,17 @@ impl ImageBranch {
         Ok(Self {
             fc: linear(backbone.out_channels(), cfg.d_img, vb.pp("fc"))?,
             attention: SelfAttention::new(cfg.d_img, 1, vb.pp("attention"))?,
-            backbone,
+            backbone: Some(backbone),
             fused: None,
         })
     }
 
     /// `(B, 3, S, S)` -> `(B, d_img)`.
     pub fn forward(&self, images: &Tensor, train: bool) -> Result<Tensor> {
-        let g = match (&self.fused, train) {
-            (Some(f), false) => f.forward(images)?,
-            _ => self.backbone.forward(images, train)?,
+        let g = match (&self.fused, &self.backbone, train) {
+            (Some(f), _, false) => f.forward(images)?,
+            (_, Some(b), _) => b.forward(images, train)?,
+            _ => candle_core::bail!("this network was frozen for inference and cannot train"),
         };
         let x = self.fc.forward(&g)?.relu()?;
         &x + self.attention.forward(&x, train)?
@@ -113,15 +116,17 @@ impl PoseNet {
         &self.cfg
     }
 
-    /// Switches eval-mode forwards of the image backbone to the CPU fast
-    /// path (batch norm folded into the convs, NHWC, one GEMM per conv). It
-    /// snapshots the current weights: only for networks whose weights no
-    /// longer change (the `Predictor` calls it; the trainer must not). No-op
-    /// on non-CPU devices or without an image branch. Train-mode forwards are
-    /// unaffected.
+    /// Makes the network inference-only: on CPU the image backbone is
+    /// replaced by its fast path (batch norm folded into the convs, NHWC, one
+    /// GEMM per conv) built from the current weights, and the reference
+    /// backbone is dropped, so train-mode forwards then fail. The `Predictor`
+    /// calls it; the trainer must not. No-op on other devices or without an
+    /// image branch.
     pub fn freeze_for_inference(&mut self, device: &candle_core::Device) -> Result<()> {
         if let (Some(b), true) = (self.image.as_mut(), device.is_cpu()) {
-            b.fused = Some(b.backbone.fuse()?);
+            if let Some(r) = b.backbone.take() {
+                b.fused = Some(r.fuse()?);
+            }
         }
         Ok(())
     }
