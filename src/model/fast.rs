@@ -59,8 +59,16 @@ impl CustomOp1 for Im2ColNhwc {
                 if iy < 0 || iy >= h as isize {
                     continue;
                 }
+                let ix0 = (ox * st) as isize - pad as isize;
+                if ix0 >= 0 && ix0 as usize + k <= w {
+                    // The whole kernel row is inside: one run of k*C floats.
+                    let src = ((bi * h + iy as usize) * w + ix0 as usize) * c;
+                    let d = kh * k * c;
+                    dst[d..d + k * c].copy_from_slice(&x[src..src + k * c]);
+                    continue;
+                }
                 for kw in 0..k {
-                    let ix = (ox * st + kw) as isize - pad as isize;
+                    let ix = ix0 + kw as isize;
                     if ix < 0 || ix >= w as isize {
                         continue;
                     }
@@ -208,5 +216,97 @@ impl FusedResNet {
             x = b.forward(&x)?;
         }
         x.mean((1, 2))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use candle_nn::{Conv2dConfig, Module, VarBuilder, VarMap};
+
+    #[test]
+    fn fused_conv_matches_conv_then_bn_on_odd_sizes() {
+        let dev = Device::Cpu;
+        for (k, stride, pad, cin, cout) in [
+            (7, 2, 3, 3, 8),
+            (3, 1, 1, 5, 4),
+            (3, 2, 1, 4, 6),
+            (1, 2, 0, 4, 6),
+        ] {
+            let vm = VarMap::new();
+            let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+            let w = Tensor::randn(0f32, 0.5, (cout, cin, k, k), &dev).unwrap();
+            let conv = Conv2d::new(
+                w,
+                None,
+                Conv2dConfig {
+                    padding: pad,
+                    stride,
+                    ..Default::default()
+                },
+            );
+            let bn = BatchNorm::new(cout, vb).unwrap();
+            let x = Tensor::randn(0f32, 1.0, (2, cin, 13, 10), &dev).unwrap();
+            // move the running stats off (0, 1)
+            bn.forward_axis(&conv.forward(&x).unwrap(), 1, true)
+                .unwrap();
+            let want = bn
+                .forward_axis(&conv.forward(&x).unwrap(), 1, false)
+                .unwrap();
+            let fused = FusedConv::new(&conv, &bn).unwrap();
+            let got = fused
+                .forward(
+                    &x.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap(),
+                    false,
+                )
+                .unwrap()
+                .permute((0, 3, 1, 2))
+                .unwrap();
+            assert_eq!(got.dims(), want.dims(), "k{k} s{stride}");
+            let d = (got - want)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(d < 1e-4, "k{k} s{stride}: {d}");
+        }
+    }
+
+    #[test]
+    fn nhwc_max_pool_matches_torch_padding() {
+        let dev = Device::Cpu;
+        // negative inputs: zero padding would be wrong here, -inf is right
+        let x = (Tensor::randn(0f32, 1.0, (2, 4, 9, 8), &dev).unwrap() - 5.0).unwrap();
+        let got = x
+            .permute((0, 2, 3, 1))
+            .unwrap()
+            .contiguous()
+            .unwrap()
+            .apply_op1_no_bwd(&MaxPool3x3s2Nhwc)
+            .unwrap()
+            .permute((0, 3, 1, 2))
+            .unwrap();
+        let big = 100f64;
+        let padded = (x + big)
+            .unwrap()
+            .pad_with_zeros(2, 1, 1)
+            .unwrap()
+            .pad_with_zeros(3, 1, 1)
+            .unwrap();
+        let want = (padded.max_pool2d_with_stride(3, 2).unwrap() - big).unwrap();
+        assert_eq!(got.dims(), want.dims());
+        let d = (got - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-4, "{d}");
     }
 }

@@ -10,6 +10,7 @@ use super::config::SaConfig;
 use super::layers::{linear, BatchNorm};
 use candle_core::{Device, Result, Tensor, D};
 use candle_nn::{Linear, Module, VarBuilder};
+use rayon::prelude::*;
 
 /// Farthest point sampling on `n` points (`xy` = `n*2` interleaved). Starts
 /// at point 0 (fixed, so the same input always gives the same output); each
@@ -175,15 +176,23 @@ impl SetAbstraction {
         let (b, n, _) = xyz.dims3()?;
         let (m, k) = (self.cfg.npoint, self.cfg.nsample);
         let dev = xyz.device();
+        // Index work per sample, in parallel over the batch.
+        let per: Vec<(Vec<usize>, Vec<f32>, Vec<usize>)> = xy
+            .par_iter()
+            .map(|pts| {
+                let c = farthest_point_sample(pts, m);
+                let cxy = gather_xy(pts, &c);
+                let g = ball_query(pts, &cxy, self.cfg.radius, k);
+                (c, cxy, g)
+            })
+            .collect();
         let mut centre_idx = Vec::with_capacity(b);
         let mut group_idx = Vec::with_capacity(b);
         let mut new_xy = Vec::with_capacity(b);
-        for pts in xy {
-            let c = farthest_point_sample(pts, m);
-            let cxy = gather_xy(pts, &c);
-            group_idx.push(ball_query(pts, &cxy, self.cfg.radius, k));
+        for (c, cxy, g) in per {
             centre_idx.push(c);
             new_xy.push(cxy);
+            group_idx.push(g);
         }
         let xyz_flat = xyz.reshape((b * n, 2))?;
         let new_xyz = xyz_flat
