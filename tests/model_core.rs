@@ -443,3 +443,33 @@ fn predictor_is_shareable_between_threads() {
         assert_eq!(h.join().unwrap(), want);
     }
 }
+
+#[test]
+fn seeded_dropout_is_reproducible_and_active() {
+    let cfg = ModelConfig::tiny(Variant::Concat, S, N); // dropout 0.5 applies
+    assert_eq!(cfg.effective_dropout(), 0.5);
+    let (_vm, net, _) = build_model(&cfg, 2, &Device::Cpu).unwrap();
+    let (img, pts) = inputs(&cfg, 4, 3);
+    let run = |seed: u64| {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        net.forward_train_with_rng(Some(&img), Some(&pts), &mut rng)
+            .unwrap()
+            .position
+    };
+    assert_eq!(max_abs_diff(&run(1), &run(1)), 0.0);
+    assert!(max_abs_diff(&run(1), &run(2)) > 0.0);
+    // FusionLoc-BN has no dropout: the rng does not matter
+    let cfg = ModelConfig::tiny(Variant::FusionLoc, S, N);
+    let (_vm, net, _) = build_model(&cfg, 2, &Device::Cpu).unwrap();
+    let mut a = ChaCha8Rng::seed_from_u64(1);
+    let mut b = ChaCha8Rng::seed_from_u64(2);
+    let x = net
+        .forward_train_with_rng(Some(&img), Some(&pts), &mut a)
+        .unwrap()
+        .position;
+    let y = net
+        .forward_train_with_rng(Some(&img), Some(&pts), &mut b)
+        .unwrap()
+        .position;
+    assert_eq!(max_abs_diff(&x, &y), 0.0);
+}

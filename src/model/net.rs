@@ -147,9 +147,39 @@ impl PoseNet {
     ) -> Result<PoseOutput> {
         let f = self.features(images, points, train)?;
         let f = dropout(&f, self.cfg.effective_dropout(), train)?;
+        self.heads_of(&f)
+    }
+
+    /// Train-mode forward whose dropout mask is drawn from `rng` (on the
+    /// CPU), so a training run is reproducible and resumable exactly;
+    /// [`PoseNet::forward`] with `train = true` uses candle's unseeded RNG.
+    /// Inverted dropout as torch: kept features are scaled by `1 / (1 - p)`.
+    pub fn forward_train_with_rng(
+        &self,
+        images: Option<&Tensor>,
+        points: Option<&Tensor>,
+        rng: &mut dyn rand::RngCore,
+    ) -> Result<PoseOutput> {
+        use rand::Rng;
+        let f = self.features(images, points, true)?;
+        let p = self.cfg.effective_dropout();
+        let f = if p > 0.0 {
+            let (b, d) = f.dims2()?;
+            let keep = 1.0 / (1.0 - p);
+            let mask: Vec<f32> = (0..b * d)
+                .map(|_| if rng.random::<f32>() < p { 0.0 } else { keep })
+                .collect();
+            f.mul(&Tensor::from_vec(mask, (b, d), f.device())?)?
+        } else {
+            f
+        };
+        self.heads_of(&f)
+    }
+
+    fn heads_of(&self, f: &Tensor) -> Result<PoseOutput> {
         Ok(PoseOutput {
-            position: self.heads.position.forward(&f)?,
-            orientation: self.heads.orientation.forward(&f)?,
+            position: self.heads.position.forward(f)?,
+            orientation: self.heads.orientation.forward(f)?,
         })
     }
 
