@@ -6,10 +6,15 @@
 //! `C = widths[3]` (512 for ResNet-18/34, 64 for `small`).
 
 use super::config::Backbone;
-use super::fast::{FusedBlock, FusedConv, FusedResNet};
+use super::fast::{conv2d_nhwc, FusedBlock, FusedConv, FusedResNet};
 use super::layers::BatchNorm;
 use candle_core::{Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Module, VarBuilder};
+
+fn conv_nhwc(c: &Conv2d, x: &Tensor) -> Result<Tensor> {
+    let cfg = c.config();
+    conv2d_nhwc(x, c.weight(), cfg.stride, cfg.padding)
+}
 
 fn conv(
     cin: usize,
@@ -74,6 +79,22 @@ impl BasicBlock {
                 None => None,
             },
         })
+    }
+
+    /// NHWC version (CPU): same maths, channel-last.
+    fn forward_nhwc(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let y = self
+            .bn1
+            .forward_axis(&conv_nhwc(&self.conv1, x)?, 3, train)?
+            .relu()?;
+        let y = self
+            .bn2
+            .forward_axis(&conv_nhwc(&self.conv2, &y)?, 3, train)?;
+        let id = match &self.downsample {
+            Some((c, bn)) => bn.forward_axis(&conv_nhwc(c, x)?, 3, train)?,
+            None => x.clone(),
+        };
+        (y + id)?.relu()
     }
 
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
@@ -147,7 +168,37 @@ impl ResNet {
     }
 
     /// `(B, 3, S, S)` -> `(B, C)` (global average pool of the last stage).
+    /// On the CPU the activations are kept channel-last and every conv is
+    /// im2col + one GEMM (differentiable, several times faster than candle's
+    /// CPU conv2d); elsewhere candle's NCHW conv2d (cuDNN) is used.
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        if x.device().is_cpu() {
+            self.forward_nhwc(x, train)
+        } else {
+            self.forward_nchw(x, train)
+        }
+    }
+
+    /// The NHWC CPU path of [`ResNet::forward`].
+    pub fn forward_nhwc(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let x = x.permute((0, 2, 3, 1))?.contiguous()?;
+        let x = self
+            .bn1
+            .forward_axis(&conv_nhwc(&self.conv1, &x)?, 3, train)?
+            .relu()?;
+        // MaxPool2d(3, 2, padding=1) on post-ReLU values: zero padding == -inf padding.
+        let x = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
+        let mut x = max_pool_3x3_s2_dims(&x, 1, 2)?;
+        for stage in &self.layers {
+            for b in stage {
+                x = b.forward_nhwc(&x, train)?;
+            }
+        }
+        x.mean((1, 2))
+    }
+
+    /// candle's NCHW conv2d path of [`ResNet::forward`] (any device).
+    pub fn forward_nchw(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let x = self
             .bn1
             .forward_axis(&self.conv1.forward(x)?, 1, train)?
@@ -174,6 +225,11 @@ impl ResNet {
 /// kernel and stride differ): rows then columns, each the elementwise max of
 /// three strided index selections. Same values as `max_pool2d_with_stride(3, 2)`.
 fn max_pool_3x3_s2_diff(x: &Tensor) -> Result<Tensor> {
+    max_pool_3x3_s2_dims(x, 2, 3)
+}
+
+/// The same pool over spatial axes `dh`, `dw` of any layout.
+fn max_pool_3x3_s2_dims(x: &Tensor, dh: usize, dw: usize) -> Result<Tensor> {
     let pool = |x: &Tensor, dim: usize| -> Result<Tensor> {
         let n = x.dim(dim)?;
         let out = (n - 3) / 2 + 1;
@@ -183,7 +239,7 @@ fn max_pool_3x3_s2_diff(x: &Tensor) -> Result<Tensor> {
         };
         pick(0)?.maximum(&pick(1)?)?.maximum(&pick(2)?)
     };
-    pool(&pool(x, 2)?, 3)
+    pool(&pool(x, dh)?, dw)
 }
 
 /// Multiply-accumulates of the backbone for one `s x s` image.
@@ -212,6 +268,103 @@ pub fn backbone_macs(kind: Backbone, s: usize) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn nhwc_path_matches_candle_conv_values_and_gradients() {
+        use candle_core::{DType, Device};
+        use candle_nn::{VarBuilder, VarMap};
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let net = ResNet::new(
+            Backbone::Small,
+            VarBuilder::from_varmap(&vm, DType::F32, &dev),
+        )
+        .unwrap();
+        // Sizes that stay even: candle's conv2d backward mis-sizes odd inputs
+        // with stride 2 (it has no output padding); the NHWC path does not
+        // (checked at the end).
+        let x = Tensor::randn(0f32, 1.0, (3, 3, 64, 64), &dev).unwrap();
+        let stats = |vm: &VarMap| -> Vec<f32> {
+            let d = vm.data().lock().unwrap();
+            let mut k: Vec<_> = d
+                .keys()
+                .filter(|k| k.contains("running"))
+                .cloned()
+                .collect();
+            k.sort();
+            k.iter()
+                .flat_map(|k| d[k].as_tensor().to_vec1::<f32>().unwrap())
+                .collect()
+        };
+        let s0 = stats(&vm);
+        let a = net.forward_nchw(&x, true).unwrap();
+        let s1 = stats(&vm);
+        // undo the running-stat update so both paths start from the same state
+        {
+            let d = vm.data().lock().unwrap();
+            let mut k: Vec<_> = d
+                .keys()
+                .filter(|k| k.contains("running"))
+                .cloned()
+                .collect();
+            k.sort();
+            for name in k {
+                let v = if name.ends_with("running_mean") {
+                    0.0
+                } else {
+                    1.0
+                };
+                let t = d[&name]
+                    .as_tensor()
+                    .ones_like()
+                    .unwrap()
+                    .affine(0.0, v)
+                    .unwrap();
+                d[&name].set(&t).unwrap();
+            }
+        }
+        assert_eq!(stats(&vm), s0);
+        let b = net.forward_nhwc(&x, true).unwrap();
+        let s2 = stats(&vm);
+        let close = |p: &[f32], q: &[f32], what: &str| {
+            assert_eq!(p.len(), q.len());
+            let scale = p.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-3);
+            let d = p.iter().zip(q).fold(0f32, |m, (u, v)| m.max((u - v).abs()));
+            assert!(d <= 1e-3 * scale, "{what}: {d} vs scale {scale}");
+        };
+        let fa: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+        let fb: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+        close(&fa, &fb, "features");
+        close(&s1, &s2, "running stats");
+        // gradients of a non-trivial loss w.r.t. every backbone tensor
+        let w = Tensor::randn(0f32, 1.0, a.dims(), &dev).unwrap();
+        let ga = (&a * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let gb = (&b * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let d = vm.data().lock().unwrap();
+        for (name, var) in d.iter().filter(|(k, _)| !k.contains("running")) {
+            let p: Vec<f32> = ga
+                .get(var)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            let q: Vec<f32> = gb
+                .get(var)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            close(&p, &q, name);
+        }
+        drop(d);
+        let odd = Tensor::randn(0f32, 1.0, (2, 3, 45, 38), &dev).unwrap();
+        let f = net.forward_nhwc(&odd, true).unwrap();
+        let g = f.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let d = vm.data().lock().unwrap();
+        assert!(g.get(&d["conv1.weight"]).is_some());
+    }
 
     #[test]
     fn differentiable_max_pool_matches_candle() {

@@ -14,7 +14,9 @@ use candle_nn::Conv2d;
 use rayon::prelude::*;
 
 /// im2col of a contiguous NHWC `(B, H, W, C)` f32 tensor: rows
-/// `(b, oy, ox)`, columns `(kh, kw, c)`; zero padding.
+/// `(b, oy, ox)`, columns `(kh, kw, c)`; zero padding. Differentiable
+/// (backward = col2im, a scatter-add).
+#[derive(Debug, Clone, Copy)]
 struct Im2ColNhwc {
     k: usize,
     stride: usize,
@@ -80,6 +82,102 @@ impl CustomOp1 for Im2ColNhwc {
         });
         Ok((CpuStorage::F32(out), Shape::from((b * ho * wo, row))))
     }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        let (b, h, w, c) = arg.dims4()?;
+        let op = Col2ImNhwc {
+            k: self.k,
+            stride: self.stride,
+            pad: self.pad,
+            dims: (b, h, w, c),
+        };
+        Ok(Some(grad_res.contiguous()?.apply_op1_no_bwd(&op)?))
+    }
+}
+
+/// The adjoint of [`Im2ColNhwc`]: sums column gradients back into `(B, H, W, C)`.
+struct Col2ImNhwc {
+    k: usize,
+    stride: usize,
+    pad: usize,
+    dims: (usize, usize, usize, usize),
+}
+
+impl CustomOp1 for Col2ImNhwc {
+    fn name(&self) -> &'static str {
+        "col2im-nhwc"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = f32_contiguous(s, l)?;
+        let (b, h, w, c) = self.dims;
+        let (k, st, pad) = (self.k, self.stride, self.pad);
+        let ho = (h + 2 * pad - k) / st + 1;
+        let wo = (w + 2 * pad - k) / st + 1;
+        let row = k * k * c;
+        if g.len() != b * ho * wo * row {
+            candle_core::bail!(
+                "col2im: gradient has {} values, expected {}",
+                g.len(),
+                b * ho * wo * row
+            );
+        }
+        let mut out = vec![0f32; b * h * w * c];
+        // One output image row (b, iy) per task: its contributions come from
+        // the output rows oy with oy*st + kh - pad == iy.
+        out.par_chunks_mut(w * c).enumerate().for_each(|(r, dst)| {
+            let bi = r / h;
+            let iy = r % h;
+            for kh in 0..k {
+                let t = iy + pad;
+                if t < kh || (t - kh) % st != 0 {
+                    continue;
+                }
+                let oy = (t - kh) / st;
+                if oy >= ho {
+                    continue;
+                }
+                for ox in 0..wo {
+                    let src_row = &g[((bi * ho + oy) * wo + ox) * row..][..row];
+                    for kw in 0..k {
+                        let ix = (ox * st + kw) as isize - pad as isize;
+                        if ix < 0 || ix >= w as isize {
+                            continue;
+                        }
+                        let d = &mut dst[ix as usize * c..][..c];
+                        let sv = &src_row[(kh * k + kw) * c..][..c];
+                        for (a, v) in d.iter_mut().zip(sv) {
+                            *a += *v;
+                        }
+                    }
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, h, w, c))))
+    }
+}
+
+/// A differentiable conv (no bias) on NHWC activations with a torch-layout
+/// weight `(C_out, C_in, k, k)`: im2col + one GEMM. `(B, H, W, C_in)` ->
+/// `(B, H', W', C_out)`. Used for training and un-frozen eval on the CPU.
+pub fn conv2d_nhwc(x: &Tensor, weight: &Tensor, stride: usize, pad: usize) -> Result<Tensor> {
+    let (cout, cin, k, k2) = weight.dims4()?;
+    if k != k2 {
+        candle_core::bail!("conv2d_nhwc needs square kernels");
+    }
+    let (b, h, w, c) = x.dims4()?;
+    if c != cin {
+        candle_core::bail!("conv2d_nhwc: input has {c} channels, weight expects {cin}");
+    }
+    let op = Im2ColNhwc { k, stride, pad };
+    let (ho, wo) = op.out_hw(h, w);
+    let cols = if k == 1 && stride == 1 && pad == 0 {
+        x.reshape((b * h * w, c))?
+    } else {
+        x.contiguous()?.apply_op1(op)?
+    };
+    let wk = weight.permute((0, 2, 3, 1))?.reshape((cout, k * k * cin))?;
+    cols.matmul(&wk.t()?)?.reshape((b, ho, wo, cout))
 }
 
 /// torch `MaxPool2d(3, 2, padding=1)` on contiguous NHWC (padding ignored, as -inf).
