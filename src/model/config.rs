@@ -5,6 +5,9 @@ use super::error::ModelError;
 use super::preprocess::PreprocessConfig;
 use serde::{Deserialize, Serialize};
 
+/// Largest feature / layer width a config may ask for.
+pub const MAX_WIDTH: usize = 16_384;
+
 /// Which network of the family.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -296,6 +299,45 @@ impl ModelConfig {
         if self.heads == 0 {
             return err("heads must be >= 1".into());
         }
+        // Upper bounds: a model file is untrusted input (uploads), and these
+        // sizes drive allocations at inference.
+        let limits = [
+            ("d_img", self.d_img, MAX_WIDTH),
+            ("d_scan", self.d_scan, MAX_WIDTH),
+            ("heads", self.heads, 64),
+            ("layers", self.layers, 64),
+            ("preprocess.image_size", self.preprocess.image_size, 2048),
+            ("preprocess.num_points", self.preprocess.num_points, 65_536),
+        ];
+        for (name, v, max) in limits {
+            if v > max {
+                return err(format!("{name} = {v} is larger than the supported {max}"));
+            }
+        }
+        let widths = self
+            .head_hidden
+            .iter()
+            .chain(&self.group_all)
+            .chain(self.sa.iter().flat_map(|s| &s.mlp));
+        if let Some(w) = widths.copied().find(|w| *w > MAX_WIDTH) {
+            return err(format!(
+                "layer width {w} is larger than the supported {MAX_WIDTH}"
+            ));
+        }
+        if self.head_hidden.len() > 16 || self.group_all.len() > 16 || self.sa.len() > 16 {
+            return err("at most 16 head, group-all and set-abstraction layers".into());
+        }
+        if let Some(sa) = self
+            .sa
+            .iter()
+            .find(|s| s.nsample > 1024 || s.mlp.len() > 16)
+        {
+            return err(format!(
+                "set abstraction with nsample {} / {} MLP layers is too large",
+                sa.nsample,
+                sa.mlp.len()
+            ));
+        }
         let unit = 8 * self.heads;
         if self.uses_image() && (self.d_img == 0 || self.d_img % 8 != 0) {
             return err(format!(
@@ -405,6 +447,9 @@ mod tests {
         assert!(c.validate().is_ok());
         c.layers = 0;
         assert!(c.validate().is_err());
+        c.layers = 6;
+        c.preprocess.num_points = 1 << 30;
+        assert!(c.validate().unwrap_err().to_string().contains("num_points"));
         let mut p = ModelConfig::new(Variant::PointLoc);
         p.preprocess.num_points = 100;
         assert!(p
