@@ -132,7 +132,11 @@ fn predictor_for(cfg: &ModelConfig, seed: u64) -> (Predictor, Vec<u8>) {
 
 #[test]
 fn batch_equals_single_calls_and_is_deterministic() {
-    for cfg in all_variants() {
+    let mut r18 = ModelConfig::tiny(Variant::FusionLoc, 96, N);
+    r18.backbone = fusionloc::model::Backbone::Resnet18;
+    let mut cfgs = all_variants();
+    cfgs.push(r18);
+    for cfg in cfgs {
         let (p, _) = predictor_for(&cfg, 5);
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let batch: Vec<PreparedSample> = (0..5).map(|_| sample(&mut rng, &cfg)).collect();
@@ -383,4 +387,89 @@ fn running_stats_are_saved_but_not_trained() {
     assert!(read(&vm, k2).iter().any(|x| *x != 1.0));
     let (_, t) = load_model_bytes(&model_to_bytes(&vm, &cfg).unwrap(), &Device::Cpu).unwrap();
     assert_eq!(t[k].to_vec1::<f32>().unwrap(), read(&vm, k));
+}
+
+#[test]
+fn cpu_fast_path_matches_reference_backbone() {
+    for backbone in [
+        fusionloc::model::Backbone::Small,
+        fusionloc::model::Backbone::Resnet18,
+    ] {
+        let mut cfg = ModelConfig::tiny(Variant::AtLoc, 64, N);
+        cfg.backbone = backbone;
+        let (_vm, mut net, _) = build_model(&cfg, 6, &Device::Cpu).unwrap();
+        let (img, _) = inputs(&cfg, 3, 4);
+        // non-trivial running statistics
+        net.forward(Some(&img), None, true).unwrap();
+        let reference = net.image_features(&img, false).unwrap();
+        assert!(!net.is_frozen());
+        net.freeze_for_inference(&Device::Cpu).unwrap();
+        assert!(net.is_frozen());
+        let fast = net.image_features(&img, false).unwrap();
+        let scale = reference
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let d = max_abs_diff(&reference, &fast);
+        assert!(
+            d <= 1e-4 * scale.max(1.0),
+            "{backbone:?}: {d} (scale {scale})"
+        );
+        // an inference-only network refuses to train
+        assert!(net.image_features(&img, true).is_err());
+    }
+}
+
+#[test]
+fn predictor_is_shareable_between_threads() {
+    fn check<T: Send + Sync + Clone>() {}
+    check::<Predictor>();
+    let cfg = ModelConfig::tiny(Variant::FusionLoc, S, N);
+    let (p, _) = predictor_for(&cfg, 1);
+    let p = std::sync::Arc::new(p);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let s = sample(&mut rng, &cfg);
+    let want = p.predict(std::slice::from_ref(&s)).unwrap();
+    let handles: Vec<_> = (0..3)
+        .map(|_| {
+            let (p, s) = (p.clone(), s.clone());
+            std::thread::spawn(move || p.predict(&[s]).unwrap())
+        })
+        .collect();
+    for h in handles {
+        assert_eq!(h.join().unwrap(), want);
+    }
+}
+
+#[test]
+fn seeded_dropout_is_reproducible_and_active() {
+    let cfg = ModelConfig::tiny(Variant::Concat, S, N); // dropout 0.5 applies
+    assert_eq!(cfg.effective_dropout(), 0.5);
+    let (_vm, net, _) = build_model(&cfg, 2, &Device::Cpu).unwrap();
+    let (img, pts) = inputs(&cfg, 4, 3);
+    let run = |seed: u64| {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        net.forward_train_with_rng(Some(&img), Some(&pts), &mut rng)
+            .unwrap()
+            .position
+    };
+    assert_eq!(max_abs_diff(&run(1), &run(1)), 0.0);
+    assert!(max_abs_diff(&run(1), &run(2)) > 0.0);
+    // FusionLoc-BN has no dropout: the rng does not matter
+    let cfg = ModelConfig::tiny(Variant::FusionLoc, S, N);
+    let (_vm, net, _) = build_model(&cfg, 2, &Device::Cpu).unwrap();
+    let mut a = ChaCha8Rng::seed_from_u64(1);
+    let mut b = ChaCha8Rng::seed_from_u64(2);
+    let x = net
+        .forward_train_with_rng(Some(&img), Some(&pts), &mut a)
+        .unwrap()
+        .position;
+    let y = net
+        .forward_train_with_rng(Some(&img), Some(&pts), &mut b)
+        .unwrap()
+        .position;
+    assert_eq!(max_abs_diff(&x, &y), 0.0);
 }

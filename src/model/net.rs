@@ -6,6 +6,7 @@
 use super::attention::SelfAttention;
 use super::backbone::{backbone_macs, ResNet};
 use super::config::{ModelConfig, Variant};
+use super::fast::FusedResNet;
 use super::fusion::FusionBlock;
 use super::heads::{Branch, PoseHeads};
 use super::layers::{dropout, linear};
@@ -28,7 +29,11 @@ pub struct PoseOutput {
 /// ReLU -> `x + attention(x)`.
 #[derive(Debug, Clone)]
 pub struct ImageBranch {
-    backbone: ResNet,
+    /// The reference (differentiable) backbone; dropped by
+    /// [`PoseNet::freeze_for_inference`] to halve the memory of served models.
+    backbone: Option<ResNet>,
+    /// Eval-only CPU fast path (frozen weights), see [`PoseNet::freeze_for_inference`].
+    fused: Option<FusedResNet>,
     fc: Linear,
     attention: SelfAttention,
 }
@@ -39,16 +44,19 @@ impl ImageBranch {
         Ok(Self {
             fc: linear(backbone.out_channels(), cfg.d_img, vb.pp("fc"))?,
             attention: SelfAttention::new(cfg.d_img, 1, vb.pp("attention"))?,
-            backbone,
+            backbone: Some(backbone),
+            fused: None,
         })
     }
 
     /// `(B, 3, S, S)` -> `(B, d_img)`.
     pub fn forward(&self, images: &Tensor, train: bool) -> Result<Tensor> {
-        let x = self
-            .fc
-            .forward(&self.backbone.forward(images, train)?)?
-            .relu()?;
+        let g = match (&self.fused, &self.backbone, train) {
+            (Some(f), _, false) => f.forward(images)?,
+            (_, Some(b), _) => b.forward(images, train)?,
+            _ => candle_core::bail!("this network was frozen for inference and cannot train"),
+        };
+        let x = self.fc.forward(&g)?.relu()?;
         &x + self.attention.forward(&x, train)?
     }
 }
@@ -108,6 +116,26 @@ impl PoseNet {
         &self.cfg
     }
 
+    /// Makes the network inference-only: on CPU the image backbone is
+    /// replaced by its fast path (batch norm folded into the convs, NHWC, one
+    /// GEMM per conv) built from the current weights, and the reference
+    /// backbone is dropped, so train-mode forwards then fail. The `Predictor`
+    /// calls it; the trainer must not. No-op on other devices or without an
+    /// image branch.
+    pub fn freeze_for_inference(&mut self, device: &candle_core::Device) -> Result<()> {
+        if let (Some(b), true) = (self.image.as_mut(), device.is_cpu()) {
+            if let Some(r) = b.backbone.take() {
+                b.fused = Some(r.fuse()?);
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether [`PoseNet::freeze_for_inference`] is in effect.
+    pub fn is_frozen(&self) -> bool {
+        self.image.as_ref().is_some_and(|b| b.fused.is_some())
+    }
+
     /// images: `(B, 3, S, S)` normalised; points: `(B, N, 2)` metres, robot
     /// frame. Each may be absent when the variant does not use it. `train`:
     /// batch-norm batch statistics (+ running-stat update) and dropout.
@@ -119,9 +147,39 @@ impl PoseNet {
     ) -> Result<PoseOutput> {
         let f = self.features(images, points, train)?;
         let f = dropout(&f, self.cfg.effective_dropout(), train)?;
+        self.heads_of(&f)
+    }
+
+    /// Train-mode forward whose dropout mask is drawn from `rng` (on the
+    /// CPU), so a training run is reproducible and resumable exactly;
+    /// [`PoseNet::forward`] with `train = true` uses candle's unseeded RNG.
+    /// Inverted dropout as torch: kept features are scaled by `1 / (1 - p)`.
+    pub fn forward_train_with_rng(
+        &self,
+        images: Option<&Tensor>,
+        points: Option<&Tensor>,
+        rng: &mut dyn rand::RngCore,
+    ) -> Result<PoseOutput> {
+        use rand::Rng;
+        let f = self.features(images, points, true)?;
+        let p = self.cfg.effective_dropout();
+        let f = if p > 0.0 {
+            let (b, d) = f.dims2()?;
+            let keep = 1.0 / (1.0 - p);
+            let mask: Vec<f32> = (0..b * d)
+                .map(|_| if rng.random::<f32>() < p { 0.0 } else { keep })
+                .collect();
+            f.mul(&Tensor::from_vec(mask, (b, d), f.device())?)?
+        } else {
+            f
+        };
+        self.heads_of(&f)
+    }
+
+    fn heads_of(&self, f: &Tensor) -> Result<PoseOutput> {
         Ok(PoseOutput {
-            position: self.heads.position.forward(&f)?,
-            orientation: self.heads.orientation.forward(&f)?,
+            position: self.heads.position.forward(f)?,
+            orientation: self.heads.orientation.forward(f)?,
         })
     }
 
