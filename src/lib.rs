@@ -5,5 +5,7 @@
 //! `model` (the networks) -> a [`sensor::Pose2`] in the site's map frame.
 //! `sim` produces datasets in the `data` format; `train` fits models on them.
 
+pub mod data;
 pub mod model;
 pub mod sensor;
+pub mod sim;

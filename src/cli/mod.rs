@@ -2,6 +2,9 @@
 
 use clap::{Parser, Subcommand};
 
+mod data;
+mod sim;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "fusionloc",
@@ -19,8 +22,15 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     // Each subcommand module adds its variant here.
+    /// Simulated sites: generate datasets, preview floor plans.
+    Sim(sim::SimArgs),
+    /// Dataset tools: validate a dataset folder.
+    Data(data::DataArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    match cli.command {}
+    match cli.command {
+        Command::Sim(a) => sim::run(a),
+        Command::Data(a) => data::run(a),
+    }
 }

@@ -1,0 +1,141 @@
+//! `fusionloc sim`: generate datasets from simulated sites and preview them.
+
+use clap::{Args, Subcommand};
+use fusionloc::sim::{self, GenerateOptions, Site};
+use std::path::PathBuf;
+
+#[derive(Debug, Args)]
+pub struct SimArgs {
+    #[command(subcommand)]
+    pub command: SimCommand,
+}
+
+#[derive(Debug, Args)]
+pub struct SiteOpts {
+    /// Built-in site (set01, set02) or a site description .toml file.
+    #[arg(long)]
+    pub site: String,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Multiplies every sequence length, e.g. 0.05 for CPU-sized runs.
+    #[arg(long, default_value_t = 1.0)]
+    pub scale: f64,
+    /// People walking around the robot.
+    #[arg(long, default_value_t = 0)]
+    pub people: usize,
+    /// Turn off camera and LiDAR noise.
+    #[arg(long)]
+    pub no_noise: bool,
+}
+
+impl SiteOpts {
+    fn options(&self) -> GenerateOptions {
+        let mut o = GenerateOptions {
+            seed: self.seed,
+            scale: self.scale,
+            people: self.people,
+            ..Default::default()
+        };
+        if self.no_noise {
+            o.camera_noise = sim::CameraNoise::none();
+            o.lidar_noise = sim::LidarNoise::none();
+        }
+        o
+    }
+}
+
+#[derive(Debug, Subcommand)]
+pub enum SimCommand {
+    /// Write a dataset (images, scans, poses, splits) for a site.
+    Generate {
+        #[command(flatten)]
+        site: SiteOpts,
+        /// Output dataset folder.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Draw the floor plan with trajectories and a strip of sample frames (PNG).
+    Preview {
+        #[command(flatten)]
+        site: SiteOpts,
+        #[arg(long)]
+        out: PathBuf,
+        /// Sample frames shown under the map.
+        #[arg(long, default_value_t = 4)]
+        samples: usize,
+    },
+    /// Render one camera frame (PNG) and LiDAR scan (CSV) from a map pose.
+    Render {
+        #[command(flatten)]
+        site: SiteOpts,
+        /// Robot pose in the map frame: metres and degrees.
+        #[arg(long, allow_hyphen_values = true)]
+        x: f64,
+        #[arg(long, allow_hyphen_values = true)]
+        y: f64,
+        #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+        yaw_deg: f64,
+        /// Output PNG; the scan goes next to it as .csv.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+pub fn run(args: SimArgs) -> anyhow::Result<()> {
+    match args.command {
+        SimCommand::Generate { site, out } => {
+            let s = Site::load(&site.site)?;
+            let opts = site.options();
+            let total: usize = sim::plan(&s, &opts)?.iter().map(|p| p.samples.len()).sum();
+            let pb = indicatif::ProgressBar::new(total as u64);
+            pb.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{spinner} {elapsed_precise} [{bar:40}] {pos}/{len} samples ({per_sec}, eta {eta})",
+                )?
+                .progress_chars("=> "),
+            );
+            let start = std::time::Instant::now();
+            let summary = sim::generate(&s, &opts, &out, &|n| pb.inc(n))?;
+            pb.finish();
+            let secs = start.elapsed().as_secs_f64();
+            println!(
+                "wrote {} samples in {} sequences to {} in {:.1} s ({:.1} samples/s)",
+                summary.samples,
+                summary.sequences,
+                out.display(),
+                secs,
+                summary.samples as f64 / secs.max(1e-9)
+            );
+            Ok(())
+        }
+        SimCommand::Preview { site, out, samples } => {
+            let s = Site::load(&site.site)?;
+            let img = sim::preview::preview(&s, &site.options(), samples)?;
+            img.save(&out)?;
+            println!("wrote {}", out.display());
+            Ok(())
+        }
+        SimCommand::Render {
+            site,
+            x,
+            y,
+            yaw_deg,
+            out,
+        } => {
+            let s = Site::load(&site.site)?;
+            let opts = site.options();
+            let mut sim = sim::Simulator::new(s);
+            sim.camera_noise = opts.camera_noise.clone();
+            sim.lidar_noise = opts.lidar_noise.clone();
+            let pose = fusionloc::sensor::Pose2::new(x, y, yaw_deg.to_radians());
+            let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(opts.seed);
+            let img = sim.render_camera_with(&pose, &[], Some(&mut rng));
+            let scan = sim.scan_with(&pose, &[], Some(&mut rng));
+            img.save(&out)?;
+            let csv = out.with_extension("csv");
+            std::fs::write(&csv, scan.to_csv())?;
+            println!("wrote {} and {}", out.display(), csv.display());
+            Ok(())
+        }
+    }
+}

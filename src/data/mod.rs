@@ -1,0 +1,41 @@
+//! The dataset format on disk (see docs/DATASET.md), its validator and the
+//! augmenting batch loader used by the trainer.
+//!
+//! This module does not depend on candle: batches are plain `Vec<f32>`s that
+//! the trainer turns into tensors.
+
+pub mod check;
+mod dataset;
+pub mod format;
+
+pub use self::check::{check, CheckOptions, CheckReport};
+pub use self::dataset::{
+    index_sequence, list_sequences, Dataset, MatchIssue, Sample, Sequence, SequenceIndex,
+};
+pub use self::format::{
+    parse_stamp, CameraInfo, LidarInfo, PoseRow, SequencePaths, SiteMeta, Splits,
+};
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("cannot encode: {0}")]
+    Encode(String),
+    #[error("unknown split '{0}' (expected 'train' or 'eval')")]
+    UnknownSplit(String),
+    #[error("splits.toml names sequence '{0}', which is not in sequences/")]
+    UnknownSequence(String),
+    #[error("{path}: {message}")]
+    Sample { path: PathBuf, message: String },
+    #[error("loader: {0}")]
+    Loader(String),
+}

@@ -1,0 +1,139 @@
+//! Dataset generation: determinism, trajectories and the written layout.
+
+use fusionloc::data::Dataset;
+use fusionloc::sim::{self, CameraSpec, GenerateOptions, Site, SiteSpec};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+fn files(root: &Path) -> BTreeMap<String, Vec<u8>> {
+    let mut out = BTreeMap::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                let rel = p.strip_prefix(root).unwrap().display().to_string();
+                out.insert(rel, std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    out
+}
+
+fn opts(seed: u64) -> GenerateOptions {
+    GenerateOptions {
+        seed,
+        people: 2,
+        camera: CameraSpec::default().scaled(105, 60),
+        ..Default::default()
+    }
+}
+
+#[test]
+fn same_seed_gives_identical_bytes() {
+    let site = Site::from_spec(SiteSpec::rect_room("det", 8.0, 6.0, 4)).unwrap();
+    let a = tempfile::tempdir().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    let c = tempfile::tempdir().unwrap();
+    sim::generate(&site, &opts(7), a.path(), &|_| {}).unwrap();
+    sim::generate(&site, &opts(7), b.path(), &|_| {}).unwrap();
+    sim::generate(&site, &opts(8), c.path(), &|_| {}).unwrap();
+    let (fa, fb, fc) = (files(a.path()), files(b.path()), files(c.path()));
+    assert_eq!(
+        fa.len(),
+        2 + 2 * (1 + 4 + 4),
+        "site, splits, and per sequence poses + 4 images + 4 scans"
+    );
+    assert_eq!(fa, fb);
+    assert_ne!(fa, fc, "another seed gives another dataset");
+}
+
+#[test]
+fn generated_dataset_reads_back() {
+    let site = Site::from_spec(SiteSpec::rect_room("rt", 8.0, 6.0, 5)).unwrap();
+    let o = opts(3);
+    let planned = sim::plan(&site, &o).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let summary = sim::generate(&site, &o, dir.path(), &|_| {}).unwrap();
+    assert_eq!(summary.samples, 10);
+    let ds = Dataset::open(dir.path()).unwrap();
+    assert_eq!(ds.meta.name, "rt");
+    assert_eq!(ds.splits.train, ["seq-01"]);
+    assert_eq!(ds.splits.eval, ["seq-02"]);
+    assert_eq!(ds.len(), 10);
+    for p in &planned {
+        let s = ds.sequence(&p.name).unwrap();
+        assert_eq!(s.samples.len(), p.samples.len());
+        for (got, want) in s.samples.iter().zip(&p.samples) {
+            assert_eq!(got.stamp_ns, want.stamp_ns);
+            assert!(got.pose.position_error(&want.pose) < 1e-5);
+            assert!(got.pose.orientation_error_deg(&want.pose) < 1e-4);
+            let scan = fusionloc::sensor::LaserScan::read_file(&got.scan).unwrap();
+            assert_eq!(scan.ranges.len(), 1150);
+            let bytes = std::fs::read(&got.image).unwrap();
+            let img = fusionloc::sensor::decode_image(&bytes, None, &Default::default()).unwrap();
+            assert_eq!(img.dimensions(), (105, 60));
+        }
+    }
+    assert_eq!(ds.split("eval").unwrap().len(), 5);
+    assert!(ds.split("test").is_err());
+}
+
+#[test]
+fn robot_moves_at_serving_speeds_and_stays_in_free_space() {
+    let site = Site::builtin("set01").unwrap();
+    let o = GenerateOptions {
+        scale: 0.25,
+        ..Default::default()
+    };
+    let planned = sim::plan(&site, &o).unwrap();
+    assert_eq!(planned.len(), 10);
+    let poses: Vec<_> = planned.iter().flat_map(|s| s.samples.iter()).collect();
+    let mut moving = 0;
+    let mut max_speed: f64 = 0.0;
+    for w in poses.windows(2) {
+        let dt = (w[1].stamp_ns - w[0].stamp_ns) as f64 / 1e9;
+        assert!((dt - 1.0 / 1.5).abs() < 1e-6, "1.5 Hz sampling");
+        let v = w[0].pose.position_error(&w[1].pose) / dt;
+        max_speed = max_speed.max(v);
+        if v > 0.2 {
+            moving += 1;
+        }
+        assert!(
+            site.collision
+                .is_free(w[1].pose.x as f32, w[1].pose.y as f32),
+            "robot body touches an obstacle"
+        );
+    }
+    assert!(max_speed <= 0.85, "serving speeds: max {max_speed}");
+    assert!(
+        moving * 3 > poses.len(),
+        "robot drives most of the time: {moving}/{}",
+        poses.len()
+    );
+    // The run covers the room.
+    let xs: Vec<f64> = poses.iter().map(|p| p.pose.x).collect();
+    let span =
+        xs.iter().cloned().fold(f64::MIN, f64::max) - xs.iter().cloned().fold(f64::MAX, f64::min);
+    assert!(span > 5.0, "x span {span}");
+}
+
+#[test]
+fn live_robot_produces_frames() {
+    let site = Site::from_spec(SiteSpec::rect_room("live", 8.0, 6.0, 3)).unwrap();
+    let sim = std::sync::Arc::new(sim::Simulator::with_sensors(
+        site,
+        CameraSpec::default().scaled(105, 60),
+        sim::LidarSpec::default(),
+    ));
+    let mut a = sim::LiveRobot::new(sim.clone(), 5, 1);
+    let mut b = sim::LiveRobot::new(sim, 5, 1);
+    for _ in 0..3 {
+        let (fa, fb) = (a.next_frame(), b.next_frame());
+        assert_eq!(fa.pose, fb.pose);
+        assert_eq!(fa.image.as_raw(), fb.image.as_raw());
+        assert_eq!(fa.scan.ranges.len(), 1150);
+    }
+}
