@@ -7,6 +7,7 @@
 pub mod check;
 mod dataset;
 pub mod format;
+pub mod loader;
 
 pub use self::check::{check, CheckOptions, CheckReport};
 pub use self::dataset::{
@@ -15,6 +16,7 @@ pub use self::dataset::{
 pub use self::format::{
     parse_stamp, CameraInfo, LidarInfo, PoseRow, SequencePaths, SiteMeta, Splits,
 };
+pub use self::loader::{color_jitter, Batch, ColorJitter, EpochIter, Loader, LoaderConfig};
 
 use std::path::PathBuf;
 
