@@ -8,7 +8,6 @@ use super::world::{intersect_prism, Hit, Prism, World};
 use crate::sensor::Pose2;
 use image::RgbImage;
 use rand::Rng;
-use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -278,16 +277,24 @@ fn apply_noise<R: Rng>(buf: &mut [f32], w: usize, h: usize, cfg: &CameraNoise, r
         1.0
     };
     let std = cfg.pixel_std / 255.0;
-    match Normal::new(0.0f32, std) {
-        Ok(normal) if std > 0.0 => {
-            for v in buf.iter_mut() {
-                *v = *v * gain + normal.sample(rng);
-            }
+    if std > 0.0 {
+        // Approximately gaussian noise (Irwin-Hall, 4 uniforms) from a fast
+        // per-frame xorshift stream: cheap and deterministic.
+        let mut state: u64 = rng.random::<u64>() | 1;
+        let k = std * (3.0f32).sqrt() / 2.0 / 32768.0;
+        for v in buf.iter_mut() {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let s4 = (state & 0xffff)
+                + ((state >> 16) & 0xffff)
+                + ((state >> 32) & 0xffff)
+                + (state >> 48);
+            *v = *v * gain + (s4 as f32 - 131070.0) * k;
         }
-        _ => {
-            for v in buf.iter_mut() {
-                *v *= gain;
-            }
+    } else {
+        for v in buf.iter_mut() {
+            *v *= gain;
         }
     }
 }

@@ -24,7 +24,8 @@ pub mod world;
 
 pub use self::camera::{Camera, CameraNoise, CameraSpec};
 pub use self::generate::{
-    generate, plan, GenerateOptions, GenerateSummary, PlannedSample, PlannedSequence,
+    encode_jpeg, generate, plan, site_meta, GenerateOptions, GenerateSummary, PlannedSample,
+    PlannedSequence,
 };
 pub use self::lidar::{LidarNoise, LidarSpec};
 pub use self::motion::Trajectory;

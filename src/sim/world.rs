@@ -280,24 +280,35 @@ pub struct Hit {
 /// Intersects a 3D ray with a prism. Rays starting inside a prism ignore it.
 #[inline]
 pub fn intersect_prism(p: &Prism, o: [f32; 3], d: [f32; 3]) -> Option<Hit> {
-    let h = p.shape.intersect(o[0], o[1], d[0], d[1])?;
+    intersect_prism_before(p, o, d, f32::INFINITY)
+}
+
+/// [`intersect_prism`] limited to hits with `t < t_max`; the cheap height
+/// slab test runs first so that most prisms are rejected without the 2D test.
+#[inline]
+pub fn intersect_prism_before(p: &Prism, o: [f32; 3], d: [f32; 3], t_max: f32) -> Option<Hit> {
     let (tz_lo, tz_hi) = if d[2].abs() < 1e-9 {
         if o[2] < p.z0 || o[2] > p.z1 {
             return None;
         }
         (f32::NEG_INFINITY, f32::INFINITY)
     } else {
-        let a = (p.z0 - o[2]) / d[2];
-        let b = (p.z1 - o[2]) / d[2];
+        let inv = 1.0 / d[2];
+        let a = (p.z0 - o[2]) * inv;
+        let b = (p.z1 - o[2]) * inv;
         if a < b {
             (a, b)
         } else {
             (b, a)
         }
     };
+    if tz_hi < 0.0 || tz_lo >= t_max {
+        return None;
+    }
+    let h = p.shape.intersect(o[0], o[1], d[0], d[1])?;
     let enter = h.t_in.max(tz_lo);
     let exit = h.t_out.min(tz_hi);
-    if enter > exit || enter < 0.0 {
+    if enter > exit || enter < 0.0 || enter >= t_max {
         return None;
     }
     if h.t_in >= tz_lo {
@@ -451,7 +462,7 @@ impl Grid {
         loop {
             for &i in self.cell_items(ix, iy) {
                 let p = &prisms[i as usize];
-                if let Some(h) = intersect_prism(p, o, d) {
+                if let Some(h) = intersect_prism_before(p, o, d, best_t) {
                     if h.t < best_t {
                         best_t = h.t;
                         best = Some(h);
