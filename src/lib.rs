@@ -7,5 +7,6 @@
 
 pub mod data;
 pub mod model;
+pub mod registry;
 pub mod sensor;
 pub mod sim;

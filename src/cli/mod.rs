@@ -2,6 +2,8 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod model;
+pub mod predict;
 mod data;
 mod sim;
 
@@ -22,6 +24,10 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     // Each subcommand module adds its variant here.
+    /// Create, inspect, import into and benchmark model files.
+    Model(model::ModelArgs),
+    /// Predict a pose from an image and a scan with a model file.
+    Predict(predict::PredictArgs),
     /// Simulated sites: generate datasets, preview floor plans.
     Sim(sim::SimArgs),
     /// Dataset tools: validate a dataset folder.
@@ -30,6 +36,8 @@ pub enum Command {
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Model(a) => model::run(a),
+        Command::Predict(a) => predict::run(a),
         Command::Sim(a) => sim::run(a),
         Command::Data(a) => data::run(a),
     }
