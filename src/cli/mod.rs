@@ -2,9 +2,9 @@
 
 use clap::{Parser, Subcommand};
 
+mod data;
 pub mod model;
 pub mod predict;
-mod data;
 mod sim;
 
 #[derive(Debug, Parser)]

@@ -86,7 +86,8 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
         SimCommand::Generate { site, out } => {
             let s = Site::load(&site.site)?;
             let opts = site.options();
-            let total: usize = sim::plan(&s, &opts)?.iter().map(|p| p.samples.len()).sum();
+            let planned = sim::plan(&s, &opts)?;
+            let total: usize = planned.iter().map(|p| p.samples.len()).sum();
             let pb = indicatif::ProgressBar::new(total as u64);
             pb.set_style(
                 indicatif::ProgressStyle::with_template(
@@ -95,7 +96,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
                 .progress_chars("=> "),
             );
             let start = std::time::Instant::now();
-            let summary = sim::generate(&s, &opts, &out, &|n| pb.inc(n))?;
+            let summary = sim::generate_planned(&s, &opts, &planned, &out, &|n| pb.inc(n))?;
             pb.finish();
             let secs = start.elapsed().as_secs_f64();
             println!(

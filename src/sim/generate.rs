@@ -214,6 +214,18 @@ pub fn generate(
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<GenerateSummary, SimError> {
     let planned = plan(site, opts)?;
+    generate_planned(site, opts, &planned, out, progress)
+}
+
+/// [`generate`] from an existing [`plan`] (which must come from the same
+/// site and options).
+pub fn generate_planned(
+    site: &Site,
+    opts: &GenerateOptions,
+    planned: &[PlannedSequence],
+    out: &Path,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<GenerateSummary, SimError> {
     let mut sim = Simulator::with_sensors(site.clone(), opts.camera.clone(), opts.lidar.clone());
     sim.camera_noise = opts.camera_noise.clone();
     sim.lidar_noise = opts.lidar_noise.clone();
@@ -223,7 +235,7 @@ pub fn generate(
     })?;
     site_meta(site, opts).write(out)?;
     let mut splits = Splits::default();
-    for p in &planned {
+    for p in planned {
         match p.split.as_str() {
             "eval" => splits.eval.push(p.name.clone()),
             _ => splits.train.push(p.name.clone()),

@@ -75,7 +75,14 @@ pub fn surface(
     let c = m.color;
     let albedo = match m.texture {
         Texture::Plain => c,
-        Texture::Plaster => scale(c, 0.92 + 0.08 * value_noise(u * 6.0, v * 6.0, m.seed)),
+        Texture::Plaster => {
+            if v < 0.1 {
+                // Skirting board.
+                [0.3, 0.25, 0.2]
+            } else {
+                scale(c, 0.92 + 0.08 * value_noise(u * 6.0, v * 6.0, m.seed))
+            }
+        }
         Texture::Wood => {
             let n = value_noise(u * 1.5, v * 18.0, m.seed ^ 0x55);
             let ring = ((v * 55.0 + n * 9.0).sin() * 0.5 + 0.5).powi(2);
