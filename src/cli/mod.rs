@@ -2,8 +2,10 @@
 
 use clap::{Parser, Subcommand};
 
+mod data;
 pub mod model;
 pub mod predict;
+mod sim;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -26,11 +28,17 @@ pub enum Command {
     Model(model::ModelArgs),
     /// Predict a pose from an image and a scan with a model file.
     Predict(predict::PredictArgs),
+    /// Simulated sites: generate datasets, preview floor plans.
+    Sim(sim::SimArgs),
+    /// Dataset tools: validate a dataset folder.
+    Data(data::DataArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Model(a) => model::run(a),
         Command::Predict(a) => predict::run(a),
+        Command::Sim(a) => sim::run(a),
+        Command::Data(a) => data::run(a),
     }
 }
