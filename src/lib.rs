@@ -6,8 +6,10 @@
 //! `sim` produces datasets in the `data` format; `train` fits models on them.
 
 pub mod client;
+pub mod data;
 pub mod model;
 pub mod proto;
 pub mod registry;
 pub mod sensor;
 pub mod serve;
+pub mod sim;

@@ -2,9 +2,12 @@
 
 use clap::{Parser, Subcommand};
 
+mod data;
 pub mod model;
 pub mod predict;
+mod robots;
 pub mod serve;
+mod sim;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -29,6 +32,12 @@ pub enum Command {
     Predict(predict::PredictArgs),
     /// Run the fleet relocalization server over Zenoh.
     Serve(serve::ServeArgs),
+    /// Run simulated robots replaying a dataset against a server.
+    Robots(robots::RobotsArgs),
+    /// Simulated sites: generate datasets, preview floor plans.
+    Sim(sim::SimArgs),
+    /// Dataset tools: validate a dataset folder.
+    Data(data::DataArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -36,5 +45,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Model(a) => model::run(a),
         Command::Predict(a) => predict::run(a),
         Command::Serve(a) => serve::run(a),
+        Command::Robots(a) => robots::run(a),
+        Command::Sim(a) => sim::run(a),
+        Command::Data(a) => data::run(a),
     }
 }
