@@ -86,15 +86,14 @@ fn load_frames(a: &RobotsArgs, ds: &Dataset) -> anyhow::Result<Vec<Vec<FleetFram
     let names = ds.splits.get(&a.split)?.to_vec();
     let mut sequences = Vec::new();
     for name in names {
-        let seq = ds
-            .sequence(&name)
-            .with_context(|| format!("sequence {name} listed in the {} split is missing", a.split))?;
+        let seq = ds.sequence(&name).with_context(|| {
+            format!("sequence {name} listed in the {} split is missing", a.split)
+        })?;
         let mut frames = Vec::new();
         for s in seq.samples.iter().take(a.max_frames) {
             let image = std::fs::read(&s.image)
                 .with_context(|| format!("reading {}", s.image.display()))?;
-            let format =
-                image_format(&image).with_context(|| format!("{}", s.image.display()))?;
+            let format = image_format(&image).with_context(|| format!("{}", s.image.display()))?;
             let scan = LaserScan::read_file(&s.scan)
                 .with_context(|| format!("reading {}", s.scan.display()))?;
             frames.push(FleetFrame {
@@ -109,7 +108,11 @@ fn load_frames(a: &RobotsArgs, ds: &Dataset) -> anyhow::Result<Vec<Vec<FleetFram
         }
     }
     if sequences.is_empty() {
-        bail!("the {} split of {} has no samples", a.split, ds.root.display());
+        bail!(
+            "the {} split of {} has no samples",
+            a.split,
+            ds.root.display()
+        );
     }
     Ok(sequences)
 }

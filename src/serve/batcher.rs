@@ -36,10 +36,17 @@ pub(crate) struct Outcome {
     pub(crate) batch_id: u64,
 }
 
-/// Collects one batch: blocks for the first job, then fills up until the
-/// batch is full or the first job has waited `max_queue_delay`. `None` when
-/// the queue is closed and empty.
-pub(crate) fn collect_batch(rx: &Receiver<Job>, cfg: &BatchConfig) -> Option<Vec<Job>> {
+/// Collects one batch: blocks for the first job, takes whatever is queued,
+/// then waits for more until the batch is full or the first job has waited
+/// `max_queue_delay`, but only while `in_flight() > batch.len()`, i.e. while
+/// other admitted requests are still being preprocessed and about to arrive.
+/// A lone request at low load therefore starts at once. `None` when the
+/// queue is closed and empty.
+pub(crate) fn collect_batch(
+    rx: &Receiver<Job>,
+    cfg: &BatchConfig,
+    in_flight: &dyn Fn() -> usize,
+) -> Option<Vec<Job>> {
     let first = rx.recv().ok()?;
     let until = first.enqueued + cfg.max_queue_delay();
     let max = cfg.max_batch_size.max(1);
@@ -55,6 +62,9 @@ pub(crate) fn collect_batch(rx: &Receiver<Job>, cfg: &BatchConfig) -> Option<Vec
             Err(crossbeam_channel::TryRecvError::Disconnected) => break,
             Err(crossbeam_channel::TryRecvError::Empty) => {}
         }
+        if in_flight() <= batch.len() {
+            break;
+        }
         match rx.recv_deadline(until) {
             Ok(j) => batch.push(j),
             Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => break,
@@ -64,7 +74,8 @@ pub(crate) fn collect_batch(rx: &Receiver<Job>, cfg: &BatchConfig) -> Option<Vec
 }
 
 pub(crate) fn run_worker(shared: &SiteShared, cfg: &BatchConfig, rx: &Receiver<Job>) {
-    while let Some(batch) = collect_batch(rx, cfg) {
+    let in_flight = || shared.pending.load(Ordering::Acquire);
+    while let Some(batch) = collect_batch(rx, cfg, &in_flight) {
         run_batch(shared, batch);
     }
     tracing::debug!(site = %shared.name, "inference thread exits");
@@ -240,9 +251,19 @@ mod tests {
             tx.send(j).map_err(|_| ()).unwrap();
             keep.push(r);
         }
-        assert_eq!(collect_batch(&rx, &cfg).unwrap().len(), 3);
-        // Two left: the batch closes after the oldest one's delay, not full.
-        assert_eq!(collect_batch(&rx, &cfg).unwrap().len(), 2);
+        let busy = || 100;
+        assert_eq!(collect_batch(&rx, &cfg, &busy).unwrap().len(), 3);
+        // Two left, more announced: the batch closes after the oldest one's delay.
+        assert_eq!(collect_batch(&rx, &cfg, &busy).unwrap().len(), 2);
+        // Nothing else on its way: no waiting at all, even with a long delay.
+        let (j, r) = job(&m, Instant::now());
+        tx.send(j).map_err(|_| ()).unwrap();
+        keep.push(r);
+        let long = BatchConfig {
+            max_queue_delay_ms: 3_600_000,
+            ..cfg.clone()
+        };
+        assert_eq!(collect_batch(&rx, &long, &|| 1).unwrap().len(), 1);
         // Batching off: one at a time.
         for _ in 0..2 {
             let (j, r) = job(&m, Instant::now());
@@ -250,9 +271,9 @@ mod tests {
             keep.push(r);
         }
         let off = cfg.unbatched();
-        assert_eq!(collect_batch(&rx, &off).unwrap().len(), 1);
-        assert_eq!(collect_batch(&rx, &off).unwrap().len(), 1);
+        assert_eq!(collect_batch(&rx, &off, &busy).unwrap().len(), 1);
+        assert_eq!(collect_batch(&rx, &off, &busy).unwrap().len(), 1);
         drop(tx);
-        assert!(collect_batch(&rx, &cfg).is_none());
+        assert!(collect_batch(&rx, &cfg, &busy).is_none());
     }
 }

@@ -12,7 +12,9 @@ pub struct BatchConfig {
     /// Most requests in one forward pass. 1 turns batching off.
     pub max_batch_size: usize,
     /// How long the oldest queued request may wait for others to join its
-    /// batch, milliseconds. A batch starts as soon as it is full or this passes.
+    /// batch, milliseconds. A batch starts as soon as it is full, this
+    /// passes, or no other admitted request is on its way (so a lone request
+    /// at low load never waits).
     pub max_queue_delay_ms: u64,
     /// Most requests a site holds at once (being preprocessed or queued);
     /// beyond it requests are answered OVERLOADED at once.
