@@ -118,7 +118,8 @@ fn load_frames(a: &RobotsArgs, ds: &Dataset) -> anyhow::Result<Vec<Vec<FleetFram
 }
 
 pub fn run(a: RobotsArgs) -> anyhow::Result<()> {
-    if a.count == 0 || !(a.rate > 0.0) || !(a.duration > 0.0) {
+    let positive = |v: f64| v.is_finite() && v > 0.0;
+    if a.count == 0 || !positive(a.rate) || !positive(a.duration) {
         bail!("--count, --rate and --duration must be positive");
     }
     let ds = Dataset::open(&a.data).with_context(|| format!("opening {}", a.data.display()))?;
