@@ -34,6 +34,11 @@ pub struct ServeArgs {
     /// Also serve this site before it has a model (repeatable).
     #[arg(long = "site")]
     pub sites: Vec<String>,
+    /// Listen only on the keys of the sites this server serves (several
+    /// servers splitting one Zenoh network's sites); requests for other sites
+    /// are then left to the other servers instead of answered UNKNOWN_SITE.
+    #[arg(long)]
+    pub only_own_sites: bool,
     /// Name of the liveliness token fusionloc/@server/<ID>.
     #[arg(long)]
     pub server_id: Option<String>,
@@ -78,6 +83,9 @@ fn config_from(a: &ServeArgs) -> anyhow::Result<ServeConfig> {
     }
     if let Some(r) = &a.registry {
         cfg.registry = r.clone();
+    }
+    if a.only_own_sites {
+        cfg.zenoh.answer_unknown_sites = false;
     }
     if let Some(id) = &a.server_id {
         cfg.server_id = Some(id.clone());
