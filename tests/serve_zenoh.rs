@@ -632,3 +632,57 @@ async fn two_servers_behind_a_router_split_the_sites() {
     })
     .await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn server_wide_inflight_limit_answers_overloaded_for_every_site() {
+    bounded(async {
+        let (b, gate) = TestBackend::gated(0.0);
+        let limits = Limits {
+            max_inflight: 2,
+            ..Default::default()
+        };
+        let srv = start_server(
+            vec![
+                ("a", Some(b.clone() as Arc<dyn PoseBackend>)),
+                ("b", Some(TestBackend::new(0.0) as Arc<dyn PoseBackend>)),
+            ],
+            BatchConfig {
+                max_batch_size: 1,
+                ..Default::default()
+            },
+            limits,
+        )
+        .await;
+        let ca = Arc::new(robot(&srv.endpoint, "a", "r1").await);
+        let cb = robot(&srv.endpoint, "b", "r1").await;
+        let image = png(20, 20, 1);
+        let s = scan(1);
+        let mut held = Vec::new();
+        for _ in 0..2 {
+            let (c, image, s) = (ca.clone(), image.clone(), s.clone());
+            held.push(tokio::spawn(async move {
+                c.relocalize(&image, ImageFormat::Png, &s, T).await
+            }));
+        }
+        let site = srv.service().site("a").unwrap();
+        while site.stats().pending < 2 {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        // Site b has room in its own queue, but the server is at its limit.
+        let e = cb
+            .relocalize(&image, ImageFormat::Png, &s, T)
+            .await
+            .unwrap_err();
+        assert_eq!(e.status(), Some(Status::Overloaded), "{e}");
+        gate.send(()).unwrap();
+        gate.send(()).unwrap();
+        for h in held {
+            h.await.unwrap().unwrap();
+        }
+        cb.relocalize(&image, ImageFormat::Png, &s, T)
+            .await
+            .unwrap();
+        assert!(srv.server.shutdown(T).await);
+    })
+    .await;
+}

@@ -276,4 +276,58 @@ mod tests {
         drop(tx);
         assert!(collect_batch(&rx, &cfg, &busy).is_none());
     }
+
+    #[test]
+    fn queued_jobs_prepared_for_a_swapped_out_model_run_on_it() {
+        use crate::serve::site::{ModelSlot, SiteShared};
+        use crate::serve::stats::SiteStats;
+        use std::sync::atomic::{AtomicU64, AtomicUsize};
+        let old = ActiveModel::new("old", Arc::new(Null(PreprocessConfig::default())));
+        let same = ActiveModel::new("same-prep", Arc::new(Null(PreprocessConfig::default())));
+        let other = PreprocessConfig {
+            image_size: 128,
+            ..Default::default()
+        };
+        let new = ActiveModel::new("new", Arc::new(Null(other)));
+        let shared = SiteShared {
+            name: "s".into(),
+            slot: ModelSlot::default(),
+            stats: SiteStats::default(),
+            pending: AtomicUsize::new(0),
+            batch_ids: Arc::new(AtomicU64::new(0)),
+        };
+        let now = Instant::now();
+        // Current model with the same preprocessing: the old job runs on it.
+        shared.slot.replace(Some(same.clone()));
+        let (j, r) = job(&old, now);
+        run_batch(&shared, vec![j]);
+        assert_eq!(r.blocking_recv().unwrap().model_version, "same-prep");
+        // Different preprocessing: it runs on the model it was prepared for,
+        // while a job prepared for the new model runs on the new one, in
+        // separate forward passes.
+        shared.slot.replace(Some(new.clone()));
+        let (a, ra) = job(&old, now);
+        let (b, rb) = job(&new, now);
+        run_batch(&shared, vec![a, b]);
+        let (oa, ob) = (ra.blocking_recv().unwrap(), rb.blocking_recv().unwrap());
+        assert_eq!((oa.model_version.as_str(), oa.batch_size), ("old", 1));
+        assert_eq!((ob.model_version.as_str(), ob.batch_size), ("new", 1));
+        assert_ne!(oa.batch_id, ob.batch_id);
+        // No model at all: NO_ACTIVE_MODEL, and an expired job DEADLINE_EXCEEDED.
+        shared.slot.replace(None);
+        let (c, rc) = job(&new, now);
+        run_batch(&shared, vec![c]);
+        assert_eq!(
+            rc.blocking_recv().unwrap().result.unwrap_err().0,
+            Status::NoActiveModel
+        );
+        shared.slot.replace(Some(new.clone()));
+        let (mut d, rd) = job(&new, now);
+        d.deadline = Some(now);
+        run_batch(&shared, vec![d]);
+        assert_eq!(
+            rd.blocking_recv().unwrap().result.unwrap_err().0,
+            Status::DeadlineExceeded
+        );
+    }
 }

@@ -93,6 +93,13 @@ impl Service {
         }))
     }
 
+    /// Requests being handled now (admitted, reply not yet sent), all sites.
+    pub fn in_flight(&self) -> usize {
+        self.limits
+            .max_inflight
+            .saturating_sub(self.inflight.available_permits())
+    }
+
     /// False once shutdown has begun.
     pub fn is_accepting(&self) -> bool {
         self.accepting.load(Ordering::Acquire)
