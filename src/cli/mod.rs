@@ -2,6 +2,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod models;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "fusionloc",
@@ -19,8 +21,12 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     // Each subcommand module adds its variant here.
+    /// Operate the admin API: upload, list, activate and delete site models.
+    Models(models::ModelsArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    match cli.command {}
+    match cli.command {
+        Command::Models(a) => models::run(a),
+    }
 }

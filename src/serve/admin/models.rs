@@ -1,0 +1,326 @@
+//! Model versions per site: upload, list, describe, activate, delete; site stats.
+
+use axum::body::Bytes;
+use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::Json;
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
+
+use super::error::{ApiError, Problem};
+use super::{AdminState, SiteStats};
+use crate::registry::{validate_site_id, VersionMeta};
+
+/// A site as the registry and the service see it.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct SiteSummary {
+    pub site: String,
+    pub versions: usize,
+    pub active_version: Option<u64>,
+    /// The version the service is serving right now.
+    pub loaded_version: Option<u64>,
+}
+
+/// One stored model version.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct VersionView {
+    pub site: String,
+    pub version: u64,
+    pub sha256: String,
+    pub size: u64,
+    /// Seconds since the Unix epoch.
+    pub uploaded_at: u64,
+    /// Name of the token that uploaded it.
+    pub uploaded_by: String,
+    pub active: bool,
+    /// The model config from the file's metadata.
+    #[schema(value_type = Object)]
+    pub config: serde_json::Value,
+    /// The training summary from the file's metadata.
+    #[schema(value_type = Option<Object>)]
+    pub training: Option<serde_json::Value>,
+}
+
+impl VersionView {
+    fn new(m: VersionMeta, active: Option<u64>) -> Self {
+        Self {
+            active: active == Some(m.version),
+            site: m.site,
+            version: m.version,
+            sha256: m.sha256,
+            size: m.size,
+            uploaded_at: m.uploaded_at,
+            uploaded_by: m.uploaded_by,
+            config: m.config,
+            training: m.training,
+        }
+    }
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct ActivateReply {
+    pub site: String,
+    pub active_version: u64,
+    pub previous_version: Option<u64>,
+}
+
+#[derive(Debug, Deserialize, IntoParams)]
+pub struct UploadParams {
+    /// Activate the new version once stored.
+    #[serde(default)]
+    pub activate: bool,
+    /// Accept a model whose metadata names a different site.
+    #[serde(default)]
+    pub force: bool,
+}
+
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
+) -> Result<T, ApiError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| ApiError::Internal(format!("admin worker failed: {e}")))?
+}
+
+fn check_site(site: &str) -> Result<(), ApiError> {
+    validate_site_id(site).map_err(ApiError::from)
+}
+
+async fn read_upload(req: Request, state: &AdminState) -> Result<Bytes, ApiError> {
+    let limit = state.config.max_upload_bytes;
+    let too_large =
+        || ApiError::PayloadTooLarge(format!("model uploads are limited to {limit} bytes"));
+    let is_multipart = req
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("multipart/form-data"));
+    if is_multipart {
+        let mut mp = Multipart::from_request(req, state)
+            .await
+            .map_err(|e| ApiError::BadRequest(e.body_text()))?;
+        while let Some(field) = mp.next_field().await.map_err(|e| {
+            if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                too_large()
+            } else {
+                ApiError::BadRequest(e.body_text())
+            }
+        })? {
+            if field.name() == Some("model") || field.file_name().is_some() {
+                return field.bytes().await.map_err(|e| {
+                    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                        too_large()
+                    } else {
+                        ApiError::BadRequest(e.body_text())
+                    }
+                });
+            }
+        }
+        Err(ApiError::BadRequest(
+            "multipart upload has no 'model' file field".into(),
+        ))
+    } else {
+        Bytes::from_request(req, state).await.map_err(|e| {
+            if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                too_large()
+            } else {
+                ApiError::BadRequest(e.body_text())
+            }
+        })
+    }
+}
+
+/// Upload a model for a site (raw body or multipart field `model`).
+///
+/// The file is fully validated (parse, config, every tensor, a dummy forward
+/// pass with finite output) before anything is stored.
+#[utoipa::path(post, path = "/v1/sites/{site}/models", tag = "models",
+    params(("site" = String, Path, description = "Site id"), UploadParams),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The model's safetensors file"),
+    responses(
+        (status = 201, description = "Stored", body = VersionView),
+        (status = 401, body = Problem, content_type = "application/problem+json"),
+        (status = 413, body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Not a valid model", body = Problem, content_type = "application/problem+json")),
+    security(("bearer" = [])))]
+pub async fn upload(
+    State(state): State<AdminState>,
+    Path(site): Path<String>,
+    Query(params): Query<UploadParams>,
+    req: Request,
+) -> Result<(StatusCode, Json<VersionView>), ApiError> {
+    let who = state.config.tokens.authorize(req.headers())?;
+    check_site(&site)?;
+    let bytes = read_upload(req, &state).await?;
+    if bytes.is_empty() {
+        return Err(ApiError::InvalidModel("the upload is empty".into()));
+    }
+    let validator = state.validator.clone();
+    let b = bytes.clone();
+    let summary = blocking(move || validator.validate(&b).map_err(ApiError::InvalidModel)).await?;
+    if let Some(model_site) = &summary.site_id {
+        if model_site != &site && !params.force {
+            return Err(ApiError::InvalidModel(format!(
+                "the model was trained for site '{model_site}', not '{site}' (add ?force=true to store it anyway)"
+            )));
+        }
+    }
+    let st = state.clone();
+    let s = site.clone();
+    let meta = blocking(move || {
+        let mut reg = st.registry.lock();
+        Ok(reg.put(&s, &bytes, &who, summary.config, summary.training)?)
+    })
+    .await?;
+    let version = meta.version;
+    if params.activate {
+        activate_version(&state, &site, version).await?;
+    }
+    let active = state.registry.lock().active(&site).map(|m| m.version);
+    Ok((StatusCode::CREATED, Json(VersionView::new(meta, active))))
+}
+
+/// Activates `version` in the service, then records it as the site's active
+/// version. If recording fails, the previous version is put back.
+async fn activate_version(
+    state: &AdminState,
+    site: &str,
+    version: u64,
+) -> Result<ActivateReply, ApiError> {
+    let st = state.clone();
+    let site = site.to_string();
+    blocking(move || {
+        // One activation at a time; the lock also keeps the registry and the
+        // service in step.
+        let mut reg = st.registry.lock();
+        let bytes = reg.read_model(&site, version)?;
+        let previous = reg.active(&site).map(|m| m.version);
+        st.host
+            .install(&site, version, &bytes)
+            .map_err(|e| ApiError::Internal(format!("cannot load version {version}: {e}")))?;
+        if let Err(e) = reg.activate(&site, version) {
+            if let Some(p) = previous {
+                if let Ok(b) = reg.read_model(&site, p) {
+                    if let Err(e2) = st.host.install(&site, p, &b) {
+                        tracing::error!(site = %site, version = p, error = %e2, "could not restore previous model");
+                    }
+                }
+            }
+            return Err(e.into());
+        }
+        Ok(ActivateReply {
+            site,
+            active_version: version,
+            previous_version: previous,
+        })
+    })
+    .await
+}
+
+/// List sites.
+#[utoipa::path(get, path = "/v1/sites", tag = "sites",
+    responses((status = 200, body = Vec<SiteSummary>)))]
+pub async fn list_sites(State(state): State<AdminState>) -> Json<Vec<SiteSummary>> {
+    let reg = state.registry.lock();
+    let sites = reg
+        .sites()
+        .into_iter()
+        .map(|site| SiteSummary {
+            versions: reg.versions(&site).map(|v| v.len()).unwrap_or(0),
+            active_version: reg.active(&site).map(|m| m.version),
+            loaded_version: state.host.loaded_version(&site),
+            site,
+        })
+        .collect();
+    Json(sites)
+}
+
+/// List a site's stored versions, oldest first.
+#[utoipa::path(get, path = "/v1/sites/{site}/models", tag = "models",
+    params(("site" = String, Path, description = "Site id")),
+    responses((status = 200, body = Vec<VersionView>),
+        (status = 404, body = Problem, content_type = "application/problem+json")))]
+pub async fn list_versions(
+    State(state): State<AdminState>,
+    Path(site): Path<String>,
+) -> Result<Json<Vec<VersionView>>, ApiError> {
+    let reg = state.registry.lock();
+    let active = reg.active(&site).map(|m| m.version);
+    Ok(Json(
+        reg.versions(&site)?
+            .into_iter()
+            .map(|m| VersionView::new(m, active))
+            .collect(),
+    ))
+}
+
+/// Describe one version.
+#[utoipa::path(get, path = "/v1/sites/{site}/models/{version}", tag = "models",
+    params(("site" = String, Path, description = "Site id"), ("version" = u64, Path, description = "Version number")),
+    responses((status = 200, body = VersionView),
+        (status = 404, body = Problem, content_type = "application/problem+json")))]
+pub async fn describe(
+    State(state): State<AdminState>,
+    Path((site, version)): Path<(String, u64)>,
+) -> Result<Json<VersionView>, ApiError> {
+    let reg = state.registry.lock();
+    let active = reg.active(&site).map(|m| m.version);
+    Ok(Json(VersionView::new(reg.version(&site, version)?, active)))
+}
+
+/// Activate a version (also how to roll back). Requests in flight finish on
+/// the old model; new batches use the new one.
+#[utoipa::path(post, path = "/v1/sites/{site}/models/{version}/activate", tag = "models",
+    params(("site" = String, Path, description = "Site id"), ("version" = u64, Path, description = "Version number")),
+    responses((status = 200, body = ActivateReply),
+        (status = 401, body = Problem, content_type = "application/problem+json"),
+        (status = 404, body = Problem, content_type = "application/problem+json")),
+    security(("bearer" = [])))]
+pub async fn activate(
+    State(state): State<AdminState>,
+    Path((site, version)): Path<(String, u64)>,
+    headers: HeaderMap,
+) -> Result<Json<ActivateReply>, ApiError> {
+    state.config.tokens.authorize(&headers)?;
+    Ok(Json(activate_version(&state, &site, version).await?))
+}
+
+/// Delete a version; refused (409) for the active one.
+#[utoipa::path(delete, path = "/v1/sites/{site}/models/{version}", tag = "models",
+    params(("site" = String, Path, description = "Site id"), ("version" = u64, Path, description = "Version number")),
+    responses((status = 204, description = "Deleted"),
+        (status = 401, body = Problem, content_type = "application/problem+json"),
+        (status = 404, body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The version is active", body = Problem, content_type = "application/problem+json")),
+    security(("bearer" = [])))]
+pub async fn delete(
+    State(state): State<AdminState>,
+    Path((site, version)): Path<(String, u64)>,
+    headers: HeaderMap,
+) -> Result<StatusCode, ApiError> {
+    state.config.tokens.authorize(&headers)?;
+    let st = state.clone();
+    blocking(move || Ok(st.registry.lock().delete(&site, version)?)).await?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+/// A site's serving statistics: requests, errors by code, latency histogram,
+/// batch sizes, active version.
+#[utoipa::path(get, path = "/v1/sites/{site}/stats", tag = "sites",
+    params(("site" = String, Path, description = "Site id")),
+    responses((status = 200, body = SiteStats),
+        (status = 404, body = Problem, content_type = "application/problem+json")))]
+pub async fn site_stats(
+    State(state): State<AdminState>,
+    Path(site): Path<String>,
+) -> Result<Json<SiteStats>, ApiError> {
+    let known = state.registry.lock().sites().contains(&site);
+    match state.host.site_stats(&site) {
+        Some(s) => Ok(Json(s)),
+        None if known => Ok(Json(SiteStats {
+            loaded_version: state.host.loaded_version(&site),
+            ..Default::default()
+        })),
+        None => Err(ApiError::NotFound(format!("unknown site '{site}'"))),
+    }
+}

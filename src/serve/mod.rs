@@ -1,0 +1,3 @@
+//! The fleet server.
+
+pub mod admin;
