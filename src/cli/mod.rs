@@ -3,6 +3,8 @@
 use clap::{Parser, Subcommand};
 
 mod models;
+pub mod model;
+pub mod predict;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -23,10 +25,16 @@ pub enum Command {
     // Each subcommand module adds its variant here.
     /// Operate the admin API: upload, list, activate and delete site models.
     Models(models::ModelsArgs),
+    /// Create, inspect, import into and benchmark model files.
+    Model(model::ModelArgs),
+    /// Predict a pose from an image and a scan with a model file.
+    Predict(predict::PredictArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Models(a) => models::run(a),
+        Command::Model(a) => model::run(a),
+        Command::Predict(a) => predict::run(a),
     }
 }
