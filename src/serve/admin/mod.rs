@@ -193,3 +193,20 @@ pub fn router(state: AdminState) -> Router {
         .layer(DefaultBodyLimit::max(limit))
         .with_state(state)
 }
+
+/// The validator the server uses: the model code's full check on the CPU.
+#[derive(Debug, Clone, Default)]
+pub struct ModelFileValidator;
+
+impl ModelValidator for ModelFileValidator {
+    fn validate(&self, bytes: &[u8]) -> Result<ModelSummary, String> {
+        let predictor = crate::model::validate_model_bytes(bytes, &candle_core::Device::Cpu)
+            .map_err(|e| e.to_string())?;
+        let cfg = predictor.config();
+        Ok(ModelSummary {
+            config: serde_json::to_value(cfg).map_err(|e| e.to_string())?,
+            training: cfg.training.clone(),
+            site_id: cfg.site_id.clone(),
+        })
+    }
+}
