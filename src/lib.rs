@@ -9,4 +9,5 @@ pub mod data;
 pub mod model;
 pub mod registry;
 pub mod sensor;
+pub mod serve;
 pub mod sim;
