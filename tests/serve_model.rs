@@ -181,34 +181,8 @@ async fn fusionloc_serve_binary_answers_like_fusionloc_predict_and_stops_on_sigi
                     "--server-id",
                     "bin-test",
                 ])
-                .args([
-                    "--registry",
-                    dir.path().join("no-registry").to_str().unwrap(),
-                ])
-                .env("FUSIONLOC_LOG", "warn")
-                .stderr(std::process::Stdio::piped())
-                .spawn()
-                .unwrap(),
-        );
-        // A missing registry folder is an error: the server must refuse to start.
-        let status = child.0.wait().unwrap();
-        assert!(!status.success());
-
-        let mut child = Child(
-            std::process::Command::new(env!("CARGO_BIN_EXE_fusionloc"))
-                .args([
-                    "serve",
-                    "--zenoh-listen",
-                    &endpoint,
-                    "--stats-interval",
-                    "0",
-                ])
-                .args([
-                    "--model",
-                    &format!("cafe={}", model.display()),
-                    "--server-id",
-                    "bin-test",
-                ])
+                .args(["--no-admin", "--registry"])
+                .arg(dir.path().join("registry"))
                 .env("FUSIONLOC_LOG", "warn")
                 .spawn()
                 .unwrap(),

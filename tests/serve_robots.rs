@@ -65,6 +65,8 @@ fn fleet_report_matches_local_predictions() {
                 "--model",
             ])
             .arg(format!("set01={}", model.display()))
+            .args(["--no-admin", "--registry"])
+            .arg(dir.path().join("registry"))
             .stderr(Stdio::null())
             .spawn()
             .unwrap(),

@@ -519,7 +519,11 @@ async fn graceful_shutdown_answers_what_it_accepted() {
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
         let service = srv.service().clone();
-        let stopping = tokio::spawn(srv.server.shutdown(T));
+        let server = Arc::new(srv.server);
+        let stopping = {
+            let server = server.clone();
+            tokio::spawn(async move { server.shutdown(T).await })
+        };
         while service.is_accepting() {
             tokio::time::sleep(Duration::from_millis(5)).await;
         }

@@ -4,6 +4,7 @@ use clap::{Parser, Subcommand};
 
 mod data;
 pub mod model;
+mod models;
 pub mod predict;
 mod robots;
 pub mod serve;
@@ -26,6 +27,8 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     // Each subcommand module adds its variant here.
+    /// Operate the admin API: upload, list, activate and delete site models.
+    Models(models::ModelsArgs),
     /// Create, inspect, import into and benchmark model files.
     Model(model::ModelArgs),
     /// Predict a pose from an image and a scan with a model file.
@@ -42,6 +45,7 @@ pub enum Command {
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Models(a) => models::run(a),
         Command::Model(a) => model::run(a),
         Command::Predict(a) => predict::run(a),
         Command::Serve(a) => serve::run(a),

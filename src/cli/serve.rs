@@ -3,7 +3,9 @@
 use anyhow::{bail, Context};
 use clap::Args;
 use fusionloc::registry::Registry;
+use fusionloc::serve::admin;
 use fusionloc::serve::endpoint::server_zenoh_config;
+use fusionloc::serve::host::ServiceHost;
 use fusionloc::serve::{
     ActiveModel, ModelLoader, PredictorLoader, ServeConfig, Server, ServerOptions, Service,
 };
@@ -23,10 +25,19 @@ pub struct ServeArgs {
     /// Zenoh router (or peer) to join (repeatable).
     #[arg(long = "zenoh-connect")]
     pub zenoh_connect: Vec<String>,
-    /// Durable model registry folder: every site in it is served with its
-    /// active version.
+    /// Durable model registry folder (created if missing; default
+    /// var/registry): every site in it is served with its active version.
     #[arg(long)]
     pub registry: Option<PathBuf>,
+    /// Address of the admin REST API (default 127.0.0.1:8080; port 0 picks one).
+    #[arg(long)]
+    pub admin_listen: Option<String>,
+    /// Run without the admin API.
+    #[arg(long, conflicts_with = "admin_listen")]
+    pub no_admin: bool,
+    /// Bearer token for the admin API's mutating endpoints (name `env`).
+    #[arg(long, env = "FUSIONLOC_ADMIN_TOKEN", hide_env_values = true)]
+    pub admin_token: Option<String>,
     /// Serve a model file directly for a site, `SITE=PATH` (repeatable);
     /// overrides the registry's active version for that site.
     #[arg(long = "model", value_name = "SITE=PATH")]
@@ -84,6 +95,18 @@ fn config_from(a: &ServeArgs) -> anyhow::Result<ServeConfig> {
     if let Some(r) = &a.registry {
         cfg.registry = r.clone();
     }
+    if let Some(l) = &a.admin_listen {
+        cfg.admin.listen = l.clone();
+    }
+    if a.no_admin {
+        cfg.admin.listen.clear();
+    }
+    if let Some(t) = &a.admin_token {
+        cfg.admin.tokens.push(fusionloc::serve::admin::Token {
+            name: "env".into(),
+            token: t.clone(),
+        });
+    }
     if a.only_own_sites {
         cfg.zenoh.answer_unknown_sites = false;
     }
@@ -136,19 +159,19 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
     for name in cfg.sites.keys() {
         service.add_site(name, Some(cfg.batching_for(name)))?;
     }
-    if cfg.registry.exists() {
-        let registry = Registry::open(&cfg.registry)
-            .with_context(|| format!("opening registry {}", cfg.registry.display()))?;
-        for p in registry.problems() {
-            tracing::error!(site = %p.site, version = ?p.version, detail = %p.detail, "registry problem");
-        }
-        let failures =
-            service.load_from_store(&registry, &loader, &|s: &str| cfg.batching_for(s))?;
-        for (site, e) in failures {
-            tracing::error!(site = %site, error = %e, "site served without a model");
-        }
-    } else if a.registry.is_some() {
-        bail!("registry folder {} does not exist", cfg.registry.display());
+    let registry = Registry::open(&cfg.registry)
+        .with_context(|| format!("opening registry {}", cfg.registry.display()))?;
+    for p in registry.problems() {
+        tracing::error!(site = %p.site, version = ?p.version, detail = %p.detail, "registry problem");
+    }
+    let batching = cfg.clone();
+    let host = Arc::new(ServiceHost::new(
+        service.clone(),
+        Arc::new(loader.clone()),
+        Box::new(move |s: &str| batching.batching_for(s)),
+    ));
+    for (site, e) in admin::load_active_models(&registry, host.as_ref()) {
+        tracing::error!(site = %site, error = %e, "site served without a model");
     }
     for spec in &a.models {
         let (site, path) = spec
@@ -163,7 +186,8 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
         let s = service.add_site(site, Some(cfg.batching_for(site)))?;
         s.activate(ActiveModel::new(version, backend));
     }
-    if service.site_names().is_empty() {
+    let admin_enabled = !cfg.admin.listen.is_empty();
+    if service.site_names().is_empty() && !admin_enabled {
         bail!("no site to serve: give --registry with sites, --model SITE=PATH or --site SITE");
     }
     let zcfg = server_zenoh_config(&cfg.zenoh, &cfg.limits)?;
@@ -171,7 +195,15 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
         server_id: cfg.server_id.clone(),
         only_own_sites: !cfg.zenoh.answer_unknown_sites,
     };
-    let server = Server::start_with(service.clone(), zcfg, opts).await?;
+    let server = Arc::new(Server::start_with(service.clone(), zcfg, opts).await?);
+    host.attach_server(server.clone(), tokio::runtime::Handle::current());
+    let (admin_stop, admin_task) = if admin_enabled {
+        let (stop, task) = start_admin(&cfg, registry, host.clone()).await?;
+        (Some(stop), Some(task))
+    } else {
+        drop(registry);
+        (None, None)
+    };
     for s in service.site_names() {
         let site = service.site(&s).context("site vanished")?;
         let b = site.batch_config();
@@ -211,6 +243,12 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
     wait_for_signal().await;
     eprintln!("fusionloc serve: stopping, answering accepted requests...");
     stats_task.abort();
+    if let Some(stop) = admin_stop {
+        let _ = stop.send(());
+    }
+    if let Some(t) = admin_task {
+        let _ = t.await;
+    }
     let drained = server.shutdown(Duration::from_secs(a.drain_timeout)).await;
     log_stats(&service);
     if !drained {
@@ -220,6 +258,52 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
         );
     }
     Ok(())
+}
+
+/// Binds the admin API (refusing a non-loopback address without a token) and
+/// serves it until the returned sender fires.
+async fn start_admin(
+    cfg: &ServeConfig,
+    registry: Registry,
+    host: Arc<ServiceHost>,
+) -> anyhow::Result<(
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<()>,
+)> {
+    let tokens = admin::Tokens::new(&cfg.admin.tokens)?;
+    let addr: std::net::SocketAddr = tokio::net::lookup_host(&cfg.admin.listen)
+        .await
+        .with_context(|| format!("admin address {}", cfg.admin.listen))?
+        .next()
+        .with_context(|| format!("admin address {} resolves to nothing", cfg.admin.listen))?;
+    tokens.check_bind(addr)?;
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .with_context(|| format!("binding the admin API to {addr}"))?;
+    let bound = listener.local_addr()?;
+    let state = admin::AdminState::new(
+        registry,
+        host,
+        Arc::new(admin::ModelFileValidator),
+        admin::AdminConfig {
+            max_upload_bytes: cfg.admin.max_upload_bytes,
+            tokens,
+        },
+    );
+    let app = admin::router(state);
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let task = tokio::spawn(async move {
+        let r = axum::serve(listener, app)
+            .with_graceful_shutdown(async {
+                let _ = rx.await;
+            })
+            .await;
+        if let Err(e) = r {
+            tracing::error!(error = %e, "admin API stopped");
+        }
+    });
+    eprintln!("fusionloc serve: admin API on http://{bound}");
+    Ok((tx, task))
 }
 
 fn log_stats(service: &Arc<Service>) {

@@ -125,7 +125,30 @@ pub struct SiteSettings {
     pub batching: Option<BatchConfig>,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// The operator REST admin API (docs/API.md).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AdminSettings {
+    /// Address of the admin API; empty string: no admin API.
+    pub listen: String,
+    /// Largest model upload, bytes.
+    pub max_upload_bytes: usize,
+    /// Bearer tokens for the mutating endpoints (`[[admin.tokens]]` with
+    /// `name` and `token`); `FUSIONLOC_ADMIN_TOKEN` adds one named `env`.
+    pub tokens: Vec<super::admin::Token>,
+}
+
+impl Default for AdminSettings {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:8080".into(),
+            max_upload_bytes: 512 * 1024 * 1024,
+            tokens: vec![],
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ServeConfig {
     /// Name of the liveliness token `fusionloc/@server/<server_id>`;
@@ -143,6 +166,7 @@ pub struct ServeConfig {
     /// then), with optional per-site settings. Sites found in the registry are
     /// served too.
     pub sites: BTreeMap<String, SiteSettings>,
+    pub admin: AdminSettings,
 }
 
 impl Default for ServeConfig {
@@ -155,6 +179,7 @@ impl Default for ServeConfig {
             limits: Limits::default(),
             batching: BatchConfig::default(),
             sites: BTreeMap::new(),
+            admin: AdminSettings::default(),
         }
     }
 }
@@ -241,6 +266,9 @@ mod tests {
             max_batch_size = 4
             [sites.cafe]
             batching = { max_batch_size = 1 }
+            [admin]
+            listen = "127.0.0.1:9090"
+            tokens = [{ name = "ops", token = "s3cret" }]
             "#,
         )
         .unwrap();
@@ -249,6 +277,9 @@ mod tests {
         assert_eq!(cfg.batching.queue_capacity, 64);
         assert_eq!(cfg.batching_for("cafe").max_batch_size, 1);
         assert_eq!(cfg.batching_for("other").max_batch_size, 4);
+        assert_eq!(cfg.admin.listen, "127.0.0.1:9090");
+        assert_eq!(cfg.admin.tokens[0].name, "ops");
+        assert!(!format!("{cfg:?}").contains("s3cret"));
         assert!(toml::from_str::<ServeConfig>("nope = 1").is_err());
         let mut bad = cfg.clone();
         bad.batching.max_batch_size = 0;

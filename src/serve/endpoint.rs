@@ -88,7 +88,7 @@ pub struct Server {
     server_id: String,
     only_own_sites: bool,
     runtime: tokio::runtime::Handle,
-    token: Option<LivelinessToken>,
+    token: parking_lot::Mutex<Option<LivelinessToken>>,
     /// Key expression prefix (`*` or a site id) -> its declarations.
     declared: tokio::sync::Mutex<BTreeMap<String, Declarations>>,
 }
@@ -125,7 +125,7 @@ impl Server {
             server_id,
             only_own_sites: opts.only_own_sites,
             runtime: tokio::runtime::Handle::current(),
-            token: None,
+            token: parking_lot::Mutex::new(None),
             declared: tokio::sync::Mutex::new(BTreeMap::new()),
         };
         if server.only_own_sites {
@@ -142,10 +142,8 @@ impl Server {
             .await
             .map_err(zerr)?;
         tracing::info!(server_id = %server.server_id, zid = %server.session.zid(), sites = ?service.site_names(), only_own_sites = server.only_own_sites, "serving");
-        Ok(Self {
-            token: Some(token),
-            ..server
-        })
+        *server.token.lock() = Some(token);
+        Ok(server)
     }
 
     /// With `only_own_sites`, starts listening for a site added to the
@@ -211,8 +209,9 @@ impl Server {
     /// Graceful shutdown: withdraws the liveliness token, answers every
     /// accepted request (new ones get SHUTTING_DOWN) for at most `timeout`,
     /// then closes the session. Returns whether every request was answered.
-    pub async fn shutdown(mut self, timeout: Duration) -> bool {
-        if let Some(t) = self.token.take() {
+    pub async fn shutdown(&self, timeout: Duration) -> bool {
+        let token = self.token.lock().take();
+        if let Some(t) = token {
             if let Err(e) = t.undeclare().await {
                 tracing::warn!(error = %e, "cannot withdraw liveliness token");
             }

@@ -7,10 +7,12 @@
 //! decoding, preprocessing on a thread pool) -> [`site::Site`] queue ->
 //! [`batcher`] -> [`backend::PoseBackend::infer`].
 
+pub mod admin;
 pub mod backend;
 pub(crate) mod batcher;
 pub mod config;
 pub mod endpoint;
+pub mod host;
 pub mod keys;
 pub mod predictor;
 pub mod service;
