@@ -156,6 +156,47 @@ async fn upload_activate_and_hot_swap_through_the_admin_api() {
             .await
             .unwrap();
 
+        // Hot swap under load: robots keep sending while versions change.
+        let frames = vec![(0..3u32)
+            .map(|k| fusionloc::client::fleet::FleetFrame {
+                image: std::sync::Arc::new(png(40, 40, k as u8)),
+                format: ImageFormat::Png,
+                scan: std::sync::Arc::new(scan(k)),
+                truth: None,
+            })
+            .collect::<Vec<_>>()];
+        let cfg = fusionloc::client::fleet::FleetConfig {
+            endpoints: vec![endpoint.clone()],
+            site: "cafe".into(),
+            robot_prefix: "load-".into(),
+            count: 4,
+            rate_hz: 20.0,
+            duration: Duration::from_secs(3),
+            timeout: Duration::from_secs(30),
+            options: Default::default(),
+        };
+        let fleet =
+            tokio::spawn(async move { fusionloc::client::fleet::run_fleet(&cfg, &frames).await });
+        for seed in [4, 5, 6] {
+            let r = http
+                .post(format!("{url}/v1/sites/cafe/models?activate=true"))
+                .bearer_auth("t0ken")
+                .body(model(seed))
+                .send()
+                .await
+                .unwrap();
+            assert!(r.status().is_success());
+            tokio::time::sleep(Duration::from_millis(300)).await;
+        }
+        let rep = fleet.await.unwrap().unwrap();
+        assert!(rep.requests > 0);
+        assert!(
+            rep.errors.is_empty(),
+            "failed during hot swap: {:?}",
+            rep.errors
+        );
+        assert_eq!(rep.ok, rep.requests);
+
         let pid = child.0.id().to_string();
         assert!(std::process::Command::new("kill")
             .args(["-INT", &pid])
