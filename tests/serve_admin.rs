@@ -78,8 +78,9 @@ async fn upload_activate_and_hot_swap_through_the_admin_api() {
             .unwrap_err();
         assert_eq!(e.status(), Some(fusionloc::proto::Status::NoActiveModel));
 
-        // Without the token: refused.
-        let r = http
+        // Without the token: refused. (Its own client: the server answers 401
+        // without reading the body and drops that connection.)
+        let r = reqwest::Client::new()
             .post(format!("{url}/v1/sites/cafe/models?activate=true"))
             .body(model(1))
             .send()

@@ -15,7 +15,7 @@ use std::time::Duration;
 
 #[derive(Debug, Args)]
 pub struct ServeArgs {
-    /// TOML config (see docs/PROTOCOL.md and `ServeConfig`); flags override it.
+    /// TOML config (docs/PROTOCOL.md, "Server configuration"); flags override it.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Zenoh endpoint to listen on (repeatable). Default tcp/127.0.0.1:7447,

@@ -288,4 +288,19 @@ mod tests {
         bad.sites.insert("a/b".into(), SiteSettings::default());
         assert!(bad.validate().is_err());
     }
+
+    #[test]
+    fn the_sample_in_protocol_md_parses() {
+        let doc = include_str!("../../docs/PROTOCOL.md");
+        let sample = doc
+            .rsplit("```toml\n")
+            .next()
+            .and_then(|t| t.split("```").next())
+            .unwrap();
+        let cfg: ServeConfig = toml::from_str(sample).unwrap();
+        cfg.validate().unwrap();
+        assert_eq!(cfg.server_id.as_deref(), Some("fleet-a"));
+        assert_eq!(cfg.batching_for("cafe").max_batch_size, 4);
+        assert_eq!(cfg.admin.tokens.len(), 1);
+    }
 }
