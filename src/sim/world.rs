@@ -218,7 +218,9 @@ impl Shape {
                     t_out,
                     nx: hx * inv,
                     ny: hy * inv,
-                    u: hy.atan2(hx) * r,
+                    // Along-surface coordinate: the local y of the hit (cheaper
+                    // than the arc length and fine for texturing thin legs).
+                    u: hy + if hx < 0.0 { 2.0 * r } else { 0.0 },
                 })
             }
         }
@@ -355,6 +357,8 @@ pub struct Grid {
     pub ny: usize,
     starts: Vec<u32>,
     items: Vec<u32>,
+    /// Height range `(zmin, zmax)` covered by each cell's prisms.
+    zrange: Vec<[f32; 2]>,
 }
 
 impl Grid {
@@ -388,9 +392,16 @@ impl Grid {
         }
         let mut starts = Vec::with_capacity(nx * ny + 1);
         let mut items = Vec::new();
+        let mut zrange = Vec::with_capacity(nx * ny);
         for l in &lists {
             starts.push(items.len() as u32);
             items.extend_from_slice(l);
+            let mut zr = [f32::INFINITY, f32::NEG_INFINITY];
+            for &i in l {
+                zr[0] = zr[0].min(prisms[i as usize].z0);
+                zr[1] = zr[1].max(prisms[i as usize].z1);
+            }
+            zrange.push(zr);
         }
         starts.push(items.len() as u32);
         Self {
@@ -401,6 +412,7 @@ impl Grid {
             ny,
             starts,
             items,
+            zrange,
         }
     }
 
@@ -459,8 +471,19 @@ impl Grid {
         };
         let mut best: Option<Hit> = None;
         let mut best_t = t_max;
+        let mut t_enter = t0;
         loop {
-            for &i in self.cell_items(ix, iy) {
+            let t_exit = t_next_x.min(t_next_y);
+            // Skip cells whose prisms lie entirely above or below the ray there.
+            let za = o[2] + d[2] * t_enter;
+            let zb = o[2] + d[2] * t_exit.min(t1);
+            let zr = self.zrange[iy * self.nx + ix];
+            let skip = za.min(zb) > zr[1] || za.max(zb) < zr[0];
+            for &i in if skip {
+                &[][..]
+            } else {
+                self.cell_items(ix, iy)
+            } {
                 let p = &prisms[i as usize];
                 if let Some(h) = intersect_prism_before(p, o, d, best_t) {
                     if h.t < best_t {
@@ -469,10 +492,10 @@ impl Grid {
                     }
                 }
             }
-            let t_exit = t_next_x.min(t_next_y);
             if best_t <= t_exit || t_exit > t1 {
                 break;
             }
+            t_enter = t_exit;
             if t_next_x < t_next_y {
                 let n = ix as i64 + step_x;
                 if n < 0 || n >= self.nx as i64 {
