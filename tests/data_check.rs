@@ -134,3 +134,38 @@ fn broken_datasets_are_reported_not_panicked_on() {
     assert_eq!(r.sequences[1].counts.missing_scans, 4, "{r}");
     assert!(r.errors.iter().any(|e| e.contains("seq-77")), "{r}");
 }
+
+#[test]
+fn csv_scans_and_decimal_second_stamps_are_accepted() {
+    let d = tempfile::tempdir().unwrap();
+    make(d.path());
+    let seq = d.path().join("sequences/seq-01");
+    // Rewrite the sequence with seconds stamps and CSV scans, as a recording might come in.
+    let (rows, _) = fusionloc::data::format::read_poses(&seq.join("poses.csv")).unwrap();
+    let mut csv = String::from("stamp,x,y,z,qx,qy,qz,qw\n");
+    for r in &rows {
+        let ns = r.stamp_ns;
+        let secs = format!("{}.{:09}", ns / 1_000_000_000, ns % 1_000_000_000);
+        csv.push_str(&format!(
+            "{secs},{},{},{},{},{},{},{}\n",
+            r.x, r.y, r.z, r.q[0], r.q[1], r.q[2], r.q[3]
+        ));
+        let bin = seq.join(format!("scans/{ns}.scan"));
+        let scan = fusionloc::sensor::LaserScan::read_file(&bin).unwrap();
+        std::fs::remove_file(&bin).unwrap();
+        // Scan stamped 20 ms late: inside the 50 ms tolerance.
+        std::fs::write(
+            seq.join(format!("scans/{}.csv", ns + 20_000_000)),
+            scan.to_csv(),
+        )
+        .unwrap();
+    }
+    std::fs::write(seq.join("poses.csv"), csv).unwrap();
+    let r = check(d.path(), &CheckOptions::default());
+    assert!(r.is_ok(), "{r}");
+    let ds = Dataset::open(d.path()).unwrap();
+    let s = ds.sequence("seq-01").unwrap();
+    assert_eq!(s.samples.len(), 4);
+    assert!(s.samples[0].scan.extension().unwrap() == "csv");
+    assert_eq!(s.samples[0].stamp_ns, rows[0].stamp_ns);
+}
