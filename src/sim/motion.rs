@@ -38,6 +38,8 @@ pub struct Driver {
     collision: Arc<NavGrid>,
     stops: Vec<Stop>,
     home: [f32; 2],
+    /// Centroid of the stops: what the robot faces while waiting at home.
+    home_face: [f32; 2],
     speed: [f64; 2],
     dwell: [f64; 2],
     per_trip: [usize; 2],
@@ -58,11 +60,17 @@ impl Driver {
     /// Starts at the site's home with a random heading.
     pub fn new(site: &Site, rng: &mut ChaCha8Rng) -> Self {
         let r = &site.spec.route;
+        let n = site.stops.len().max(1) as f32;
+        let home_face = [
+            site.stops.iter().map(|s| s.at[0]).sum::<f32>() / n,
+            site.stops.iter().map(|s| s.at[1]).sum::<f32>() / n,
+        ];
         Self {
             nav: site.nav.clone(),
             collision: site.collision.clone(),
             stops: site.stops.clone(),
             home: site.home,
+            home_face,
             speed: r.speed,
             dwell: r.dwell_s,
             per_trip: r.tables_per_trip,
@@ -97,9 +105,10 @@ impl Driver {
                 self.last_stop = Some(k);
                 self.trip.push_back(self.stops[k]);
             }
+            // Back home, waiting with the camera towards the dining area.
             self.trip.push_back(Stop {
                 at: self.home,
-                face: None,
+                face: Some(self.home_face),
             });
         }
         while let Some(goal) = self.trip.pop_front() {
@@ -108,7 +117,7 @@ impl Driver {
                 self.path = p.into();
                 self.cruise = rng.random_range(self.speed[0]..=self.speed[1]);
                 self.phase = Phase::Drive;
-                // The dwell after arriving is decided now, deterministically.
+                // Kept at the front: on arrival it says what to face.
                 self.trip.push_front(goal);
                 return;
             }
