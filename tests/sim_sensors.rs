@@ -195,3 +195,28 @@ fn builtin_sites_and_example_file_load() {
     std::fs::write(&bad, "name = \"x\"\nwalls = 3\n").unwrap();
     assert!(Site::from_toml(&bad).is_err());
 }
+
+#[test]
+fn unreasonable_site_descriptions_are_rejected() {
+    let ok = SiteSpec::rect_room("r", 6.0, 4.0, 3);
+    assert!(Site::from_spec(ok.clone()).is_ok());
+    let mut s = ok.clone();
+    s.walls[0].to = [5000.0, 0.0];
+    assert!(Site::from_spec(s).is_err(), "huge floor plan");
+    let mut s = ok.clone();
+    s.route.home = [f64::NAN, 1.0];
+    assert!(Site::from_spec(s).is_err(), "NaN");
+    let mut s = ok.clone();
+    s.route.home = [5.95, 3.95];
+    s.route.stops.clear();
+    assert!(Site::from_spec(s).is_err(), "home in a wall and no stops");
+    let mut s = ok.clone();
+    s.sequences[0].split = "test".into();
+    assert!(Site::from_spec(s).is_err(), "bad split");
+    let mut s = ok;
+    s.sequences[0].name = "../x".into();
+    assert!(
+        Site::from_spec(s).is_err(),
+        "sequence names are folder names"
+    );
+}

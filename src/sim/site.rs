@@ -455,13 +455,93 @@ fn validate(spec: &SiteSpec) -> Result<(), SimError> {
         coords.extend_from_slice(&[w.from[0], w.from[1], w.to[0], w.to[1], w.thickness]);
     }
     for t in &spec.tables {
-        coords.extend_from_slice(&[t.at[0], t.at[1], t.yaw_deg]);
+        coords.extend_from_slice(&[t.at[0], t.at[1], t.yaw_deg, t.height]);
         if t.size.is_none() && t.radius.is_none() {
             return bad(format!("table at {:?} needs size or radius", t.at));
         }
+        if t.chairs > 32 {
+            return bad(format!(
+                "table at {:?}: {} chairs, at most 32",
+                t.at, t.chairs
+            ));
+        }
+        coords.extend(t.size.iter().flatten().chain(t.radius.iter()));
     }
-    if coords.iter().any(|c| !c.is_finite() || c.abs() > 1.0e4) {
-        return bad("coordinates must be finite metres within 10 km".into());
+    let ats = spec
+        .chairs
+        .iter()
+        .map(|c| c.at)
+        .chain(spec.pillars.iter().map(|p| p.at))
+        .chain(spec.counters.iter().map(|c| c.at))
+        .chain(spec.doors.iter().map(|d| d.at))
+        .chain(spec.posters.iter().chain(&spec.signs).map(|p| p.at))
+        .chain(spec.plants.iter().map(|p| p.at))
+        .chain(spec.boxes.iter().map(|b| b.at))
+        .chain(spec.route.stops.iter().copied())
+        .chain(spec.tables.iter().map(|t| t.at))
+        .chain(std::iter::once(spec.route.home))
+        .collect::<Vec<_>>();
+    for a in &ats {
+        coords.extend_from_slice(a);
+    }
+    for c in &spec.counters {
+        coords.extend_from_slice(&[c.size[0], c.size[1], c.yaw_deg, c.height]);
+    }
+    for b in &spec.boxes {
+        coords.extend_from_slice(&[b.size[0], b.size[1], b.yaw_deg, b.z[0], b.z[1]]);
+    }
+    if coords.iter().any(|c| !c.is_finite()) {
+        return bad("coordinates and sizes must be finite numbers".into());
+    }
+    // Keep the grids (0.1 m navigation cells) to a sane size.
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for w in &spec.walls {
+        for p in [w.from, w.to] {
+            for k in 0..2 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+    }
+    if hi[0] - lo[0] > 400.0 || hi[1] - lo[1] > 400.0 {
+        return bad("the walls span more than 400 m".into());
+    }
+    if let Some(a) = ats
+        .iter()
+        .find(|a| (0..2).any(|k| a[k] < lo[k] - 10.0 || a[k] > hi[k] + 10.0))
+    {
+        return bad(format!("object at {a:?} is far outside the walls"));
+    }
+    let sizes = spec
+        .tables
+        .iter()
+        .flat_map(|t| t.size.iter().flatten().copied().chain(t.radius))
+        .chain(spec.counters.iter().flat_map(|c| c.size))
+        .chain(spec.boxes.iter().flat_map(|b| b.size))
+        .chain(
+            spec.pillars
+                .iter()
+                .flat_map(|p| p.size.iter().flatten().copied().chain(p.radius)),
+        )
+        .chain(spec.plants.iter().map(|p| p.radius))
+        .chain(spec.walls.iter().map(|w| w.thickness))
+        .chain(
+            spec.posters
+                .iter()
+                .chain(&spec.signs)
+                .flat_map(|p| p.size.into_iter().flatten()),
+        )
+        .chain(spec.doors.iter().flat_map(|d| [d.width, d.height]));
+    for s in sizes {
+        if !(s > 0.0 && s <= 50.0) {
+            return bad(format!("size {s} m must be in (0, 50]"));
+        }
+    }
+    if let Some(s) = spec.sequences.iter().find(|s| s.samples > 1_000_000) {
+        return bad(format!(
+            "sequence {}: {} samples, at most 1,000,000",
+            s.name, s.samples
+        ));
     }
     Ok(())
 }
