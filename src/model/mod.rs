@@ -5,6 +5,7 @@ pub mod attention;
 pub mod backbone;
 pub mod config;
 pub mod error;
+pub mod fast;
 pub mod fusion;
 pub mod heads;
 pub mod io;
@@ -15,6 +16,7 @@ pub mod pointnet;
 pub mod predictor;
 pub mod preprocess;
 pub mod spec;
+pub mod validate;
 
 pub use config::{Backbone, ModelConfig, Norm, PoseStats, SaConfig, Variant};
 pub use error::ModelError;
@@ -29,3 +31,4 @@ pub use spec::{
     build_model, expected_tensors, init_varmap, named_trainable_vars, parameter_count,
     trainable_vars,
 };
+pub use validate::validate_model_bytes;
