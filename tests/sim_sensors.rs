@@ -220,3 +220,72 @@ fn unreasonable_site_descriptions_are_rejected() {
         "sequence names are folder names"
     );
 }
+
+#[test]
+fn grid_accelerated_ray_casting_matches_brute_force() {
+    use fusionloc::sim::world::intersect_prism;
+    use rand::{Rng, SeedableRng};
+    let site = Site::builtin("set01").unwrap();
+    let w = &site.world;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+    let mut checked = 0;
+    for _ in 0..4000 {
+        let o = [
+            rng.random_range(0.3f32..13.7),
+            rng.random_range(0.3f32..9.7),
+            rng.random_range(0.05f32..2.7),
+        ];
+        let a: f32 = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+        let e: f32 = rng.random_range(-1.2..1.2);
+        let d = [a.cos() * e.cos(), a.sin() * e.cos(), e.sin()];
+        // Skip origins inside an object (those rays ignore it by design).
+        if w.prisms
+            .iter()
+            .any(|p| p.shape.contains(o[0], o[1], 0.0) && o[2] >= p.z0 && o[2] <= p.z1)
+        {
+            continue;
+        }
+        let mut best = if d[2] < 0.0 {
+            -o[2] / d[2]
+        } else if d[2] > 0.0 {
+            (w.ceiling_height - o[2]) / d[2]
+        } else {
+            200.0
+        };
+        for p in &w.prisms {
+            if let Some(h) = intersect_prism(p, o, d) {
+                best = best.min(h.t);
+            }
+        }
+        let got = w.trace(o, d).t;
+        assert!(
+            (got - best).abs() < 1e-4,
+            "ray {o:?} {d:?}: grid {got}, brute force {best}"
+        );
+        checked += 1;
+    }
+    assert!(checked > 3000);
+    // The LiDAR plane's own grid agrees with brute force too.
+    for k in 0..360 {
+        let a = (k as f32).to_radians();
+        let (x, y) = (7.0f32, 6.6f32);
+        let lidar = w.trace_2d(x, y, a.cos(), a.sin(), 12.0).map(|h| h.0);
+        let mut best = f32::INFINITY;
+        for p in w
+            .prisms
+            .iter()
+            .filter(|p| p.z0 <= w.lidar_height && p.z1 >= w.lidar_height)
+        {
+            if let Some(h) = p.shape.intersect(x, y, a.cos(), a.sin()) {
+                if h.t_in >= 0.0 {
+                    best = best.min(h.t_in);
+                }
+            }
+        }
+        let want = (best <= 12.0).then_some(best);
+        match (lidar, want) {
+            (Some(g), Some(b)) => assert!((g - b).abs() < 1e-4, "beam {k}: {g} vs {b}"),
+            (g, b) => assert_eq!(g, b, "beam {k}"),
+        }
+    }
+}
