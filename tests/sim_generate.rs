@@ -48,6 +48,14 @@ fn same_seed_gives_identical_bytes() {
     );
     assert_eq!(fa, fb);
     assert_ne!(fa, fc, "another seed gives another dataset");
+    // An existing dataset is not silently mixed with a new one.
+    assert!(sim::generate(&site, &opts(8), a.path(), &|_| {}).is_err());
+    let over = GenerateOptions {
+        overwrite: true,
+        ..opts(8)
+    };
+    sim::generate(&site, &over, a.path(), &|_| {}).unwrap();
+    assert_eq!(files(a.path()), fc);
 }
 
 #[test]

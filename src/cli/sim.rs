@@ -53,6 +53,9 @@ pub enum SimCommand {
         /// Output dataset folder.
         #[arg(long)]
         out: PathBuf,
+        /// Replace a dataset already in the output folder.
+        #[arg(long)]
+        overwrite: bool,
     },
     /// Draw the floor plan with trajectories and a strip of sample frames (PNG).
     Preview {
@@ -83,9 +86,16 @@ pub enum SimCommand {
 
 pub fn run(args: SimArgs) -> anyhow::Result<()> {
     match args.command {
-        SimCommand::Generate { site, out } => {
+        SimCommand::Generate {
+            site,
+            out,
+            overwrite,
+        } => {
             let s = Site::load(&site.site)?;
-            let opts = site.options();
+            let opts = GenerateOptions {
+                overwrite,
+                ..site.options()
+            };
             let planned = sim::plan(&s, &opts)?;
             let total: usize = planned.iter().map(|p| p.samples.len()).sum();
             let pb = indicatif::ProgressBar::new(total as u64);

@@ -31,6 +31,9 @@ pub struct GenerateOptions {
     pub camera_noise: CameraNoise,
     pub lidar_noise: LidarNoise,
     pub jpeg_quality: u8,
+    /// Replace an existing dataset in the output folder (its `sequences/`,
+    /// `site.toml` and `splits.toml`); otherwise such a folder is an error.
+    pub overwrite: bool,
 }
 
 impl Default for GenerateOptions {
@@ -44,6 +47,7 @@ impl Default for GenerateOptions {
             camera_noise: CameraNoise::default(),
             lidar_noise: LidarNoise::default(),
             jpeg_quality: 90,
+            overwrite: false,
         }
     }
 }
@@ -229,6 +233,19 @@ pub fn generate_planned(
     let mut sim = Simulator::with_sensors(site.clone(), opts.camera.clone(), opts.lidar.clone());
     sim.camera_noise = opts.camera_noise.clone();
     sim.lidar_noise = opts.lidar_noise.clone();
+    let seq_dir = out.join(crate::data::format::SEQUENCES_DIR);
+    if seq_dir.exists() {
+        if !opts.overwrite {
+            return Err(SimError::Options(format!(
+                "{} already holds a dataset; choose another folder or overwrite it",
+                out.display()
+            )));
+        }
+        std::fs::remove_dir_all(&seq_dir).map_err(|e| SimError::Io {
+            path: seq_dir.clone(),
+            source: e,
+        })?;
+    }
     std::fs::create_dir_all(out).map_err(|e| SimError::Io {
         path: out.to_path_buf(),
         source: e,
