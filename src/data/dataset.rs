@@ -269,7 +269,7 @@ pub fn index_sequence(root: &Path, name: &str, tol_ns: i64) -> Result<SequenceIn
     })
 }
 
-/// Sequence folder names under `sequences/`, sorted.
+/// Sequence folder names under `sequences/` (hidden ones skipped), sorted.
 pub fn list_sequences(root: &Path) -> Result<Vec<String>, DataError> {
     let dir = root.join(SEQUENCES_DIR);
     let rd = std::fs::read_dir(&dir).map_err(|e| DataError::Io {
@@ -278,8 +278,10 @@ pub fn list_sequences(root: &Path) -> Result<Vec<String>, DataError> {
     })?;
     let mut names = Vec::new();
     for e in rd.flatten() {
-        if e.path().is_dir() {
-            names.push(e.file_name().to_string_lossy().to_string());
+        let name = e.file_name().to_string_lossy().to_string();
+        // Hidden folders (.git, editors' caches) are not sequences.
+        if e.path().is_dir() && !name.starts_with('.') {
+            names.push(name);
         }
     }
     names.sort();
