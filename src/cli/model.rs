@@ -245,7 +245,17 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
     let mut results = Vec::new();
     for &b in &a.batch {
         let batch: Vec<PreparedSample> = (0..b).map(|k| synthetic_sample(&cfg, k)).collect();
-        p.predict(&batch)?; // warm-up
+        let together = p.predict(&batch)?; // warm-up
+                                           // The server batches requests: a batch must answer like single calls.
+        let mut dev_max = 0f64;
+        for (i, s) in batch.iter().enumerate().take(2) {
+            let one = p.predict(std::slice::from_ref(s))?;
+            let (a, b) = (&together[i], &one[0]);
+            dev_max = dev_max
+                .max((a.x - b.x).abs())
+                .max((a.y - b.y).abs())
+                .max(fusionloc::sensor::angle_diff(a.theta, b.theta).abs());
+        }
         let mut times = Vec::with_capacity(a.iters);
         for _ in 0..a.iters {
             let t = Instant::now();
@@ -256,12 +266,15 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
         let median = times[times.len() / 2];
         let per = median / b as f64;
         println!(
-            "batch {b:>3}: {per:8.2} ms/sample  ({median:.1} ms/batch median of {}, min {:.1}, max {:.1})",
+            "batch {b:>3}: {per:8.2} ms/sample  ({median:.1} ms/batch median of {}, min {:.1}, max {:.1}; \
+             batch vs single max deviation {dev_max:.1e})",
             a.iters,
             times[0],
             times[times.len() - 1]
         );
-        results.push(serde_json::json!({"batch": b, "ms_per_sample": per, "ms_per_batch": median}));
+        results.push(serde_json::json!({
+            "batch": b, "ms_per_sample": per, "ms_per_batch": median, "batch_vs_single_max_dev": dev_max
+        }));
     }
     println!("{}", serde_json::json!({ "bench": results }));
     Ok(())

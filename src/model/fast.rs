@@ -306,7 +306,23 @@ pub struct FusedResNet {
 
 impl FusedResNet {
     /// `(B, 3, S, S)` NCHW -> `(B, C)` global average pool.
+    ///
+    /// Samples go through one at a time: every GEMM then has the same shape
+    /// whatever the batch size, so a batch gives bit-identical features to
+    /// single calls (the server's batching relies on it), and the per-sample
+    /// im2col buffers stay cache-sized (measured faster than batching here).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let b = x.dim(0)?;
+        if b == 1 {
+            return self.forward_one(x);
+        }
+        let outs = (0..b)
+            .map(|i| self.forward_one(&x.narrow(0, i, 1)?))
+            .collect::<Result<Vec<_>>>()?;
+        Tensor::cat(&outs, 0)
+    }
+
+    fn forward_one(&self, x: &Tensor) -> Result<Tensor> {
         let x = x.permute((0, 2, 3, 1))?.contiguous()?;
         let x = self.stem.forward(&x, true)?;
         let mut x = x.apply_op1_no_bwd(&MaxPool3x3s2Nhwc)?;

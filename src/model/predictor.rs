@@ -106,7 +106,8 @@ impl Predictor {
         Ok((images, points))
     }
 
-    /// Eval mode, any batch size; result `i` is for sample `i`: position
+    /// Eval mode, any batch size; result `i` is for sample `i` and, on the
+    /// CPU, bit-identical to predicting sample `i` alone. Position
     /// de-normalised with `pose_stats` (metres, map frame), theta =
     /// atan2(sin, cos) (radians).
     pub fn predict(&self, batch: &[PreparedSample]) -> Result<Vec<Pose2>, ModelError> {
@@ -114,9 +115,28 @@ impl Predictor {
             return Ok(Vec::new());
         }
         let (images, points) = self.batch_tensors(batch)?;
-        let out = self.net.forward(images.as_ref(), points.as_ref(), false)?;
-        let p = out.position.to_dtype(DType::F32)?.to_vec2::<f32>()?;
-        let q = out.orientation.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let (mut p, mut q) = (
+            Vec::with_capacity(batch.len()),
+            Vec::with_capacity(batch.len()),
+        );
+        if self.device.is_cpu() {
+            // One sample at a time: every GEMM has the same shape whatever the
+            // batch size, so a batch is bit-identical to single calls (with
+            // batched GEMMs the rounding depends on the row count and the
+            // FusionLoc blocks amplify it to ~1e-5). On 2 cores this is also
+            // no slower than batching.
+            for i in 0..batch.len() {
+                let img = images.as_ref().map(|t| t.narrow(0, i, 1)).transpose()?;
+                let pts = points.as_ref().map(|t| t.narrow(0, i, 1)).transpose()?;
+                let out = self.net.forward(img.as_ref(), pts.as_ref(), false)?;
+                p.extend(out.position.to_dtype(DType::F32)?.to_vec2::<f32>()?);
+                q.extend(out.orientation.to_dtype(DType::F32)?.to_vec2::<f32>()?);
+            }
+        } else {
+            let out = self.net.forward(images.as_ref(), points.as_ref(), false)?;
+            p = out.position.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+            q = out.orientation.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        }
         let st = &self.cfg.pose_stats;
         Ok(p.iter()
             .zip(q.iter())
