@@ -150,6 +150,8 @@ fn batch_equals_single_calls_and_is_deterministic() {
                 .max((a.y - b.y).abs())
                 .max((a.theta - b.theta).abs());
             assert!(d < 1e-5, "{:?} sample {i}: {a:?} vs {b:?}", cfg.variant);
+            // on the CPU the Predictor is even bit-identical
+            assert_eq!(a, b, "{:?} sample {i}", cfg.variant);
         }
         assert_eq!(p.predict(&batch).unwrap(), together, "same input twice");
         // distinct inputs give distinct poses (the test can fail)
