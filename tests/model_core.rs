@@ -98,6 +98,25 @@ fn every_variant_gives_b_by_2_in_eval_and_train() {
 }
 
 #[test]
+fn every_variant_at_d_256_and_2048() {
+    for d in [256usize, 2048] {
+        for mut cfg in all_variants() {
+            cfg.d_img = d;
+            cfg.d_scan = d;
+            let (_vm, net, _l) = build_model(&cfg, 2, &Device::Cpu).unwrap();
+            let (img, pts) = inputs(&cfg, 2, 3);
+            let img = cfg.uses_image().then_some(&img);
+            let pts = cfg.uses_scan().then_some(&pts);
+            let f = net.features(img, pts, false).unwrap();
+            assert_eq!(f.dims(), &[2, cfg.feature_dim()], "{:?} d={d}", cfg.variant);
+            let out = net.forward(img, pts, false).unwrap();
+            assert_eq!(out.position.dims(), &[2, 2]);
+            assert_eq!(out.orientation.dims(), &[2, 2]);
+        }
+    }
+}
+
+#[test]
 fn fusionloc_grid_d_heads_layers() {
     for d in [256usize, 2048] {
         for heads in [1usize, 8] {
@@ -244,13 +263,14 @@ fn seeded_init_is_reproducible() {
 
 #[test]
 fn one_adam_step_lowers_loss_and_moves_every_trainable_tensor() {
-    for norm in [Norm::Bn, Norm::Ln] {
-        let mut cfg = ModelConfig::tiny(Variant::FusionLoc, S, N);
-        cfg.norm = norm;
-        // LN uses dropout: keep it off so the loss is comparable between steps.
+    for mut cfg in all_variants() {
+        // Dropout off so the loss is comparable between the two forwards.
         cfg.dropout = 0.0;
+        let norm = (cfg.variant, cfg.norm);
         let (vm, net, loss) = build_model(&cfg, 4, &Device::Cpu).unwrap();
         let (img, pts) = inputs(&cfg, 4, 8);
+        let img = cfg.uses_image().then_some(&img);
+        let pts = cfg.uses_scan().then_some(&pts);
         let tp = Tensor::new(
             &[[0.5f32, -0.2], [1.0, 0.3], [-0.7, 0.1], [0.0, 0.9]],
             &Device::Cpu,
@@ -275,11 +295,7 @@ fn one_adam_step_lowers_loss_and_moves_every_trainable_tensor() {
             .map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())
             .collect();
         let l0 = loss
-            .forward(
-                &net.forward(Some(&img), Some(&pts), true).unwrap(),
-                &tp,
-                &tq,
-            )
+            .forward(&net.forward(img, pts, true).unwrap(), &tp, &tq)
             .unwrap();
         let vars: Vec<_> = named.iter().map(|(_, v)| v.clone()).collect();
         let mut opt = candle_nn::AdamW::new(
@@ -311,11 +327,7 @@ fn one_adam_step_lowers_loss_and_moves_every_trainable_tensor() {
         assert!(zero.is_empty(), "{norm:?}: zero gradient for {zero:?}");
         opt.step(&grads).unwrap();
         let l1 = loss
-            .forward(
-                &net.forward(Some(&img), Some(&pts), true).unwrap(),
-                &tp,
-                &tq,
-            )
+            .forward(&net.forward(img, pts, true).unwrap(), &tp, &tq)
             .unwrap();
         let (a, b) = (
             l0.total.to_scalar::<f32>().unwrap(),
