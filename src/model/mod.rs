@@ -12,9 +12,10 @@ pub mod io;
 pub mod layers;
 pub mod loss;
 pub mod net;
-pub mod pointnet;
 pub mod predictor;
 pub mod preprocess;
+pub mod scan;
+pub mod set_abstraction;
 pub mod spec;
 
 pub use config::{Backbone, ModelConfig, Norm, PoseStats, SaConfig, Variant};

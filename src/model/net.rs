@@ -10,7 +10,7 @@ use super::fast::FusedResNet;
 use super::fusion::FusionBlock;
 use super::heads::{Branch, PoseHeads};
 use super::layers::{dropout, linear};
-use super::pointnet::ScanBranch;
+use super::scan::ScanBranch;
 use candle_core::{Result, Tensor, D};
 use candle_nn::{Linear, Module, VarBuilder};
 
