@@ -224,8 +224,13 @@ impl CustomOp1 for MaxPool3x3s2Nhwc {
 /// A conv with its batch norm folded in, on NHWC activations.
 #[derive(Debug, Clone)]
 pub struct FusedConv {
-    /// `(k*k*C_in, C_out)`, rows ordered `(kh, kw, c)`.
+    /// `(k*k*C_in, C_out)` (rows ordered `(kh, kw, c)`), or its transpose
+    /// `(C_out, k*k*C_in)` when `out_major`.
     w: Tensor,
+    /// Wide convs (C_out >= 512: ResNet's last stage) keep the weight
+    /// output-major and compute `(W cols^T)^T` when there are fewer rows than
+    /// output channels: measured ~1.5x faster for those GEMM shapes.
+    out_major: bool,
     /// `(C_out,)`.
     b: Tensor,
     k: usize,
@@ -245,12 +250,17 @@ impl FusedConv {
         let w = w
             .permute((0, 2, 3, 1))?
             .reshape((cout, k * k * cin))?
-            .broadcast_mul(&scale.reshape((cout, 1))?)?
-            .t()?
-            .contiguous()?;
+            .broadcast_mul(&scale.reshape((cout, 1))?)?;
+        let out_major = cout >= 512;
+        let w = if out_major {
+            w.contiguous()?
+        } else {
+            w.t()?.contiguous()?
+        };
         let cfg = conv.config();
         Ok(Self {
             w,
+            out_major,
             b: shift.contiguous()?,
             k,
             stride: cfg.stride,
@@ -273,7 +283,13 @@ impl FusedConv {
         } else {
             x.contiguous()?.apply_op1_no_bwd(&op)?
         };
-        let y = cols.matmul(&self.w)?.broadcast_add(&self.b)?;
+        let rows = cols.dim(0)?;
+        let y = match (self.out_major, rows < self.cout) {
+            (false, _) => cols.matmul(&self.w)?,
+            (true, true) => self.w.matmul(&cols.t()?)?.t()?,
+            (true, false) => cols.matmul(&self.w.t()?)?,
+        };
+        let y = y.broadcast_add(&self.b)?;
         let y = if relu { y.relu()? } else { y };
         y.reshape((b, ho, wo, self.cout))
     }
