@@ -47,12 +47,16 @@ pub struct InitArgs {
     /// atloc | pointloc | concat | fusionloc
     #[arg(long, default_value = "fusionloc")]
     pub variant: Variant,
+    /// d_I, image feature width (fusionloc: a multiple of 8 * heads).
     #[arg(long, default_value_t = 256)]
     pub d_img: usize,
+    /// d_P, scan feature width (fusionloc: a multiple of 8 * heads).
     #[arg(long, default_value_t = 256)]
     pub d_scan: usize,
+    /// N_h, heads per MHSA block.
     #[arg(long, default_value_t = 2)]
     pub heads: usize,
+    /// N_l, MHSA blocks (fusionloc).
     #[arg(long, default_value_t = 6)]
     pub layers: usize,
     /// bn | ln (FusionLoc MHSA blocks)
@@ -64,13 +68,17 @@ pub struct InitArgs {
     /// Square input side S (short side resized to S, S x S crop).
     #[arg(long, default_value_t = 256)]
     pub image_size: usize,
-    /// Points per scan.
+    /// Points per scan. Below 256 the set-abstraction centroid counts of
+    /// Table II (256/128/64) are scaled down by points/256.
     #[arg(long, default_value_t = 1024)]
     pub points: usize,
+    /// Seed of the weight initialisation (same seed, same file contents).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Site this model serves (stored in the file's config).
     #[arg(long)]
     pub site_id: Option<String>,
+    /// Model file to write.
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -130,18 +138,23 @@ fn init(a: InitArgs) -> anyhow::Result<()> {
     cfg.backbone = a.backbone;
     cfg.preprocess.image_size = a.image_size;
     cfg.preprocess.num_points = a.points;
+    if a.points < cfg.sa[0].npoint {
+        for sa in &mut cfg.sa {
+            sa.npoint = (sa.npoint * a.points / 256).max(1);
+        }
+    }
     cfg.site_id = a.site_id;
     cfg.validate()?;
     let (varmap, _net, _loss) = build_model(&cfg, a.seed, &Device::Cpu)?;
     save_model(&a.out, &varmap, &cfg)?;
     println!(
-        "wrote {} ({} {}, {} parameters)",
+        "wrote {} ({}, {}, {} parameters)",
         a.out.display(),
         cfg.variant,
         if cfg.uses_image() {
             format!("{:?}", cfg.backbone).to_lowercase()
         } else {
-            "no image".into()
+            "no image branch".into()
         },
         parameter_count(&cfg)?
     );
