@@ -201,9 +201,16 @@ fn predict_denormalises_and_rejects_bad_inputs() {
         .unwrap_err()
         .to_string()
         .contains("points"));
-    let mut small = s;
+    let mut small = s.clone();
     small.image.truncate(10);
     assert!(a.predict(&[small]).is_err());
+    let mut nan = s;
+    nan.image[5] = f32::NAN;
+    assert!(a
+        .predict(&[nan])
+        .unwrap_err()
+        .to_string()
+        .contains("non-finite"));
 }
 
 #[test]

@@ -138,15 +138,21 @@ impl Predictor {
             q = out.orientation.to_dtype(DType::F32)?.to_vec2::<f32>()?;
         }
         let st = &self.cfg.pose_stats;
-        Ok(p.iter()
+        p.iter()
             .zip(q.iter())
-            .map(|(p, q)| {
+            .enumerate()
+            .map(|(i, (p, q))| {
+                if p.iter().chain(q.iter()).any(|v| !v.is_finite()) {
+                    return Err(ModelError::Input(format!(
+                        "sample {i}: the network produced a non-finite pose (non-finite input or weights?)"
+                    )));
+                }
                 let x = p[0] as f64 * st.std[0] as f64 + st.mean[0] as f64;
                 let y = p[1] as f64 * st.std[1] as f64 + st.mean[1] as f64;
                 let theta = wrap_angle((q[1] as f64).atan2(q[0] as f64));
-                Pose2::new(x, y, theta)
+                Ok(Pose2::new(x, y, theta))
             })
-            .collect())
+            .collect()
     }
 }
 
