@@ -77,6 +77,11 @@ impl Predictor {
                         x.image.len()
                     )));
                 }
+                if x.image.iter().any(|p| !p.is_finite()) {
+                    return Err(ModelError::Input(format!(
+                        "sample {i}: non-finite image value"
+                    )));
+                }
                 v.extend_from_slice(&x.image);
             }
             Some(Tensor::from_vec(v, (b, 3, s, s), &self.device)?)
