@@ -71,9 +71,26 @@ impl BatchNorm {
                      (use a batch of at least 2)"
                 );
             }
-            let mean = (x.sum_keepdim(dims.clone())? / n as f64)?;
-            let xc = x.broadcast_sub(&mean)?;
-            let var = (xc.sqr()?.sum_keepdim(dims)? / n as f64)?;
+            let (mean, xc, var) = if axis + 1 == rank {
+                // Channel-last: statistics as `ones(1, R) @ X`, a GEMV that is
+                // several times faster than candle's strided reductions, in
+                // both directions.
+                let x2 = x.reshape((n, self.channels))?;
+                let ones = Tensor::ones((1, n), x.dtype(), x.device())?;
+                let mean = (ones.matmul(&x2)? / n as f64)?;
+                let xc = x2.broadcast_sub(&mean)?;
+                let var = (ones.matmul(&xc.sqr()?)? / n as f64)?;
+                (
+                    mean.reshape(target.as_slice())?,
+                    xc.reshape(x.dims())?,
+                    var.reshape(target.as_slice())?,
+                )
+            } else {
+                let mean = (x.sum_keepdim(dims.clone())? / n as f64)?;
+                let xc = x.broadcast_sub(&mean)?;
+                let var = (xc.sqr()?.sum_keepdim(dims)? / n as f64)?;
+                (mean, xc, var)
+            };
             let m = self.momentum;
             let new_mean = ((self.running_mean.as_detached_tensor() * (1.0 - m))?
                 + (mean.detach().flatten_all()? * m)?)?;
@@ -217,6 +234,34 @@ mod tests {
         // a single value per channel cannot be batch-normalised
         let one = Tensor::zeros((1, 2), DType::F32, &Device::Cpu).unwrap();
         assert!(bn.forward_axis(&one, 1, true).is_err());
+    }
+
+    #[test]
+    fn channel_last_batch_norm_equals_channel_first() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 2.0, (4, 5, 3), &dev).unwrap();
+        let mk = || {
+            let vm = VarMap::new();
+            let bn = BatchNorm::new(3, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+            (vm, bn)
+        };
+        let (_a, bn_a) = mk();
+        let (_b, bn_b) = mk();
+        let last = bn_a.forward_axis(&x, 2, true).unwrap();
+        let first = bn_b
+            .forward_axis(
+                &x.permute((0, 2, 1)).unwrap().contiguous().unwrap(),
+                1,
+                true,
+            )
+            .unwrap()
+            .permute((0, 2, 1))
+            .unwrap();
+        let d = (last - first).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(d.to_scalar::<f32>().unwrap() < 1e-5);
+        let (ra, rb) = (bn_a.running_var(), bn_b.running_var());
+        let d = (ra - rb).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(d.to_scalar::<f32>().unwrap() < 1e-6);
     }
 
     #[test]
