@@ -3,7 +3,7 @@
 
 use super::config::SaConfig;
 use super::layers::linear;
-use super::set_abstraction::{SetAbstraction, SharedMlp};
+use super::set_abstraction::{group_max, SetAbstraction, SharedMlp};
 use candle_core::{Result, Tensor, D};
 use candle_nn::{Linear, Module, VarBuilder};
 
@@ -84,7 +84,7 @@ impl ScanBranch {
         };
         let f = self.attention.forward(&f, train)?;
         let g = Tensor::cat(&[&xyz, &f], D::Minus1)?;
-        self.group_all.forward(&g, train)?.max(1)
+        group_max(&self.group_all.forward(&g, train)?, 1)
     }
 
     /// Multiply-accumulates per sample (MLPs and attention; FPS and ball

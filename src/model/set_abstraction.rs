@@ -8,7 +8,7 @@
 
 use super::config::SaConfig;
 use super::layers::BatchNorm;
-use candle_core::{Device, Result, Tensor, D};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Device, Layout, Result, Shape, Tensor, D};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
@@ -70,6 +70,112 @@ pub fn ball_query(xy: &[f32], centres: &[f32], radius: f32, nsample: usize) -> V
         out.resize(start + nsample, first);
     }
     out
+}
+
+/// Max over axis 1 of a contiguous `(P, K, C)` f32 tensor -> `(P, C)`, whose
+/// backward sends each gradient to the *first* maximal element, as torch's
+/// `max_pool2d` in PointNet++. candle's generic `max` gives the full gradient
+/// to every tied element, and ball-query padding creates exactly such ties
+/// (repeated neighbours), which would multiply gradients.
+struct GroupMax;
+
+fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s.as_slice::<f32>()?[a..b]),
+        None => candle_core::bail!("group max needs a contiguous tensor"),
+    }
+}
+
+impl CustomOp1 for GroupMax {
+    fn name(&self) -> &'static str {
+        "group-max"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s, l)?;
+        let (p, k, c) = l.shape().dims3()?;
+        let mut out = vec![f32::NEG_INFINITY; p * c];
+        out.par_chunks_mut(c.max(1))
+            .enumerate()
+            .for_each(|(i, dst)| {
+                for j in 0..k {
+                    let row = &x[(i * k + j) * c..][..c];
+                    for (d, v) in dst.iter_mut().zip(row) {
+                        if *v > *d {
+                            *d = *v;
+                        }
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(out), Shape::from((p, c))))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(
+            arg.apply_op2_no_bwd(&grad_res.contiguous()?, &GroupMaxBwd)?,
+        ))
+    }
+}
+
+struct GroupMaxBwd;
+
+impl CustomOp2 for GroupMaxBwd {
+    fn name(&self) -> &'static str {
+        "group-max-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1)?;
+        let g = f32_slice(s2, l2)?;
+        let (p, k, c) = l1.shape().dims3()?;
+        if g.len() != p * c {
+            candle_core::bail!("group max backward: gradient shape mismatch");
+        }
+        let mut out = vec![0f32; p * k * c];
+        out.par_chunks_mut((k * c).max(1))
+            .enumerate()
+            .for_each(|(i, dst)| {
+                for ch in 0..c {
+                    let mut best = 0;
+                    let mut bv = f32::NEG_INFINITY;
+                    for j in 0..k {
+                        let v = x[(i * k + j) * c + ch];
+                        if v > bv {
+                            bv = v;
+                            best = j;
+                        }
+                    }
+                    dst[best * c + ch] = g[i * c + ch];
+                }
+            });
+        Ok((CpuStorage::F32(out), Shape::from((p, k, c))))
+    }
+}
+
+/// Max over `axis` (1 or 2) of a channel-last tensor `(B, M, C)` or
+/// `(B, M, K, C)`. On the CPU with torch's first-argmax gradient
+/// ([`GroupMax`]); elsewhere candle's `max`.
+pub fn group_max(x: &Tensor, axis: usize) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    if axis == 0 || axis + 1 >= dims.len() {
+        candle_core::bail!("group_max over axis {axis} of {dims:?}");
+    }
+    if !x.device().is_cpu() || x.dtype() != candle_core::DType::F32 {
+        return x.max(axis);
+    }
+    let p: usize = dims[..axis].iter().product();
+    let k = dims[axis];
+    let c: usize = dims[axis + 1..].iter().product();
+    let y = x.contiguous()?.reshape((p, k, c))?.apply_op1(GroupMax)?;
+    let mut out = dims.clone();
+    out.remove(axis);
+    y.reshape(out)
 }
 
 fn gather_xy(xy: &[f32], idx: &[usize]) -> Vec<f32> {
@@ -214,7 +320,7 @@ impl SetAbstraction {
             }
             None => rel,
         };
-        let y = self.mlp.forward(&grouped, train)?.max(2)?;
+        let y = group_max(&self.mlp.forward(&grouped, train)?, 2)?;
         Ok((new_xy, new_xyz, y))
     }
 }
@@ -233,6 +339,34 @@ mod tests {
         let dx = xy[2 * i] - xy[2 * j];
         let dy = xy[2 * i + 1] - xy[2 * j + 1];
         dx * dx + dy * dy
+    }
+
+    #[test]
+    fn group_max_gradient_goes_to_the_first_maximum_only() {
+        let dev = Device::Cpu;
+        // (B=1, M=2, K=3, C=2) with ties in the first group
+        let v = candle_core::Var::new(
+            &[[
+                [[1f32, 5.], [3., 5.], [3., 0.]],
+                [[-1., 2.], [-2., 7.], [0., 1.]],
+            ]],
+            &dev,
+        )
+        .unwrap();
+        let y = group_max(v.as_tensor(), 2).unwrap();
+        assert_eq!(
+            y.to_vec3::<f32>().unwrap(),
+            vec![vec![vec![3., 5.], vec![0., 7.]]]
+        );
+        assert_eq!(
+            y.to_vec3::<f32>().unwrap(),
+            v.as_tensor().max(2).unwrap().to_vec3::<f32>().unwrap()
+        );
+        let w = Tensor::new(&[[[10f32, 20.], [30., 40.]]], &dev).unwrap();
+        let g = (y * w).unwrap().sum_all().unwrap().backward().unwrap();
+        let g: Vec<f32> = g.get(&v).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        // ties (3 at k=1,2; 5 at k=0,1) credit only the first maximum
+        assert_eq!(g, vec![0., 20., 10., 0., 0., 0., 0., 0., 0., 40., 30., 0.]);
     }
 
     #[test]
