@@ -167,7 +167,7 @@ pub fn group_max(x: &Tensor, axis: usize) -> Result<Tensor> {
         candle_core::bail!("group_max over axis {axis} of {dims:?}");
     }
     if !x.device().is_cpu() || x.dtype() != candle_core::DType::F32 {
-        return x.max(axis);
+        return group_max_generic(x, axis);
     }
     let p: usize = dims[..axis].iter().product();
     let k = dims[axis];
@@ -176,6 +176,19 @@ pub fn group_max(x: &Tensor, axis: usize) -> Result<Tensor> {
     let mut out = dims.clone();
     out.remove(axis);
     y.reshape(out)
+}
+
+/// [`group_max`] from generic (any-device) ops: the first maximal element
+/// is selected by a detached one-hot mask (`eq(max) & cumsum == 1`), so the
+/// gradient reaches only it, as on the CPU.
+fn group_max_generic(x: &Tensor, axis: usize) -> Result<Tensor> {
+    let m = x.max_keepdim(axis)?;
+    let mask = x.broadcast_eq(&m)?.to_dtype(x.dtype())?;
+    let c = mask.cumsum(axis)?;
+    let first = mask
+        .mul(&c.eq(&c.ones_like()?)?.to_dtype(x.dtype())?)?
+        .detach();
+    x.mul(&first)?.sum(axis)
 }
 
 fn gather_xy(xy: &[f32], idx: &[usize]) -> Vec<f32> {
@@ -367,6 +380,22 @@ mod tests {
         let g: Vec<f32> = g.get(&v).unwrap().flatten_all().unwrap().to_vec1().unwrap();
         // ties (3 at k=1,2; 5 at k=0,1) credit only the first maximum
         assert_eq!(g, vec![0., 20., 10., 0., 0., 0., 0., 0., 0., 40., 30., 0.]);
+        // the any-device formulation agrees in value and gradient
+        let y2 = group_max_generic(v.as_tensor(), 2).unwrap();
+        assert_eq!(
+            y2.to_vec3::<f32>().unwrap(),
+            vec![vec![vec![3., 5.], vec![0., 7.]]]
+        );
+        let w = Tensor::new(&[[[10f32, 20.], [30., 40.]]], &dev).unwrap();
+        let g2 = (y2 * w).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2: Vec<f32> = g2
+            .get(&v)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(g2, g);
     }
 
     #[test]
