@@ -494,3 +494,25 @@ fn seeded_dropout_is_reproducible_and_active() {
         .position;
     assert_eq!(max_abs_diff(&x, &y), 0.0);
 }
+
+#[test]
+fn snapshot_is_detached_from_training() {
+    let cfg = ModelConfig::tiny(Variant::FusionLoc, S, N);
+    let (vm, net, _) = build_model(&cfg, 3, &Device::Cpu).unwrap();
+    let snap = Predictor::snapshot(&vm, &cfg, &Device::Cpu).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let s = sample(&mut rng, &cfg);
+    let before = snap.predict(std::slice::from_ref(&s)).unwrap();
+    // the same as a model file round trip
+    let (p, _) = predictor_for(&cfg, 3);
+    assert_eq!(p.predict(std::slice::from_ref(&s)).unwrap(), before);
+    // change every variable (as an optimiser would) and run train forwards
+    for v in fusionloc::model::trainable_vars(&vm) {
+        v.set(&(v.as_tensor() * 1.5).unwrap()).unwrap();
+    }
+    let (img, pts) = inputs(&cfg, 4, 1);
+    net.forward(Some(&img), Some(&pts), true).unwrap();
+    assert_eq!(snap.predict(std::slice::from_ref(&s)).unwrap(), before);
+    let after = Predictor::snapshot(&vm, &cfg, &Device::Cpu).unwrap();
+    assert_ne!(after.predict(std::slice::from_ref(&s)).unwrap(), before);
+}

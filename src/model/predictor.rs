@@ -31,6 +31,44 @@ impl Predictor {
         Self::from_tensors(cfg, tensors, device)
     }
 
+    /// A frozen copy of a model being trained (e.g. for evaluation between
+    /// epochs): the tensors are deep-copied, so later optimiser steps on
+    /// `varmap` do not change this predictor. Checked like a model file.
+    pub fn snapshot(
+        varmap: &candle_nn::VarMap,
+        cfg: &ModelConfig,
+        device: &Device,
+    ) -> Result<Self, ModelError> {
+        let expected = super::spec::expected_tensors(cfg)?;
+        let mut tensors = HashMap::with_capacity(expected.len());
+        for (name, t) in super::io::varmap_tensors(varmap) {
+            let shape = expected.get(&name).ok_or_else(|| ModelError::Mismatch {
+                name: name.clone(),
+                expected: format!("no such tensor in a {} model", cfg.variant),
+                found: "present".into(),
+            })?;
+            if t.dims() != shape.as_slice() {
+                return Err(ModelError::Mismatch {
+                    name,
+                    expected: format!("f32 {shape:?}"),
+                    found: format!("{:?}", t.dims()),
+                });
+            }
+            tensors.insert(name, t.to_device(device)?.copy()?);
+        }
+        if let Some(missing) = expected
+            .keys()
+            .find(|k| !k.starts_with("loss.") && !tensors.contains_key(*k))
+        {
+            return Err(ModelError::Mismatch {
+                name: missing.clone(),
+                expected: format!("f32 {:?}", expected[missing]),
+                found: "missing".into(),
+            });
+        }
+        Self::from_tensors(cfg.clone(), tensors, device)
+    }
+
     /// From already checked tensors (see [`load_model_bytes`]).
     pub fn from_tensors(
         cfg: ModelConfig,
