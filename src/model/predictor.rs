@@ -31,6 +31,44 @@ impl Predictor {
         Self::from_tensors(cfg, tensors, device)
     }
 
+    /// A frozen copy of a model being trained (e.g. for evaluation between
+    /// epochs): the tensors are deep-copied, so later optimiser steps on
+    /// `varmap` do not change this predictor. Checked like a model file.
+    pub fn snapshot(
+        varmap: &candle_nn::VarMap,
+        cfg: &ModelConfig,
+        device: &Device,
+    ) -> Result<Self, ModelError> {
+        let expected = super::spec::expected_tensors(cfg)?;
+        let mut tensors = HashMap::with_capacity(expected.len());
+        for (name, t) in super::io::varmap_tensors(varmap) {
+            let shape = expected.get(&name).ok_or_else(|| ModelError::Mismatch {
+                name: name.clone(),
+                expected: format!("no such tensor in a {} model", cfg.variant),
+                found: "present".into(),
+            })?;
+            if t.dims() != shape.as_slice() {
+                return Err(ModelError::Mismatch {
+                    name,
+                    expected: format!("f32 {shape:?}"),
+                    found: format!("{:?}", t.dims()),
+                });
+            }
+            tensors.insert(name, t.to_device(device)?.copy()?);
+        }
+        if let Some(missing) = expected
+            .keys()
+            .find(|k| !k.starts_with("loss.") && !tensors.contains_key(*k))
+        {
+            return Err(ModelError::Mismatch {
+                name: missing.clone(),
+                expected: format!("f32 {:?}", expected[missing]),
+                found: "missing".into(),
+            });
+        }
+        Self::from_tensors(cfg.clone(), tensors, device)
+    }
+
     /// From already checked tensors (see [`load_model_bytes`]).
     pub fn from_tensors(
         cfg: ModelConfig,
@@ -77,6 +115,11 @@ impl Predictor {
                         x.image.len()
                     )));
                 }
+                if x.image.iter().any(|p| !p.is_finite()) {
+                    return Err(ModelError::Input(format!(
+                        "sample {i}: non-finite image value"
+                    )));
+                }
                 v.extend_from_slice(&x.image);
             }
             Some(Tensor::from_vec(v, (b, 3, s, s), &self.device)?)
@@ -106,7 +149,8 @@ impl Predictor {
         Ok((images, points))
     }
 
-    /// Eval mode, any batch size; result `i` is for sample `i`: position
+    /// Eval mode, any batch size; result `i` is for sample `i` and, on the
+    /// CPU, bit-identical to predicting sample `i` alone. Position
     /// de-normalised with `pose_stats` (metres, map frame), theta =
     /// atan2(sin, cos) (radians).
     pub fn predict(&self, batch: &[PreparedSample]) -> Result<Vec<Pose2>, ModelError> {
@@ -114,19 +158,44 @@ impl Predictor {
             return Ok(Vec::new());
         }
         let (images, points) = self.batch_tensors(batch)?;
-        let out = self.net.forward(images.as_ref(), points.as_ref(), false)?;
-        let p = out.position.to_dtype(DType::F32)?.to_vec2::<f32>()?;
-        let q = out.orientation.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let (mut p, mut q) = (
+            Vec::with_capacity(batch.len()),
+            Vec::with_capacity(batch.len()),
+        );
+        if self.device.is_cpu() {
+            // One sample at a time: every GEMM has the same shape whatever the
+            // batch size, so a batch is bit-identical to single calls (with
+            // batched GEMMs the rounding depends on the row count and the
+            // FusionLoc blocks amplify it to ~1e-5). On 2 cores this is also
+            // no slower than batching.
+            for i in 0..batch.len() {
+                let img = images.as_ref().map(|t| t.narrow(0, i, 1)).transpose()?;
+                let pts = points.as_ref().map(|t| t.narrow(0, i, 1)).transpose()?;
+                let out = self.net.forward(img.as_ref(), pts.as_ref(), false)?;
+                p.extend(out.position.to_dtype(DType::F32)?.to_vec2::<f32>()?);
+                q.extend(out.orientation.to_dtype(DType::F32)?.to_vec2::<f32>()?);
+            }
+        } else {
+            let out = self.net.forward(images.as_ref(), points.as_ref(), false)?;
+            p = out.position.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+            q = out.orientation.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        }
         let st = &self.cfg.pose_stats;
-        Ok(p.iter()
+        p.iter()
             .zip(q.iter())
-            .map(|(p, q)| {
+            .enumerate()
+            .map(|(i, (p, q))| {
+                if p.iter().chain(q.iter()).any(|v| !v.is_finite()) {
+                    return Err(ModelError::Input(format!(
+                        "sample {i}: the network produced a non-finite pose (non-finite input or weights?)"
+                    )));
+                }
                 let x = p[0] as f64 * st.std[0] as f64 + st.mean[0] as f64;
                 let y = p[1] as f64 * st.std[1] as f64 + st.mean[1] as f64;
                 let theta = wrap_angle((q[1] as f64).atan2(q[0] as f64));
-                Pose2::new(x, y, theta)
+                Ok(Pose2::new(x, y, theta))
             })
-            .collect())
+            .collect()
     }
 }
 
