@@ -2,6 +2,9 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod eval;
+pub mod train;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "fusionloc",
@@ -19,8 +22,15 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     // Each subcommand module adds its variant here.
+    /// Train a model on a dataset (the paper's recipe; resumable).
+    Train(train::TrainArgs),
+    /// A model's median/mean errors on a dataset split, with optional plots.
+    Eval(eval::EvalArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    match cli.command {}
+    match cli.command {
+        Command::Train(a) => train::run(a),
+        Command::Eval(a) => eval::run(a),
+    }
 }

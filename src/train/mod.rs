@@ -11,6 +11,12 @@ pub mod log;
 pub mod metrics;
 pub mod optim;
 pub mod plots;
+pub mod trainer;
+
+pub use trainer::{
+    evaluate_samples, evaluate_split, pose_stats, prepare_sample, train, train_until, TrainConfig,
+    TrainOutcome, TrainRun,
+};
 
 /// Errors of the training and evaluation library.
 #[derive(Debug, thiserror::Error)]
@@ -34,6 +40,10 @@ pub enum TrainError {
     Invalid(String),
     #[error("image error: {0}")]
     Image(#[from] image::ImageError),
+    #[error(transparent)]
+    Model(#[from] crate::model::ModelError),
+    #[error(transparent)]
+    Data(#[from] crate::data::DataError),
 }
 
 impl TrainError {

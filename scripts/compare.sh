@@ -1,0 +1,103 @@
+#!/usr/bin/env bash
+# The paper's comparison (Sec. IV-C/D) at a CPU scale: AtLoc, PointLoc, Concat,
+# FusionLoc-LN and FusionLoc-BN on simulated set01 and set02, with the same
+# settings for every method. Writes, under $OUT:
+#   data/<site>/                    the generated datasets
+#   models/<site>-<method>.safetensors (+ .metrics.csv, .ckpt.safetensors)
+#   results/<site>-<method>.json    `fusionloc eval --json` of the eval split
+#   plots/<site>-<method>/          error maps per eval sequence + training curves
+#   summary.md                      one table per site (average median / mean)
+#
+# Every setting can be overridden from the environment, e.g.
+#   EPOCHS=2 SCALE01=0.02 SCALE02=0.005 scripts/compare.sh          (smoke test)
+#   OUT=/tmp/cmp EPOCHS=60 scripts/compare.sh
+# Sites already generated (data/<site>/site.toml present) are reused; runs
+# whose results/<site>-<method>.json exists are skipped (delete to rerun).
+set -euo pipefail
+
+OUT=${OUT:-runs/compare}
+BIN=${BIN:-}
+SEED=${SEED:-0}
+SITES=${SITES:-"set01 set02"}
+METHODS=${METHODS:-"atloc pointloc concat fusionloc-ln fusionloc-bn"}
+SCALE01=${SCALE01:-0.05}     # set01: 10 x ~400 samples -> 10 x ~20
+SCALE02=${SCALE02:-0.02}     # set02: ~4800/7800/6400 -> ~96/156/128
+EPOCHS=${EPOCHS:-40}
+EVAL_EVERY=${EVAL_EVERY:-10}
+BATCH=${BATCH:-32}
+LR=${LR:-1e-3}
+WD=${WD:-1e-4}
+BACKBONE=${BACKBONE:-small}
+IMAGE_SIZE=${IMAGE_SIZE:-64}
+POINTS=${POINTS:-256}
+D=${D:-128}                  # d_I = d_P
+HEADS=${HEADS:-2}
+LAYERS=${LAYERS:-2}
+DEVICE=${DEVICE:-cpu}
+
+if [[ -z "$BIN" ]]; then
+  cargo build --release --quiet
+  BIN=target/release/fusionloc
+fi
+
+mkdir -p "$OUT/data" "$OUT/models" "$OUT/results" "$OUT/plots"
+echo "settings: epochs=$EPOCHS batch=$BATCH lr=$LR wd=$WD backbone=$BACKBONE image=$IMAGE_SIZE points=$POINTS d=$D heads=$HEADS layers=$LAYERS seed=$SEED scale01=$SCALE01 scale02=$SCALE02" | tee "$OUT/settings.txt"
+
+for site in $SITES; do
+  case $site in
+    set01) scale=$SCALE01 ;;
+    set02) scale=$SCALE02 ;;
+    *) scale=${SCALE:-0.05} ;;
+  esac
+  data="$OUT/data/$site"
+  if [[ ! -f "$data/site.toml" ]]; then
+    "$BIN" sim generate --site "$site" --seed "$SEED" --scale "$scale" --out "$data"
+  fi
+  for method in $METHODS; do
+    case $method in
+      atloc)        args=(--variant atloc) ;;
+      pointloc)     args=(--variant pointloc) ;;
+      concat)       args=(--variant concat) ;;
+      fusionloc-ln) args=(--variant fusionloc --norm ln) ;;
+      fusionloc-bn) args=(--variant fusionloc --norm bn) ;;
+      *) echo "unknown method $method" >&2; exit 2 ;;
+    esac
+    model="$OUT/models/$site-$method.safetensors"
+    result="$OUT/results/$site-$method.json"
+    [[ -f "$result" ]] && { echo "skip $site $method (have $result)"; continue; }
+    echo "== $site $method"
+    start=$(date +%s)
+    FUSIONLOC_LOG=${FUSIONLOC_LOG:-warn} "$BIN" train --data "$data" "${args[@]}" \
+      --backbone "$BACKBONE" --image-size "$IMAGE_SIZE" --points "$POINTS" \
+      --d-img "$D" --d-scan "$D" --heads "$HEADS" --layers "$LAYERS" \
+      --epochs "$EPOCHS" --batch "$BATCH" --lr "$LR" --weight-decay "$WD" \
+      --seed "$SEED" --eval-every "$EVAL_EVERY" --device "$DEVICE" --quiet \
+      --out "$model"
+    echo "$site $method: $(( $(date +%s) - start )) s" | tee -a "$OUT/times.txt"
+    "$BIN" eval --data "$data" --model "$model" --plots "$OUT/plots/$site-$method" \
+      --json-out "$result" --device "$DEVICE"
+  done
+done
+
+# Summary tables (average over eval sequences of the median / mean errors).
+{
+  echo "# Comparison at CPU scale"
+  echo
+  echo '```'
+  cat "$OUT/settings.txt"
+  echo '```'
+  for site in $SITES; do
+    echo
+    echo "## $site"
+    echo
+    echo "| method | median | mean |"
+    echo "|---|---|---|"
+    for method in $METHODS; do
+      f="$OUT/results/$site-$method.json"
+      [[ -f "$f" ]] || continue
+      jq -r --arg m "$method" '.report.average |
+        "| \($m) | \(.median_position_m*100|round/100) m, \(.median_orientation_deg*100|round/100)° | \(.mean_position_m*100|round/100) m, \(.mean_orientation_deg*100|round/100)° |"' "$f"
+    done
+  done
+} > "$OUT/summary.md"
+cat "$OUT/summary.md"

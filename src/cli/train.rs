@@ -1,0 +1,184 @@
+//! `fusionloc train`: fit a model on a dataset with the paper's recipe.
+
+use anyhow::{bail, Context};
+use candle_core::Device;
+use clap::Args;
+use fusionloc::model::{Backbone, ModelConfig, Norm, Variant};
+use fusionloc::train::optim::AdamConfig;
+use fusionloc::train::{train_until, TrainConfig, TrainRun};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Dataset folder (site.toml, splits.toml, sequences/).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// atloc | pointloc | concat | fusionloc
+    #[arg(long)]
+    pub variant: Variant,
+    /// bn | ln: the norm of the FusionLoc MHSA blocks.
+    #[arg(long, default_value = "bn")]
+    pub norm: Norm,
+    /// d_I: image feature width.
+    #[arg(long, default_value_t = 256)]
+    pub d_img: usize,
+    /// d_P: scan feature width.
+    #[arg(long, default_value_t = 256)]
+    pub d_scan: usize,
+    /// N_h: attention heads per MHSA block.
+    #[arg(long, default_value_t = 2)]
+    pub heads: usize,
+    /// N_l: MHSA blocks.
+    #[arg(long, default_value_t = 6)]
+    pub layers: usize,
+    /// resnet34 | resnet18 | small
+    #[arg(long, default_value = "resnet34")]
+    pub backbone: Backbone,
+    /// S: short side resized to S, then an S x S crop.
+    #[arg(long, default_value_t = 256)]
+    pub image_size: usize,
+    /// Points per scan fed to the scan branch.
+    #[arg(long, default_value_t = 1024)]
+    pub points: usize,
+    /// Last epoch to train (the paper trains up to 1000).
+    #[arg(long, default_value_t = 1000)]
+    pub epochs: usize,
+    #[arg(long, default_value_t = 256)]
+    pub batch: usize,
+    /// Adam learning rate.
+    #[arg(long, default_value_t = 1e-4)]
+    pub lr: f64,
+    /// L2 weight decay (torch.optim.Adam's weight_decay).
+    #[arg(long, default_value_t = 1e-4)]
+    pub weight_decay: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Evaluate the eval split every K epochs (0: only after the last).
+    #[arg(long, default_value_t = 100)]
+    pub eval_every: usize,
+    /// Split evaluated during training.
+    #[arg(long, default_value = "eval")]
+    pub eval_split: String,
+    /// torchvision ResNet state_dict (safetensors) for the image backbone.
+    #[arg(long)]
+    pub pretrained_backbone: Option<PathBuf>,
+    /// Continue from a checkpoint (`<out>.ckpt.safetensors`).
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// cpu | cuda:N
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Loader worker threads.
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// Stop every epoch after N batches (for throughput measurements).
+    #[arg(long)]
+    pub max_batches: Option<usize>,
+    /// Turn off the colour jitter (random crops stay on).
+    #[arg(long)]
+    pub no_jitter: bool,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+    /// The model file to write; `<out>.metrics.csv` and `<out>.ckpt.safetensors` go beside it.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// `cpu` or `cuda:N` (`cuda` = `cuda:0`).
+pub fn parse_device(s: &str) -> anyhow::Result<Device> {
+    let s = s.trim().to_ascii_lowercase();
+    if s == "cpu" {
+        return Ok(Device::Cpu);
+    }
+    let ordinal = match s.strip_prefix("cuda") {
+        Some("") => 0,
+        Some(rest) => match rest.strip_prefix(':').map(str::parse::<usize>) {
+            Some(Ok(n)) => n,
+            _ => bail!("bad device `{s}`: expected cpu or cuda:N"),
+        },
+        None => bail!("bad device `{s}`: expected cpu or cuda:N"),
+    };
+    if !cfg!(feature = "cuda") {
+        bail!("device `{s}` needs a build with CUDA: cargo build --release --features cuda");
+    }
+    Device::new_cuda(ordinal).with_context(|| format!("opening CUDA device {ordinal}"))
+}
+
+pub fn run(a: TrainArgs) -> anyhow::Result<()> {
+    let device = parse_device(&a.device)?;
+    let mut model = ModelConfig::new(a.variant);
+    model.norm = a.norm;
+    model.backbone = a.backbone;
+    model.d_img = a.d_img;
+    model.d_scan = a.d_scan;
+    model.heads = a.heads;
+    model.layers = a.layers;
+    model.preprocess.image_size = a.image_size;
+    model.preprocess.num_points = a.points;
+    model.preprocess.min_valid_points = model.preprocess.min_valid_points.min(a.points);
+    // Scale the set-abstraction centroid counts to the point count (Table II's
+    // 256/128/64 are for the 1024-point default).
+    if a.points < 1024 {
+        for (i, sa) in model.sa.iter_mut().enumerate() {
+            sa.npoint = sa.npoint.min((a.points >> (i + 1)).max(1));
+        }
+    }
+    model.validate()?;
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || {
+            if stop.swap(true, Ordering::SeqCst) {
+                eprintln!("\nsecond interrupt: exiting without saving");
+                std::process::exit(130);
+            }
+            eprintln!(
+                "\ninterrupt: finishing the current batch, then saving a checkpoint and the model"
+            );
+        })
+        .context("installing the Ctrl-C handler")?;
+    }
+    let run = TrainRun {
+        data: a.data,
+        out: a.out,
+        model,
+        train: TrainConfig {
+            epochs: a.epochs,
+            batch: a.batch,
+            adam: AdamConfig {
+                lr: a.lr,
+                weight_decay: a.weight_decay,
+                ..AdamConfig::default()
+            },
+            seed: a.seed,
+            eval_every: a.eval_every,
+            eval_split: a.eval_split,
+            workers: a.workers,
+            max_batches: a.max_batches,
+            jitter: !a.no_jitter,
+        },
+        pretrained_backbone: a.pretrained_backbone,
+        resume: a.resume,
+        device,
+        progress: !a.quiet,
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+    };
+    let out = train_until(&run, &stop)?;
+    println!(
+        "{} after {} epochs: {} ({} train samples, {:.1} samples/s)",
+        if out.stopped { "stopped" } else { "trained" },
+        out.epochs_done,
+        out.model_path.display(),
+        out.train_samples,
+        out.samples_per_s
+    );
+    println!("metrics: {}", out.csv_path.display());
+    println!("checkpoint: {}", out.checkpoint_path.display());
+    if let Some(r) = &out.final_eval {
+        println!("\n{}", r.table());
+    }
+    Ok(())
+}
