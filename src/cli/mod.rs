@@ -2,6 +2,10 @@
 
 use clap::{Parser, Subcommand};
 
+mod data;
+pub mod model;
+pub mod predict;
+mod sim;
 pub mod eval;
 pub mod train;
 
@@ -22,6 +26,14 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     // Each subcommand module adds its variant here.
+    /// Create, inspect, import into and benchmark model files.
+    Model(model::ModelArgs),
+    /// Predict a pose from an image and a scan with a model file.
+    Predict(predict::PredictArgs),
+    /// Simulated sites: generate datasets, preview floor plans.
+    Sim(sim::SimArgs),
+    /// Dataset tools: validate a dataset folder.
+    Data(data::DataArgs),
     /// Train a model on a dataset (the paper's recipe; resumable).
     Train(train::TrainArgs),
     /// A model's median/mean errors on a dataset split, with optional plots.
@@ -30,6 +42,10 @@ pub enum Command {
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Model(a) => model::run(a),
+        Command::Predict(a) => predict::run(a),
+        Command::Sim(a) => sim::run(a),
+        Command::Data(a) => data::run(a),
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
     }
