@@ -3,10 +3,10 @@
 use clap::{Parser, Subcommand};
 
 mod data;
+pub mod eval;
 pub mod model;
 pub mod predict;
 mod sim;
-pub mod eval;
 pub mod train;
 
 #[derive(Debug, Parser)]
