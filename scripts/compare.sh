@@ -95,8 +95,8 @@ done
     for method in $METHODS; do
       f="$OUT/results/$site-$method.json"
       [[ -f "$f" ]] || continue
-      jq -r --arg m "$method" '.report.average |
-        "| \($m) | \(.median_position_m*100|round/100) m, \(.median_orientation_deg*100|round/100)° | \(.mean_position_m*100|round/100) m, \(.mean_orientation_deg*100|round/100)° |"' "$f"
+      jq -r '.report.average | "\(.median_position_m) \(.median_orientation_deg) \(.mean_position_m) \(.mean_orientation_deg)"' "$f" |
+        awk -v m="$method" '{ printf "| %s | %.2f m, %.2f° | %.2f m, %.2f° |\n", m, $1, $2, $3, $4 }' 
     done
   done
 } > "$OUT/summary.md"

@@ -428,7 +428,16 @@ fn curve_panel(
         let l = tick_label(t, ys);
         cv.text(ax - 10 - Canvas::text_width(&l, 1), y - 3, &l, 1, BLACK);
     }
-    let (xt, xs) = ticks(x0, x1, 6);
+    // Epochs are integers: never a tick step below 1.
+    let (xt, xs) = match ticks(x0, x1, 6) {
+        (_, s) if s < 1.0 => (
+            (x0.ceil() as i64..=x1.floor() as i64)
+                .map(|e| e as f64)
+                .collect(),
+            1.0,
+        ),
+        t => t,
+    };
     for t in xt {
         let (x, _) = to_px(t, lo);
         let x = x.round() as i64;
