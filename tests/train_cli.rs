@@ -1,0 +1,248 @@
+//! `fusionloc train` as a user runs it: Ctrl-C, devices, a pretrained backbone.
+
+use candle_core::{DType, Device, Tensor};
+use fusionloc::model::net::BACKBONE_PREFIX;
+use fusionloc::model::{expected_tensors, ModelConfig, Variant};
+use fusionloc::sim::{self, CameraSpec, GenerateOptions, Site};
+use fusionloc::train::log::{checkpoint_path, metrics_csv_path, read_records};
+use std::collections::HashMap;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+fn site_dir() -> &'static Path {
+    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let site = Site::builtin("set01").unwrap();
+        let opts = GenerateOptions {
+            seed: 3,
+            scale: 0.03,
+            camera: CameraSpec::default().scaled(64, 36),
+            ..Default::default()
+        };
+        sim::generate(&site, &opts, dir.path(), &|_| {}).unwrap();
+        dir
+    })
+    .path()
+}
+
+fn exe() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_fusionloc"))
+}
+
+const TINY: [&str; 16] = [
+    "--backbone",
+    "small",
+    "--image-size",
+    "32",
+    "--points",
+    "64",
+    "--d-img",
+    "64",
+    "--d-scan",
+    "64",
+    "--heads",
+    "2",
+    "--layers",
+    "1",
+    "--batch",
+    "8",
+];
+
+#[test]
+fn ctrl_c_saves_checkpoint_and_model_and_resume_finishes() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("m.safetensors");
+    let mut child = exe()
+        .args([
+            "train",
+            "--variant",
+            "fusionloc",
+            "--epochs",
+            "500",
+            "--quiet",
+            "--data",
+        ])
+        .arg(site_dir())
+        .args(TINY)
+        .arg("--out")
+        .arg(&out)
+        .env("FUSIONLOC_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait for the first epoch's row, then interrupt.
+    let csv = metrics_csv_path(&out);
+    let t0 = Instant::now();
+    while !csv.exists() || read_records(&csv).map(|r| r.is_empty()).unwrap_or(true) {
+        assert!(t0.elapsed() < Duration::from_secs(300), "no epoch finished");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let st = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let o = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(stdout.contains("stopped after"), "{stdout}");
+    assert!(out.exists() && checkpoint_path(&out).exists());
+    let (cfg, _) = fusionloc::model::load_model_file(&out, &Device::Cpu).unwrap();
+    let t = cfg.training.unwrap();
+    assert_eq!(t["stopped_early"], true);
+    let done = t["epochs"].as_u64().unwrap();
+    assert!(done < 500);
+    // Resume to one epoch past where it stopped.
+    let target = (done + 1).to_string();
+    let o = exe()
+        .args([
+            "train",
+            "--variant",
+            "fusionloc",
+            "--quiet",
+            "--epochs",
+            &target,
+            "--data",
+        ])
+        .arg(site_dir())
+        .args(TINY)
+        .arg("--resume")
+        .arg(checkpoint_path(&out))
+        .arg("--out")
+        .arg(&out)
+        .env("FUSIONLOC_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let recs = read_records(&csv).unwrap();
+    assert_eq!(recs.last().unwrap().epoch as u64, done + 1);
+    let epochs: Vec<usize> = recs.iter().map(|r| r.epoch).collect();
+    assert_eq!(epochs, (1..=done as usize + 1).collect::<Vec<_>>());
+}
+
+#[test]
+fn cuda_without_the_feature_is_a_clear_error() {
+    if cfg!(feature = "cuda") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let o = exe()
+        .args([
+            "train",
+            "--variant",
+            "atloc",
+            "--device",
+            "cuda:0",
+            "--data",
+        ])
+        .arg(site_dir())
+        .arg("--out")
+        .arg(dir.path().join("m.safetensors"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--features cuda"), "{err}");
+    let o = exe()
+        .args(["train", "--variant", "atloc", "--device", "tpu", "--data"])
+        .arg(site_dir())
+        .arg("--out")
+        .arg(dir.path().join("m.safetensors"))
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&o.stderr).contains("cpu or cuda:N"));
+}
+
+#[test]
+fn pretrained_backbone_is_loaded_before_training() {
+    let dir = tempfile::tempdir().unwrap();
+    // A torchvision-style state_dict for the small backbone: every tensor 0.25,
+    // plus fc.* and num_batches_tracked, which the import skips.
+    let mut cfg = ModelConfig::tiny(Variant::AtLoc, 32, 64);
+    cfg.d_img = 64;
+    let mut tv: HashMap<String, Tensor> = HashMap::new();
+    for (name, shape) in expected_tensors(&cfg).unwrap() {
+        if let Some(n) = name.strip_prefix(BACKBONE_PREFIX) {
+            tv.insert(
+                n.to_string(),
+                Tensor::full(0.25f32, shape, &Device::Cpu).unwrap(),
+            );
+            if n.ends_with("running_var") {
+                let nbt = n.replace("running_var", "num_batches_tracked");
+                tv.insert(nbt, Tensor::zeros((), DType::I64, &Device::Cpu).unwrap());
+            }
+        }
+    }
+    tv.insert(
+        "fc.weight".into(),
+        Tensor::zeros((1000, 64), DType::F32, &Device::Cpu).unwrap(),
+    );
+    tv.insert(
+        "fc.bias".into(),
+        Tensor::zeros(1000, DType::F32, &Device::Cpu).unwrap(),
+    );
+    let tv_path = dir.path().join("tv.safetensors");
+    candle_core::safetensors::save(&tv, &tv_path).unwrap();
+    let out = dir.path().join("m.safetensors");
+    // lr 0: Adam leaves the weights as imported (the running stats still move).
+    let o = exe()
+        .args([
+            "train",
+            "--variant",
+            "atloc",
+            "--epochs",
+            "1",
+            "--lr",
+            "0",
+            "--quiet",
+            "--data",
+        ])
+        .arg(site_dir())
+        .args(TINY)
+        .arg("--pretrained-backbone")
+        .arg(&tv_path)
+        .arg("--out")
+        .arg(&out)
+        .env("FUSIONLOC_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (cfg, t) = fusionloc::model::load_model_file(&out, &Device::Cpu).unwrap();
+    let w = t[&format!("{BACKBONE_PREFIX}conv1.weight")]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert!(w.iter().all(|v| *v == 0.25));
+    assert!(cfg.training.unwrap()["pretrained_backbone"].is_string());
+    // A file that does not fit is refused with the tensor named.
+    tv.insert(
+        "conv1.weight".into(),
+        Tensor::zeros((3, 3), DType::F32, &Device::Cpu).unwrap(),
+    );
+    candle_core::safetensors::save(&tv, &tv_path).unwrap();
+    let o = exe()
+        .args([
+            "train",
+            "--variant",
+            "atloc",
+            "--epochs",
+            "1",
+            "--quiet",
+            "--data",
+        ])
+        .arg(site_dir())
+        .args(TINY)
+        .arg("--pretrained-backbone")
+        .arg(&tv_path)
+        .arg("--out")
+        .arg(dir.path().join("x.safetensors"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("conv1.weight"));
+}
