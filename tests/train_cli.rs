@@ -55,7 +55,7 @@ const TINY: [&str; 16] = [
 fn ctrl_c_saves_checkpoint_and_model_and_resume_finishes() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("m.safetensors");
-    let mut child = exe()
+    let child = exe()
         .args([
             "train",
             "--variant",
