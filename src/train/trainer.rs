@@ -697,6 +697,8 @@ pub fn train(
         "epochs_planned": tc.epochs,
         "stopped_early": stopped,
         "global_steps": global_step,
+        // Full batches only (the loader drops the last partial one).
+        "samples_seen": global_step * tc.batch as u64,
         "train_samples": train_samples.len(),
         "eval_samples": eval_samples.len(),
         "batch": tc.batch,
