@@ -11,3 +11,4 @@ pub mod registry;
 pub mod sensor;
 pub mod serve;
 pub mod sim;
+pub mod train;

@@ -3,10 +3,12 @@
 use clap::{Parser, Subcommand};
 
 mod data;
+pub mod eval;
 pub mod model;
 mod models;
 pub mod predict;
 mod sim;
+pub mod train;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -35,6 +37,10 @@ pub enum Command {
     Sim(sim::SimArgs),
     /// Dataset tools: validate a dataset folder.
     Data(data::DataArgs),
+    /// Train a model on a dataset (the paper's recipe; resumable).
+    Train(train::TrainArgs),
+    /// A model's median/mean errors on a dataset split, with optional plots.
+    Eval(eval::EvalArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -44,5 +50,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Predict(a) => predict::run(a),
         Command::Sim(a) => sim::run(a),
         Command::Data(a) => data::run(a),
+        Command::Train(a) => train::run(a),
+        Command::Eval(a) => eval::run(a),
     }
 }
