@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 mod data;
+mod demo;
 pub mod eval;
 pub mod model;
 mod models;
@@ -26,6 +27,8 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// The whole story on embedded defaults: simulate, train, serve, upload, run robots, report.
+    Demo(demo::DemoArgs),
     // Each subcommand module adds its variant here.
     /// Operate the admin API: upload, list, activate and delete site models.
     Models(models::ModelsArgs),
@@ -45,6 +48,7 @@ pub enum Command {
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Demo(a) => demo::run(a),
         Command::Models(a) => models::run(a),
         Command::Model(a) => model::run(a),
         Command::Predict(a) => predict::run(a),
