@@ -13,3 +13,4 @@ pub mod registry;
 pub mod sensor;
 pub mod serve;
 pub mod sim;
+pub mod train;

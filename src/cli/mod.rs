@@ -3,12 +3,15 @@
 use clap::{Parser, Subcommand};
 
 mod data;
+mod demo;
+pub mod eval;
 pub mod model;
 mod models;
 pub mod predict;
 mod robots;
 pub mod serve;
 mod sim;
+pub mod train;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -26,6 +29,8 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// The whole story on embedded defaults: simulate, train, serve, upload, run robots, report.
+    Demo(demo::DemoArgs),
     // Each subcommand module adds its variant here.
     /// Operate the admin API: upload, list, activate and delete site models.
     Models(models::ModelsArgs),
@@ -41,10 +46,15 @@ pub enum Command {
     Sim(sim::SimArgs),
     /// Dataset tools: validate a dataset folder.
     Data(data::DataArgs),
+    /// Train a model on a dataset (the paper's recipe; resumable).
+    Train(train::TrainArgs),
+    /// A model's median/mean errors on a dataset split, with optional plots.
+    Eval(eval::EvalArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Demo(a) => demo::run(a),
         Command::Models(a) => models::run(a),
         Command::Model(a) => model::run(a),
         Command::Predict(a) => predict::run(a),
@@ -52,5 +62,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Robots(a) => robots::run(a),
         Command::Sim(a) => sim::run(a),
         Command::Data(a) => data::run(a),
+        Command::Train(a) => train::run(a),
+        Command::Eval(a) => eval::run(a),
     }
 }
