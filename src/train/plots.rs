@@ -342,7 +342,13 @@ pub fn error_map(samples: &[SampleError], title: &str, path: &Path) -> Result<()
             "no finite ground-truth positions".into(),
         ));
     }
-    let pad = 0.05 * (xmax - xmin).max(ymax - ymin).max(1.0);
+    // At least 2 m across, so a robot standing still is not blown up into noise.
+    let grow = |lo: f64, hi: f64| {
+        let (c, half) = ((lo + hi) / 2.0, ((hi - lo) / 2.0).max(1.0));
+        (c - half, c + half)
+    };
+    let ((xmin, xmax), (ymin, ymax)) = (grow(xmin, xmax), grow(ymin, ymax));
+    let pad = 0.05 * (xmax - xmin).max(ymax - ymin);
     let bounds = (xmin - pad, xmax + pad, ymin - pad, ymax + pad);
     let (w, h) = (1400i64, 700i64);
     let mut cv = Canvas::new(w as u32, h as u32);

@@ -686,6 +686,16 @@ pub fn train(
         }
     }
 
+    // A resumed run that had nothing left to train still reports its metrics.
+    if final_eval.is_none() && !stopped && !eval_samples.is_empty() {
+        let p = predictor_of(&model, device)?;
+        final_eval = Some(EvalReport::from_samples(&evaluate_samples(
+            &p,
+            &eval_samples,
+            tc.batch,
+        )?)?);
+    }
+
     // The model file: weights, site id and a training summary.
     let mut out_cfg = model.cfg.clone();
     out_cfg.site_id = Some(site_id);
