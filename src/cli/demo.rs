@@ -260,10 +260,17 @@ pub fn run(a: DemoArgs) -> Result<()> {
         s("--json-out"),
         p(&eval_json),
     ])?;
-    let eval: EvalReport = serde_json::from_slice(
+    let eval_doc: Value = serde_json::from_slice(
         &std::fs::read(&eval_json).with_context(|| format!("reading {}", eval_json.display()))?,
     )
     .context("eval JSON")?;
+    let eval: EvalReport = serde_json::from_value(
+        eval_doc
+            .get("report")
+            .cloned()
+            .context("eval JSON has no report")?,
+    )
+    .context("eval JSON report")?;
 
     step(4, "start the fleet server (embedded Zenoh + admin API)");
     let zport = free_port()?;
@@ -438,13 +445,20 @@ impl Report<'_> {
         );
         md += "## Through the service (`fusionloc robots` over Zenoh)\n\n";
         md += &format!(
-            "{} robots at {} Hz for {} s: {} requests, {} answered with a pose, errors {}.\n\n",
+            "{} robots at {} Hz for {:.1} s: {} requests, {} answered with a pose, errors: {}.\n\n",
             g(&["robots"]),
             g(&["rate_hz"]),
             g(&["duration_s"]),
             g(&["requests"]),
             g(&["ok"]),
-            fl.get("errors").map(|e| e.to_string()).unwrap_or_default()
+            match fl.get("errors").and_then(Value::as_object) {
+                Some(e) if !e.is_empty() => e
+                    .iter()
+                    .map(|(k, v)| format!("{k} {v}"))
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                _ => "none".to_string(),
+            }
         );
         md += "| | value |\n|---|---|\n";
         md += &format!(
