@@ -690,3 +690,37 @@ async fn server_wide_inflight_limit_answers_overloaded_for_every_site() {
     })
     .await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn messages_beyond_the_transport_limit_are_dropped_and_the_link_survives() {
+    bounded(async {
+        let b: Arc<dyn PoseBackend> = TestBackend::new(0.0);
+        // Service limit 1 MiB: Zenoh's receive limit is then 4 MiB.
+        let limits = Limits {
+            max_message_bytes: 1 << 20,
+            ..Default::default()
+        };
+        let srv = start_server(vec![("cafe", Some(b))], BatchConfig::default(), limits).await;
+        let c = robot(&srv.endpoint, "cafe", "r1").await;
+        let image = png(32, 32, 1);
+        let s = scan(1);
+        let mut big = image.clone();
+        big.resize(2 << 20, 0);
+        let over_service = request(big, proto::ImageFormat::Png, &s).encode_to_vec();
+        let r = c.send_raw(over_service, Transport::Query, T).await.unwrap();
+        assert_eq!(r.status(), Status::PayloadTooLarge);
+        let mut huge = image.clone();
+        huge.resize(6 << 20, 0);
+        let over_transport = request(huge, proto::ImageFormat::Png, &s).encode_to_vec();
+        let e = c
+            .send_raw(over_transport, Transport::PubSub, Duration::from_secs(2))
+            .await
+            .unwrap_err();
+        assert!(matches!(e, ClientError::Timeout(_)), "{e}");
+        // Same session, same link: still answered.
+        let ok = c.relocalize(&image, ImageFormat::Png, &s, T).await.unwrap();
+        assert_pose_eq(&ok.pose, &expected_pose(&image, &s, 0.0));
+        assert!(srv.server.shutdown(T).await);
+    })
+    .await;
+}
