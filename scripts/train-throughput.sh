@@ -9,7 +9,7 @@ OUT=${OUT:-/tmp/fusionloc-throughput}
 BATCHES=${BATCHES:-4}
 mkdir -p "$OUT"
 data="$OUT/set01"
-[[ -f "$data/site.toml" ]] || "$BIN" sim generate --site set01 --seed 0 --scale 0.05 --out "$data" >/dev/null
+[[ -f "$data/site.toml" ]] || FUSIONLOC_LOG=warn "$BIN" sim generate --site set01 --seed 0 --scale 0.05 --out "$data" >/dev/null
 
 measure() {  # name, args...
   local name=$1; shift
