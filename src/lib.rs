@@ -5,9 +5,12 @@
 //! `model` (the networks) -> a [`sensor::Pose2`] in the site's map frame.
 //! `sim` produces datasets in the `data` format; `train` fits models on them.
 
+pub mod client;
 pub mod data;
 pub mod model;
+pub mod proto;
 pub mod registry;
 pub mod sensor;
+pub mod serve;
 pub mod sim;
 pub mod train;

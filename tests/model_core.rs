@@ -98,6 +98,25 @@ fn every_variant_gives_b_by_2_in_eval_and_train() {
 }
 
 #[test]
+fn every_variant_at_d_256_and_2048() {
+    for d in [256usize, 2048] {
+        for mut cfg in all_variants() {
+            cfg.d_img = d;
+            cfg.d_scan = d;
+            let (_vm, net, _l) = build_model(&cfg, 2, &Device::Cpu).unwrap();
+            let (img, pts) = inputs(&cfg, 2, 3);
+            let img = cfg.uses_image().then_some(&img);
+            let pts = cfg.uses_scan().then_some(&pts);
+            let f = net.features(img, pts, false).unwrap();
+            assert_eq!(f.dims(), &[2, cfg.feature_dim()], "{:?} d={d}", cfg.variant);
+            let out = net.forward(img, pts, false).unwrap();
+            assert_eq!(out.position.dims(), &[2, 2]);
+            assert_eq!(out.orientation.dims(), &[2, 2]);
+        }
+    }
+}
+
+#[test]
 fn fusionloc_grid_d_heads_layers() {
     for d in [256usize, 2048] {
         for heads in [1usize, 8] {
@@ -150,6 +169,8 @@ fn batch_equals_single_calls_and_is_deterministic() {
                 .max((a.y - b.y).abs())
                 .max((a.theta - b.theta).abs());
             assert!(d < 1e-5, "{:?} sample {i}: {a:?} vs {b:?}", cfg.variant);
+            // on the CPU the Predictor is even bit-identical
+            assert_eq!(a, b, "{:?} sample {i}", cfg.variant);
         }
         assert_eq!(p.predict(&batch).unwrap(), together, "same input twice");
         // distinct inputs give distinct poses (the test can fail)
@@ -180,9 +201,16 @@ fn predict_denormalises_and_rejects_bad_inputs() {
         .unwrap_err()
         .to_string()
         .contains("points"));
-    let mut small = s;
+    let mut small = s.clone();
     small.image.truncate(10);
     assert!(a.predict(&[small]).is_err());
+    let mut nan = s;
+    nan.image[5] = f32::NAN;
+    assert!(a
+        .predict(&[nan])
+        .unwrap_err()
+        .to_string()
+        .contains("non-finite"));
 }
 
 #[test]
@@ -242,13 +270,14 @@ fn seeded_init_is_reproducible() {
 
 #[test]
 fn one_adam_step_lowers_loss_and_moves_every_trainable_tensor() {
-    for norm in [Norm::Bn, Norm::Ln] {
-        let mut cfg = ModelConfig::tiny(Variant::FusionLoc, S, N);
-        cfg.norm = norm;
-        // LN uses dropout: keep it off so the loss is comparable between steps.
+    for mut cfg in all_variants() {
+        // Dropout off so the loss is comparable between the two forwards.
         cfg.dropout = 0.0;
+        let norm = (cfg.variant, cfg.norm);
         let (vm, net, loss) = build_model(&cfg, 4, &Device::Cpu).unwrap();
         let (img, pts) = inputs(&cfg, 4, 8);
+        let img = cfg.uses_image().then_some(&img);
+        let pts = cfg.uses_scan().then_some(&pts);
         let tp = Tensor::new(
             &[[0.5f32, -0.2], [1.0, 0.3], [-0.7, 0.1], [0.0, 0.9]],
             &Device::Cpu,
@@ -273,11 +302,7 @@ fn one_adam_step_lowers_loss_and_moves_every_trainable_tensor() {
             .map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())
             .collect();
         let l0 = loss
-            .forward(
-                &net.forward(Some(&img), Some(&pts), true).unwrap(),
-                &tp,
-                &tq,
-            )
+            .forward(&net.forward(img, pts, true).unwrap(), &tp, &tq)
             .unwrap();
         let vars: Vec<_> = named.iter().map(|(_, v)| v.clone()).collect();
         let mut opt = candle_nn::AdamW::new(
@@ -309,11 +334,7 @@ fn one_adam_step_lowers_loss_and_moves_every_trainable_tensor() {
         assert!(zero.is_empty(), "{norm:?}: zero gradient for {zero:?}");
         opt.step(&grads).unwrap();
         let l1 = loss
-            .forward(
-                &net.forward(Some(&img), Some(&pts), true).unwrap(),
-                &tp,
-                &tq,
-            )
+            .forward(&net.forward(img, pts, true).unwrap(), &tp, &tq)
             .unwrap();
         let (a, b) = (
             l0.total.to_scalar::<f32>().unwrap(),
@@ -472,4 +493,26 @@ fn seeded_dropout_is_reproducible_and_active() {
         .unwrap()
         .position;
     assert_eq!(max_abs_diff(&x, &y), 0.0);
+}
+
+#[test]
+fn snapshot_is_detached_from_training() {
+    let cfg = ModelConfig::tiny(Variant::FusionLoc, S, N);
+    let (vm, net, _) = build_model(&cfg, 3, &Device::Cpu).unwrap();
+    let snap = Predictor::snapshot(&vm, &cfg, &Device::Cpu).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let s = sample(&mut rng, &cfg);
+    let before = snap.predict(std::slice::from_ref(&s)).unwrap();
+    // the same as a model file round trip
+    let (p, _) = predictor_for(&cfg, 3);
+    assert_eq!(p.predict(std::slice::from_ref(&s)).unwrap(), before);
+    // change every variable (as an optimiser would) and run train forwards
+    for v in fusionloc::model::trainable_vars(&vm) {
+        v.set(&(v.as_tensor() * 1.5).unwrap()).unwrap();
+    }
+    let (img, pts) = inputs(&cfg, 4, 1);
+    net.forward(Some(&img), Some(&pts), true).unwrap();
+    assert_eq!(snap.predict(std::slice::from_ref(&s)).unwrap(), before);
+    let after = Predictor::snapshot(&vm, &cfg, &Device::Cpu).unwrap();
+    assert_ne!(after.predict(std::slice::from_ref(&s)).unwrap(), before);
 }

@@ -3,9 +3,13 @@
 use clap::{Parser, Subcommand};
 
 mod data;
+mod demo;
 pub mod eval;
 pub mod model;
+mod models;
 pub mod predict;
+mod robots;
+pub mod serve;
 mod sim;
 pub mod train;
 
@@ -25,11 +29,19 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// The whole story on embedded defaults: simulate, train, serve, upload, run robots, report.
+    Demo(demo::DemoArgs),
     // Each subcommand module adds its variant here.
+    /// Operate the admin API: upload, list, activate and delete site models.
+    Models(models::ModelsArgs),
     /// Create, inspect, import into and benchmark model files.
     Model(model::ModelArgs),
     /// Predict a pose from an image and a scan with a model file.
     Predict(predict::PredictArgs),
+    /// Run the fleet relocalization server over Zenoh.
+    Serve(serve::ServeArgs),
+    /// Run simulated robots replaying a dataset against a server.
+    Robots(robots::RobotsArgs),
     /// Simulated sites: generate datasets, preview floor plans.
     Sim(sim::SimArgs),
     /// Dataset tools: validate a dataset folder.
@@ -42,8 +54,12 @@ pub enum Command {
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Demo(a) => demo::run(a),
+        Command::Models(a) => models::run(a),
         Command::Model(a) => model::run(a),
         Command::Predict(a) => predict::run(a),
+        Command::Serve(a) => serve::run(a),
+        Command::Robots(a) => robots::run(a),
         Command::Sim(a) => sim::run(a),
         Command::Data(a) => data::run(a),
         Command::Train(a) => train::run(a),

@@ -47,12 +47,16 @@ pub struct InitArgs {
     /// atloc | pointloc | concat | fusionloc
     #[arg(long, default_value = "fusionloc")]
     pub variant: Variant,
+    /// d_I, image feature width (fusionloc: a multiple of 8 * heads).
     #[arg(long, default_value_t = 256)]
     pub d_img: usize,
+    /// d_P, scan feature width (fusionloc: a multiple of 8 * heads).
     #[arg(long, default_value_t = 256)]
     pub d_scan: usize,
+    /// N_h, heads per MHSA block.
     #[arg(long, default_value_t = 2)]
     pub heads: usize,
+    /// N_l, MHSA blocks (fusionloc).
     #[arg(long, default_value_t = 6)]
     pub layers: usize,
     /// bn | ln (FusionLoc MHSA blocks)
@@ -64,13 +68,17 @@ pub struct InitArgs {
     /// Square input side S (short side resized to S, S x S crop).
     #[arg(long, default_value_t = 256)]
     pub image_size: usize,
-    /// Points per scan.
+    /// Points per scan. Below 256 the set-abstraction centroid counts of
+    /// Table II (256/128/64) are scaled down by points/256.
     #[arg(long, default_value_t = 1024)]
     pub points: usize,
+    /// Seed of the weight initialisation (same seed, same file contents).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Site this model serves (stored in the file's config).
     #[arg(long)]
     pub site_id: Option<String>,
+    /// Model file to write.
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -130,18 +138,23 @@ fn init(a: InitArgs) -> anyhow::Result<()> {
     cfg.backbone = a.backbone;
     cfg.preprocess.image_size = a.image_size;
     cfg.preprocess.num_points = a.points;
+    if a.points < cfg.sa[0].npoint {
+        for sa in &mut cfg.sa {
+            sa.npoint = (sa.npoint * a.points / 256).max(1);
+        }
+    }
     cfg.site_id = a.site_id;
     cfg.validate()?;
     let (varmap, _net, _loss) = build_model(&cfg, a.seed, &Device::Cpu)?;
     save_model(&a.out, &varmap, &cfg)?;
     println!(
-        "wrote {} ({} {}, {} parameters)",
+        "wrote {} ({}, {}, {} parameters)",
         a.out.display(),
         cfg.variant,
         if cfg.uses_image() {
             format!("{:?}", cfg.backbone).to_lowercase()
         } else {
-            "no image".into()
+            "no image branch".into()
         },
         parameter_count(&cfg)?
     );
@@ -245,7 +258,17 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
     let mut results = Vec::new();
     for &b in &a.batch {
         let batch: Vec<PreparedSample> = (0..b).map(|k| synthetic_sample(&cfg, k)).collect();
-        p.predict(&batch)?; // warm-up
+        let together = p.predict(&batch)?; // warm-up
+                                           // The server batches requests: a batch must answer like single calls.
+        let mut dev_max = 0f64;
+        for (i, s) in batch.iter().enumerate().take(2) {
+            let one = p.predict(std::slice::from_ref(s))?;
+            let (a, b) = (&together[i], &one[0]);
+            dev_max = dev_max
+                .max((a.x - b.x).abs())
+                .max((a.y - b.y).abs())
+                .max(fusionloc::sensor::angle_diff(a.theta, b.theta).abs());
+        }
         let mut times = Vec::with_capacity(a.iters);
         for _ in 0..a.iters {
             let t = Instant::now();
@@ -256,12 +279,15 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
         let median = times[times.len() / 2];
         let per = median / b as f64;
         println!(
-            "batch {b:>3}: {per:8.2} ms/sample  ({median:.1} ms/batch median of {}, min {:.1}, max {:.1})",
+            "batch {b:>3}: {per:8.2} ms/sample  ({median:.1} ms/batch median of {}, min {:.1}, max {:.1}; \
+             batch vs single max deviation {dev_max:.1e})",
             a.iters,
             times[0],
             times[times.len() - 1]
         );
-        results.push(serde_json::json!({"batch": b, "ms_per_sample": per, "ms_per_batch": median}));
+        results.push(serde_json::json!({
+            "batch": b, "ms_per_sample": per, "ms_per_batch": median, "batch_vs_single_max_dev": dev_max
+        }));
     }
     println!("{}", serde_json::json!({ "bench": results }));
     Ok(())

@@ -12,10 +12,12 @@ pub mod io;
 pub mod layers;
 pub mod loss;
 pub mod net;
-pub mod pointnet;
 pub mod predictor;
 pub mod preprocess;
+pub mod scan;
+pub mod set_abstraction;
 pub mod spec;
+pub mod validate;
 
 pub use config::{Backbone, ModelConfig, Norm, PoseStats, SaConfig, Variant};
 pub use error::ModelError;
@@ -30,3 +32,4 @@ pub use spec::{
     build_model, expected_tensors, init_varmap, named_trainable_vars, parameter_count,
     trainable_vars,
 };
+pub use validate::validate_model_bytes;

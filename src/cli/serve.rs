@@ -1,0 +1,348 @@
+//! `fusionloc serve`: the fleet relocalization server over Zenoh.
+
+use anyhow::{bail, Context};
+use clap::Args;
+use fusionloc::registry::Registry;
+use fusionloc::serve::admin;
+use fusionloc::serve::endpoint::server_zenoh_config;
+use fusionloc::serve::host::ServiceHost;
+use fusionloc::serve::{
+    ActiveModel, ModelLoader, PredictorLoader, ServeConfig, Server, ServerOptions, Service,
+};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// TOML config (docs/PROTOCOL.md, "Server configuration"); flags override it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Zenoh endpoint to listen on (repeatable). Default tcp/127.0.0.1:7447,
+    /// or none when --zenoh-connect is given.
+    #[arg(long = "zenoh-listen")]
+    pub zenoh_listen: Vec<String>,
+    /// Zenoh router (or peer) to join (repeatable).
+    #[arg(long = "zenoh-connect")]
+    pub zenoh_connect: Vec<String>,
+    /// Durable model registry folder (created if missing; default
+    /// var/registry): every site in it is served with its active version.
+    #[arg(long)]
+    pub registry: Option<PathBuf>,
+    /// Address of the admin REST API (default 127.0.0.1:8080; port 0 picks one).
+    #[arg(long)]
+    pub admin_listen: Option<String>,
+    /// Run without the admin API.
+    #[arg(long, conflicts_with = "admin_listen")]
+    pub no_admin: bool,
+    /// Bearer token for the admin API's mutating endpoints (name `env`).
+    #[arg(long, env = "FUSIONLOC_ADMIN_TOKEN", hide_env_values = true)]
+    pub admin_token: Option<String>,
+    /// Serve a model file directly for a site, `SITE=PATH` (repeatable);
+    /// overrides the registry's active version for that site.
+    #[arg(long = "model", value_name = "SITE=PATH")]
+    pub models: Vec<String>,
+    /// Also serve this site before it has a model (repeatable).
+    #[arg(long = "site")]
+    pub sites: Vec<String>,
+    /// Listen only on the keys of the sites this server serves (several
+    /// servers splitting one Zenoh network's sites); requests for other sites
+    /// are then left to the other servers instead of answered UNKNOWN_SITE.
+    #[arg(long)]
+    pub only_own_sites: bool,
+    /// Name of the liveliness token fusionloc/@server/<ID>.
+    #[arg(long)]
+    pub server_id: Option<String>,
+    /// Largest batch per forward pass (overrides the config's [batching]).
+    #[arg(long)]
+    pub max_batch: Option<usize>,
+    /// Longest wait for a batch to fill, milliseconds.
+    #[arg(long)]
+    pub max_queue_delay_ms: Option<u64>,
+    /// Requests a site may hold before answering OVERLOADED.
+    #[arg(long)]
+    pub queue_capacity: Option<usize>,
+    /// Inference threads per site.
+    #[arg(long)]
+    pub inference_threads: Option<usize>,
+    /// One request per forward pass (same as --max-batch 1 --max-queue-delay-ms 0).
+    #[arg(long)]
+    pub no_batching: bool,
+    /// Seconds between per-site stats log lines (0: never).
+    #[arg(long, default_value_t = 30)]
+    pub stats_interval: u64,
+    /// How long shutdown waits for accepted requests, seconds.
+    #[arg(long, default_value_t = 30)]
+    pub drain_timeout: u64,
+    /// Run models on CUDA device 0 (needs the `cuda` feature).
+    #[arg(long)]
+    pub cuda: bool,
+}
+
+fn config_from(a: &ServeArgs) -> anyhow::Result<ServeConfig> {
+    let mut cfg = match &a.config {
+        Some(p) => ServeConfig::from_file(p)?,
+        None => ServeConfig::default(),
+    };
+    if !a.zenoh_listen.is_empty() {
+        cfg.zenoh.listen = a.zenoh_listen.clone();
+    } else if !a.zenoh_connect.is_empty() {
+        cfg.zenoh.listen.clear();
+    }
+    if !a.zenoh_connect.is_empty() {
+        cfg.zenoh.connect = a.zenoh_connect.clone();
+    }
+    if let Some(r) = &a.registry {
+        cfg.registry = r.clone();
+    }
+    if let Some(l) = &a.admin_listen {
+        cfg.admin.listen = l.clone();
+    }
+    if a.no_admin {
+        cfg.admin.listen.clear();
+    }
+    if let Some(t) = &a.admin_token {
+        cfg.admin.tokens.push(fusionloc::serve::admin::Token {
+            name: "env".into(),
+            token: t.clone(),
+        });
+    }
+    if a.only_own_sites {
+        cfg.zenoh.answer_unknown_sites = false;
+    }
+    if let Some(id) = &a.server_id {
+        cfg.server_id = Some(id.clone());
+    }
+    let b = &mut cfg.batching;
+    if let Some(v) = a.max_batch {
+        b.max_batch_size = v;
+    }
+    if let Some(v) = a.max_queue_delay_ms {
+        b.max_queue_delay_ms = v;
+    }
+    if let Some(v) = a.queue_capacity {
+        b.queue_capacity = v;
+    }
+    if let Some(v) = a.inference_threads {
+        b.inference_threads = v;
+    }
+    if a.no_batching {
+        *b = b.unbatched();
+        for s in cfg.sites.values_mut() {
+            s.batching = s.batching.as_ref().map(|b| b.unbatched());
+        }
+    }
+    for s in &a.sites {
+        cfg.sites.entry(s.clone()).or_default();
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+pub fn run(a: ServeArgs) -> anyhow::Result<()> {
+    let cfg = config_from(&a)?;
+    let device = super::model::device(a.cuda)?;
+    let loader = PredictorLoader { device };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("serve-io")
+        .build()?;
+    rt.block_on(serve(a, cfg, loader))
+}
+
+async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyhow::Result<()> {
+    let service = Service::new(
+        cfg.batching.clone(),
+        cfg.limits.clone(),
+        cfg.preprocess_threads,
+    )?;
+    for name in cfg.sites.keys() {
+        service.add_site(name, Some(cfg.batching_for(name)))?;
+    }
+    let registry = Registry::open(&cfg.registry)
+        .with_context(|| format!("opening registry {}", cfg.registry.display()))?;
+    for p in registry.problems() {
+        tracing::error!(site = %p.site, version = ?p.version, detail = %p.detail, "registry problem");
+    }
+    let batching = cfg.clone();
+    let host = Arc::new(ServiceHost::new(
+        service.clone(),
+        Arc::new(loader.clone()),
+        Box::new(move |s: &str| batching.batching_for(s)),
+    ));
+    for (site, e) in admin::load_active_models(&registry, host.as_ref()) {
+        tracing::error!(site = %site, error = %e, "site served without a model");
+    }
+    for spec in &a.models {
+        let (site, path) = spec
+            .split_once('=')
+            .with_context(|| format!("--model {spec:?}: expected SITE=PATH"))?;
+        let bytes = std::fs::read(path).with_context(|| format!("reading model file {path}"))?;
+        let digest = fusionloc::registry::sha256_hex(&bytes);
+        let version = format!("file-{}", &digest[..12]);
+        let backend = loader
+            .load(site, &version, &bytes)
+            .with_context(|| format!("loading {path}"))?;
+        let s = service.add_site(site, Some(cfg.batching_for(site)))?;
+        s.activate(ActiveModel::new(version, backend));
+    }
+    let admin_enabled = !cfg.admin.listen.is_empty();
+    if service.site_names().is_empty() && !admin_enabled {
+        bail!("no site to serve: give --registry with sites, --model SITE=PATH or --site SITE");
+    }
+    let zcfg = server_zenoh_config(&cfg.zenoh, &cfg.limits)?;
+    let opts = ServerOptions {
+        server_id: cfg.server_id.clone(),
+        only_own_sites: !cfg.zenoh.answer_unknown_sites,
+    };
+    let server = Arc::new(Server::start_with(service.clone(), zcfg, opts).await?);
+    host.attach_server(server.clone(), tokio::runtime::Handle::current());
+    let (admin_stop, admin_task) = if admin_enabled {
+        let (stop, task) = start_admin(&cfg, registry, host.clone()).await?;
+        (Some(stop), Some(task))
+    } else {
+        drop(registry);
+        (None, None)
+    };
+    for s in service.site_names() {
+        let site = service.site(&s).context("site vanished")?;
+        let b = site.batch_config();
+        tracing::info!(
+            site = %s,
+            version = ?site.active_model().map(|m| m.version.clone()),
+            max_batch = b.max_batch_size,
+            max_queue_delay_ms = b.max_queue_delay_ms,
+            queue_capacity = b.queue_capacity,
+            inference_threads = b.inference_threads,
+            "site ready"
+        );
+    }
+    eprintln!(
+        "fusionloc serve: server {} listening on {:?}{}; Ctrl-C to stop",
+        server.server_id(),
+        cfg.zenoh.listen,
+        if cfg.zenoh.connect.is_empty() {
+            String::new()
+        } else {
+            format!(", joined {:?}", cfg.zenoh.connect)
+        }
+    );
+    let stats_service = service.clone();
+    let interval = a.stats_interval;
+    let stats_task = tokio::spawn(async move {
+        if interval == 0 {
+            return;
+        }
+        let mut t = tokio::time::interval(Duration::from_secs(interval));
+        t.tick().await;
+        loop {
+            t.tick().await;
+            log_stats(&stats_service);
+        }
+    });
+    wait_for_signal().await;
+    eprintln!("fusionloc serve: stopping, answering accepted requests...");
+    stats_task.abort();
+    if let Some(stop) = admin_stop {
+        let _ = stop.send(());
+    }
+    if let Some(t) = admin_task {
+        let _ = t.await;
+    }
+    let drained = server.shutdown(Duration::from_secs(a.drain_timeout)).await;
+    log_stats(&service);
+    if !drained {
+        bail!(
+            "some accepted requests were not answered within {} s",
+            a.drain_timeout
+        );
+    }
+    Ok(())
+}
+
+/// Binds the admin API (refusing a non-loopback address without a token) and
+/// serves it until the returned sender fires.
+async fn start_admin(
+    cfg: &ServeConfig,
+    registry: Registry,
+    host: Arc<ServiceHost>,
+) -> anyhow::Result<(
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<()>,
+)> {
+    let tokens = admin::Tokens::new(&cfg.admin.tokens)?;
+    let addr: std::net::SocketAddr = tokio::net::lookup_host(&cfg.admin.listen)
+        .await
+        .with_context(|| format!("admin address {}", cfg.admin.listen))?
+        .next()
+        .with_context(|| format!("admin address {} resolves to nothing", cfg.admin.listen))?;
+    tokens.check_bind(addr)?;
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .with_context(|| format!("binding the admin API to {addr}"))?;
+    let bound = listener.local_addr()?;
+    let state = admin::AdminState::new(
+        registry,
+        host,
+        Arc::new(admin::ModelFileValidator),
+        admin::AdminConfig {
+            max_upload_bytes: cfg.admin.max_upload_bytes,
+            tokens,
+        },
+    );
+    let app = admin::router(state);
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let task = tokio::spawn(async move {
+        let r = axum::serve(listener, app)
+            .with_graceful_shutdown(async {
+                let _ = rx.await;
+            })
+            .await;
+        if let Err(e) = r {
+            tracing::error!(error = %e, "admin API stopped");
+        }
+    });
+    eprintln!("fusionloc serve: admin API on http://{bound}");
+    Ok((tx, task))
+}
+
+fn log_stats(service: &Arc<Service>) {
+    for s in service.stats() {
+        if s.requests == 0 && s.site == fusionloc::serve::service::UNROUTED {
+            continue;
+        }
+        tracing::info!(
+            site = %s.site,
+            version = ?s.active_version,
+            requests = s.requests,
+            ok = s.ok,
+            errors = ?s.errors,
+            latency_mean_ms = format!("{:.1}", s.latency_mean_ms),
+            batches = s.batches,
+            batch_sizes = ?s.batch_sizes,
+            "stats"
+        );
+    }
+}
+
+async fn wait_for_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = term.recv() => {}
+                }
+            }
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
