@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod arch;
 mod data;
 mod demo;
 pub mod eval;

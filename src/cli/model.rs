@@ -7,7 +7,7 @@ use fusionloc::model::predictor::synthetic_sample;
 use fusionloc::model::preprocess::PreparedSample;
 use fusionloc::model::{
     build_model, count_macs, import_torchvision, parameter_count, read_config, save_model,
-    Backbone, ModelConfig, Norm, Predictor, Variant,
+    Predictor, Variant,
 };
 use std::path::PathBuf;
 use std::time::Instant;
@@ -47,31 +47,8 @@ pub struct InitArgs {
     /// atloc | pointloc | concat | fusionloc
     #[arg(long, default_value = "fusionloc")]
     pub variant: Variant,
-    /// d_I, image feature width (fusionloc: a multiple of 8 * heads).
-    #[arg(long, default_value_t = 256)]
-    pub d_img: usize,
-    /// d_P, scan feature width (fusionloc: a multiple of 8 * heads).
-    #[arg(long, default_value_t = 256)]
-    pub d_scan: usize,
-    /// N_h, heads per MHSA block.
-    #[arg(long, default_value_t = 2)]
-    pub heads: usize,
-    /// N_l, MHSA blocks (fusionloc).
-    #[arg(long, default_value_t = 6)]
-    pub layers: usize,
-    /// bn | ln (FusionLoc MHSA blocks)
-    #[arg(long, default_value = "bn")]
-    pub norm: Norm,
-    /// resnet18 | resnet34 | small
-    #[arg(long, default_value = "resnet34")]
-    pub backbone: Backbone,
-    /// Square input side S (short side resized to S, S x S crop).
-    #[arg(long, default_value_t = 256)]
-    pub image_size: usize,
-    /// Points per scan. Below 256 the set-abstraction centroid counts of
-    /// Table II (256/128/64) are scaled down by points/256.
-    #[arg(long, default_value_t = 1024)]
-    pub points: usize,
+    #[command(flatten)]
+    pub arch: super::arch::ArchArgs,
     /// Seed of the weight initialisation (same seed, same file contents).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -129,20 +106,7 @@ pub fn run(args: ModelArgs) -> anyhow::Result<()> {
 }
 
 fn init(a: InitArgs) -> anyhow::Result<()> {
-    let mut cfg = ModelConfig::new(a.variant);
-    cfg.d_img = a.d_img;
-    cfg.d_scan = a.d_scan;
-    cfg.heads = a.heads;
-    cfg.layers = a.layers;
-    cfg.norm = a.norm;
-    cfg.backbone = a.backbone;
-    cfg.preprocess.image_size = a.image_size;
-    cfg.preprocess.num_points = a.points;
-    if a.points < cfg.sa[0].npoint {
-        for sa in &mut cfg.sa {
-            sa.npoint = (sa.npoint * a.points / 256).max(1);
-        }
-    }
+    let mut cfg = a.arch.config(a.variant);
     cfg.site_id = a.site_id;
     cfg.validate()?;
     let (varmap, _net, _loss) = build_model(&cfg, a.seed, &Device::Cpu)?;

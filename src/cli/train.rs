@@ -3,7 +3,7 @@
 use anyhow::{bail, Context};
 use candle_core::Device;
 use clap::Args;
-use fusionloc::model::{Backbone, ModelConfig, Norm, Variant};
+use fusionloc::model::Variant;
 use fusionloc::train::optim::AdamConfig;
 use fusionloc::train::{train_until, TrainConfig, TrainRun};
 use std::path::PathBuf;
@@ -18,30 +18,8 @@ pub struct TrainArgs {
     /// atloc | pointloc | concat | fusionloc
     #[arg(long)]
     pub variant: Variant,
-    /// bn | ln: the norm of the FusionLoc MHSA blocks.
-    #[arg(long, default_value = "bn")]
-    pub norm: Norm,
-    /// d_I: image feature width.
-    #[arg(long, default_value_t = 256)]
-    pub d_img: usize,
-    /// d_P: scan feature width.
-    #[arg(long, default_value_t = 256)]
-    pub d_scan: usize,
-    /// N_h: attention heads per MHSA block.
-    #[arg(long, default_value_t = 2)]
-    pub heads: usize,
-    /// N_l: MHSA blocks.
-    #[arg(long, default_value_t = 6)]
-    pub layers: usize,
-    /// resnet34 | resnet18 | small
-    #[arg(long, default_value = "resnet34")]
-    pub backbone: Backbone,
-    /// S: short side resized to S, then an S x S crop.
-    #[arg(long, default_value_t = 256)]
-    pub image_size: usize,
-    /// Points per scan fed to the scan branch.
-    #[arg(long, default_value_t = 1024)]
-    pub points: usize,
+    #[command(flatten)]
+    pub arch: super::arch::ArchArgs,
     /// Last epoch to train (the paper trains up to 1000).
     #[arg(long, default_value_t = 1000)]
     pub epochs: usize,
@@ -109,23 +87,7 @@ pub fn parse_device(s: &str) -> anyhow::Result<Device> {
 
 pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     let device = parse_device(&a.device)?;
-    let mut model = ModelConfig::new(a.variant);
-    model.norm = a.norm;
-    model.backbone = a.backbone;
-    model.d_img = a.d_img;
-    model.d_scan = a.d_scan;
-    model.heads = a.heads;
-    model.layers = a.layers;
-    model.preprocess.image_size = a.image_size;
-    model.preprocess.num_points = a.points;
-    model.preprocess.min_valid_points = model.preprocess.min_valid_points.min(a.points);
-    // Scale the set-abstraction centroid counts to the point count (Table II's
-    // 256/128/64 are for the 1024-point default).
-    if a.points < 1024 {
-        for (i, sa) in model.sa.iter_mut().enumerate() {
-            sa.npoint = sa.npoint.min((a.points >> (i + 1)).max(1));
-        }
-    }
+    let model = a.arch.config(a.variant);
     model.validate()?;
     let stop = Arc::new(AtomicBool::new(false));
     {

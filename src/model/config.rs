@@ -266,6 +266,18 @@ impl ModelConfig {
         c
     }
 
+    /// Sets the points per scan and fits the scan branch to it: the
+    /// set-abstraction centroid counts of Table II (256/128/64, meant for
+    /// 1024 points) are capped at N/2, N/4 and N/8, and the fewest valid
+    /// returns a scan needs at N.
+    pub fn set_num_points(&mut self, n: usize) {
+        self.preprocess.num_points = n;
+        self.preprocess.min_valid_points = self.preprocess.min_valid_points.min(n);
+        for (i, sa) in self.sa.iter_mut().enumerate() {
+            sa.npoint = sa.npoint.min((n >> (i + 1)).max(1));
+        }
+    }
+
     pub fn uses_image(&self) -> bool {
         !matches!(self.variant, Variant::PointLoc)
     }

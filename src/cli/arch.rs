@@ -1,0 +1,49 @@
+//! The architecture options shared by `model init` and `train`.
+
+use clap::Args;
+use fusionloc::model::{Backbone, ModelConfig, Norm, Variant};
+
+#[derive(Debug, Args)]
+pub struct ArchArgs {
+    /// bn | ln: the norm of the FusionLoc MHSA blocks.
+    #[arg(long, default_value = "bn")]
+    pub norm: Norm,
+    /// d_I: image feature width (fusionloc: a multiple of 8 * heads).
+    #[arg(long, default_value_t = 256)]
+    pub d_img: usize,
+    /// d_P: scan feature width (fusionloc: a multiple of 8 * heads).
+    #[arg(long, default_value_t = 256)]
+    pub d_scan: usize,
+    /// N_h: attention heads per MHSA block.
+    #[arg(long, default_value_t = 2)]
+    pub heads: usize,
+    /// N_l: MHSA blocks (fusionloc).
+    #[arg(long, default_value_t = 6)]
+    pub layers: usize,
+    /// resnet34 | resnet18 | small
+    #[arg(long, default_value = "resnet34")]
+    pub backbone: Backbone,
+    /// S: short side resized to S, then an S x S crop.
+    #[arg(long, default_value_t = 256)]
+    pub image_size: usize,
+    /// Points per scan fed to the scan branch. Below 1024 the set-abstraction
+    /// centroid counts of Table II (256/128/64) are capped at N/2, N/4, N/8.
+    #[arg(long, default_value_t = 1024)]
+    pub points: usize,
+}
+
+impl ArchArgs {
+    /// The model config these options describe (not yet validated).
+    pub fn config(&self, variant: Variant) -> ModelConfig {
+        let mut cfg = ModelConfig::new(variant);
+        cfg.norm = self.norm;
+        cfg.backbone = self.backbone;
+        cfg.d_img = self.d_img;
+        cfg.d_scan = self.d_scan;
+        cfg.heads = self.heads;
+        cfg.layers = self.layers;
+        cfg.preprocess.image_size = self.image_size;
+        cfg.set_num_points(self.points);
+        cfg
+    }
+}
