@@ -20,8 +20,10 @@ BIN=${BIN:-}
 SEED=${SEED:-0}
 SITES=${SITES:-"set01 set02"}
 METHODS=${METHODS:-"atloc pointloc concat fusionloc-ln fusionloc-bn"}
-SCALE01=${SCALE01:-0.05}     # set01: 10 x ~400 samples -> 10 x ~20
-SCALE02=${SCALE02:-0.02}     # set02: ~4800/7800/6400 -> ~96/156/128
+SCALE01=${SCALE01:-1}        # sequence length scale (1: the paper's lengths)
+SCALE02=${SCALE02:-1}
+STRIDE01=${STRIDE01:-20}     # set01: keep 1 frame in 20: 10 x ~20 samples covering the whole run
+STRIDE02=${STRIDE02:-100}    # set02: ~4800/7800/6400 -> ~48/78/64 over the same long paths
 EPOCHS=${EPOCHS:-40}
 EVAL_EVERY=${EVAL_EVERY:-10}
 BATCH=${BATCH:-32}
@@ -41,17 +43,17 @@ if [[ -z "$BIN" ]]; then
 fi
 
 mkdir -p "$OUT/data" "$OUT/models" "$OUT/results" "$OUT/plots"
-echo "settings: epochs=$EPOCHS batch=$BATCH lr=$LR wd=$WD backbone=$BACKBONE image=$IMAGE_SIZE points=$POINTS d=$D heads=$HEADS layers=$LAYERS seed=$SEED scale01=$SCALE01 scale02=$SCALE02" | tee "$OUT/settings.txt"
+echo "settings: epochs=$EPOCHS batch=$BATCH lr=$LR wd=$WD backbone=$BACKBONE image=$IMAGE_SIZE points=$POINTS d=$D heads=$HEADS layers=$LAYERS seed=$SEED scale01=$SCALE01 stride01=$STRIDE01 scale02=$SCALE02 stride02=$STRIDE02" | tee "$OUT/settings.txt"
 
 for site in $SITES; do
   case $site in
-    set01) scale=$SCALE01 ;;
-    set02) scale=$SCALE02 ;;
-    *) scale=${SCALE:-0.05} ;;
+    set01) scale=$SCALE01; stride=$STRIDE01 ;;
+    set02) scale=$SCALE02; stride=$STRIDE02 ;;
+    *) scale=${SCALE:-1}; stride=${STRIDE:-20} ;;
   esac
   data="$OUT/data/$site"
   if [[ ! -f "$data/site.toml" ]]; then
-    "$BIN" sim generate --site "$site" --seed "$SEED" --scale "$scale" --out "$data"
+    "$BIN" sim generate --site "$site" --seed "$SEED" --scale "$scale" --stride "$stride" --out "$data"
   fi
   for method in $METHODS; do
     case $method in

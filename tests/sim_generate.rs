@@ -145,3 +145,27 @@ fn live_robot_produces_frames() {
         assert_eq!(fa.scan.ranges.len(), 1150);
     }
 }
+
+#[test]
+fn stride_keeps_every_nth_frame_of_the_same_run() {
+    let site = Site::builtin("set01").unwrap();
+    let full = GenerateOptions {
+        scale: 0.05,
+        ..opts(3)
+    };
+    let strided = GenerateOptions {
+        stride: 5,
+        ..full.clone()
+    };
+    let a = sim::plan(&site, &full).unwrap();
+    let b = sim::plan(&site, &strided).unwrap();
+    // The first sequence: frame k of the strided plan is frame 5k+4 of the full one.
+    let (fa, fb) = (&a[0].samples, &b[0].samples);
+    assert_eq!(fb.len(), (fa.len() as f64 / 5.0).round() as usize);
+    for (k, s) in fb.iter().enumerate() {
+        let t = &fa[5 * k + 4];
+        assert_eq!(s.stamp_ns, t.stamp_ns);
+        assert!((s.pose.x - t.pose.x).abs() < 1e-12 && (s.pose.y - t.pose.y).abs() < 1e-12);
+    }
+    assert!(sim::plan(&site, &GenerateOptions { stride: 0, ..full }).is_err());
+}

@@ -22,9 +22,9 @@ pub struct DemoArgs {
     /// The smallest setting (what CI runs): a tiny site, a few epochs, a short fleet run.
     #[arg(long)]
     pub quick: bool,
-    /// Sequence length scale of the simulated set01 site.
+    /// Keep one frame in N of the simulated 1.5 Hz run (fewer samples, same routes).
     #[arg(long)]
-    pub scale: Option<f64>,
+    pub stride: Option<usize>,
     /// Training epochs.
     #[arg(long)]
     pub epochs: Option<usize>,
@@ -42,7 +42,7 @@ pub struct DemoArgs {
 #[derive(Debug, Clone, serde::Serialize)]
 struct Settings {
     site: &'static str,
-    scale: f64,
+    stride: usize,
     epochs: usize,
     robots: usize,
     duration_s: f64,
@@ -58,14 +58,14 @@ struct Settings {
 
 impl Settings {
     fn from(a: &DemoArgs) -> Self {
-        let (scale, epochs, robots, duration) = if a.quick {
-            (0.02, 3, 2, 6.0)
+        let (stride, epochs, robots, duration) = if a.quick {
+            (50, 3, 2, 6.0)
         } else {
-            (0.05, 15, 4, 20.0)
+            (20, 15, 4, 20.0)
         };
         Settings {
             site: "set01",
-            scale: a.scale.unwrap_or(scale),
+            stride: a.stride.unwrap_or(stride),
             epochs: a.epochs.unwrap_or(epochs),
             robots: a.robots.unwrap_or(robots),
             duration_s: a.duration.unwrap_or(duration),
@@ -182,9 +182,9 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let eval_json = out.join("eval.json");
     let p = |x: &Path| x.display().to_string();
     eprintln!(
-        "fusionloc demo: site {} at scale {}, FusionLoc-BN small model, {} epochs, {} robots for {} s; output in {}",
+        "fusionloc demo: site {} (1 frame in {}), FusionLoc-BN small model, {} epochs, {} robots for {} s; output in {}",
         st.site,
-        st.scale,
+        st.stride,
         st.epochs,
         st.robots,
         st.duration_s,
@@ -197,8 +197,8 @@ pub fn run(a: DemoArgs) -> Result<()> {
         s("generate"),
         s("--site"),
         s(st.site),
-        s("--scale"),
-        s(st.scale),
+        s("--stride"),
+        s(st.stride),
         s("--seed"),
         s(st.seed),
         s("--out"),
@@ -422,8 +422,8 @@ impl Report<'_> {
         let mut md = String::new();
         md += "# FusionLoc demo report\n\n";
         md += &format!(
-            "Site `{}` (simulated, scale {}, seed {}); FusionLoc-BN, small backbone, {}x{} images, {} scan points, d_I = d_P = {}, N_h = {}, N_l = {}; {} epochs, batch {}, Adam lr {}. Total run time {:.0} s (training {:.0} s).\n\n",
-            st.site, st.scale, st.seed, st.image_size, st.image_size, st.points, st.d, st.heads, st.layers,
+            "Site `{}` (simulated, 1 frame in {} of the 1.5 Hz run, seed {}); FusionLoc-BN, small backbone, {}x{} images, {} scan points, d_I = d_P = {}, N_h = {}, N_l = {}; {} epochs, batch {}, Adam lr {}. Total run time {:.0} s (training {:.0} s).\n\n",
+            st.site, st.stride, st.seed, st.image_size, st.image_size, st.points, st.d, st.heads, st.layers,
             st.epochs, st.batch, st.lr, self.total_s, self.train_s
         );
         md += "## Accuracy on the eval sequences (offline, `fusionloc eval`)\n\n";

@@ -20,6 +20,11 @@ pub struct SiteOpts {
     /// Multiplies every sequence length, e.g. 0.05 for CPU-sized runs.
     #[arg(long, default_value_t = 1.0)]
     pub scale: f64,
+    /// Keep one frame in N of the 1.5 Hz run: the same routes and coverage of
+    /// the site with N times fewer samples (a sequence then has about
+    /// length * scale / N samples).
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
     /// People walking around the robot.
     #[arg(long, default_value_t = 0)]
     pub people: usize,
@@ -33,6 +38,7 @@ impl SiteOpts {
         let mut o = GenerateOptions {
             seed: self.seed,
             scale: self.scale,
+            stride: self.stride,
             people: self.people,
             ..Default::default()
         };

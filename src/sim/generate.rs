@@ -24,6 +24,9 @@ pub struct GenerateOptions {
     pub seed: u64,
     /// Multiplies every sequence length (at least one sample per sequence).
     pub scale: f64,
+    /// Keeps one sample in `stride` of the 1.5 Hz run: the same routes with
+    /// fewer frames (CPU-sized datasets that still cover the whole site).
+    pub stride: usize,
     /// Number of people walking around.
     pub people: usize,
     pub camera: CameraSpec,
@@ -41,6 +44,7 @@ impl Default for GenerateOptions {
         Self {
             seed: 0,
             scale: 1.0,
+            stride: 1,
             people: 0,
             camera: CameraSpec::default(),
             lidar: LidarSpec::default(),
@@ -91,6 +95,12 @@ pub fn plan(site: &Site, opts: &GenerateOptions) -> Result<Vec<PlannedSequence>,
             opts.scale
         )));
     }
+    if opts.stride == 0 || opts.stride > 1000 {
+        return Err(SimError::Options(format!(
+            "stride {} must be in [1, 1000]",
+            opts.stride
+        )));
+    }
     if opts.people > 200 {
         return Err(SimError::Options(format!(
             "{} people is more than 200",
@@ -127,10 +137,10 @@ pub fn plan(site: &Site, opts: &GenerateOptions) -> Result<Vec<PlannedSequence>,
             );
         }
         for &si in members {
-            let n = scaled_len(seqs[si].samples, opts.scale);
+            let n = scaled_len(seqs[si].samples, opts.scale / opts.stride as f64);
             let mut samples = Vec::with_capacity(n);
             for _ in 0..n {
-                for _ in 0..STEPS_PER_SAMPLE {
+                for _ in 0..STEPS_PER_SAMPLE * opts.stride {
                     driver.step(&mut rng);
                     crowd.step(
                         DT as f32,
@@ -138,7 +148,7 @@ pub fn plan(site: &Site, opts: &GenerateOptions) -> Result<Vec<PlannedSequence>,
                         &mut prng,
                     );
                 }
-                stamp += PERIOD_NS;
+                stamp += PERIOD_NS * opts.stride as i64;
                 samples.push(PlannedSample {
                     stamp_ns: stamp,
                     pose: driver.pose,
