@@ -36,14 +36,17 @@ D=${D:-128}                  # d_I = d_P
 HEADS=${HEADS:-2}
 LAYERS=${LAYERS:-2}
 DEVICE=${DEVICE:-cpu}
+JITTER=${JITTER:-1}          # 0: no colour jitter (random crops stay on)
 
 if [[ -z "$BIN" ]]; then
   cargo build --release --quiet
   BIN=target/release/fusionloc
 fi
 
+jitter=()
+[[ "$JITTER" == 0 ]] && jitter=(--no-jitter)
 mkdir -p "$OUT/data" "$OUT/models" "$OUT/results" "$OUT/plots"
-echo "settings: epochs=$EPOCHS batch=$BATCH lr=$LR wd=$WD backbone=$BACKBONE image=$IMAGE_SIZE points=$POINTS d=$D heads=$HEADS layers=$LAYERS seed=$SEED scale01=$SCALE01 stride01=$STRIDE01 scale02=$SCALE02 stride02=$STRIDE02" | tee "$OUT/settings.txt"
+echo "settings: epochs=$EPOCHS batch=$BATCH lr=$LR wd=$WD backbone=$BACKBONE image=$IMAGE_SIZE points=$POINTS d=$D heads=$HEADS layers=$LAYERS jitter=$JITTER seed=$SEED scale01=$SCALE01 stride01=$STRIDE01 scale02=$SCALE02 stride02=$STRIDE02" | tee "$OUT/settings.txt"
 
 for site in $SITES; do
   case $site in
@@ -73,7 +76,7 @@ for site in $SITES; do
       --backbone "$BACKBONE" --image-size "$IMAGE_SIZE" --points "$POINTS" \
       --d-img "$D" --d-scan "$D" --heads "$HEADS" --layers "$LAYERS" \
       --epochs "$EPOCHS" --batch "$BATCH" --lr "$LR" --weight-decay "$WD" \
-      --seed "$SEED" --eval-every "$EVAL_EVERY" --device "$DEVICE" --quiet \
+      --seed "$SEED" --eval-every "$EVAL_EVERY" --device "$DEVICE" --quiet "${jitter[@]}" \
       --out "$model"
     echo "$site $method: $(( $(date +%s) - start )) s" | tee -a "$OUT/times.txt"
     "$BIN" eval --data "$data" --model "$model" --plots "$OUT/plots/$site-$method" \
