@@ -285,3 +285,27 @@ fn every_variant_trains_and_eval_cli_writes_plots() {
         "{text}"
     );
 }
+
+#[test]
+fn dropout_variants_are_reproducible_and_resume_exactly() {
+    // Concat uses dropout 0.5 before the heads (no batch norm in its fusion).
+    assert!(tiny_config(Variant::Concat).effective_dropout() > 0.0);
+    let dir = tempfile::tempdir().unwrap();
+    let a = dir.path().join("a.safetensors");
+    let b = dir.path().join("b.safetensors");
+    let c = dir.path().join("c.safetensors");
+    train(&run(&a, Variant::Concat, 2, None), &never).unwrap();
+    train(&run(&c, Variant::Concat, 2, None), &never).unwrap();
+    let o = train(&run(&b, Variant::Concat, 2, None), &|e, k| e == 2 && k == 2).unwrap();
+    assert!(o.stopped);
+    train(
+        &run(&b, Variant::Concat, 2, Some(checkpoint_path(&b))),
+        &never,
+    )
+    .unwrap();
+    let (wa, wb, wc) = (weights(&a), weights(&b), weights(&c));
+    for (k, va) in &wa {
+        assert_eq!(va, &wc[k], "same seed, tensor {k} differs");
+        assert_eq!(va, &wb[k], "resumed, tensor {k} differs");
+    }
+}

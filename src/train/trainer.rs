@@ -35,7 +35,7 @@ use crate::model::{
 use crate::sensor::{decode_image, ImageLimits, LaserScan, Pose2};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use rand::RngCore;
+use rand::{RngCore, SeedableRng};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
@@ -565,7 +565,17 @@ pub fn train(
             let batch = batch?;
             let (images, points) = batch_inputs(&model.cfg, &batch, device)?;
             let (tp, tq) = targets(&batch.poses, &model.cfg.pose_stats, device)?;
-            let out = model.net.forward(images.as_ref(), points.as_ref(), true)?;
+            // Dropout masks come from a stream fixed by the epoch's seed and the
+            // batch index, so runs are reproducible and a resumed run draws the
+            // same masks as one trained straight through.
+            let mut dropout_rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+                epoch_seed ^ ((skip + bi) as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            );
+            let out = model.net.forward_train_with_rng(
+                images.as_ref(),
+                points.as_ref(),
+                &mut dropout_rng,
+            )?;
             let parts = model.loss.forward(&out, &tp, &tq)?;
             let total = parts.total.to_dtype(DType::F64)?.to_scalar::<f64>()?;
             if !total.is_finite() {
