@@ -61,7 +61,7 @@ impl Settings {
         let (stride, epochs, robots, duration) = if a.quick {
             (50, 3, 2, 6.0)
         } else {
-            (20, 15, 4, 20.0)
+            (20, 40, 4, 20.0)
         };
         Settings {
             site: "set01",
@@ -71,11 +71,11 @@ impl Settings {
             duration_s: a.duration.unwrap_or(duration),
             seed: a.seed,
             image_size: 64,
-            points: 256,
+            points: 128,
             d: 128,
             heads: 2,
             layers: 2,
-            batch: 16,
+            batch: 8,
             lr: 1e-3,
         }
     }
@@ -243,6 +243,9 @@ pub fn run(a: DemoArgs) -> Result<()> {
         s(st.epochs),
         s("--seed"),
         s(st.seed),
+        // The paper's colour jitter needs far more epochs than a demo has
+        // (docs/RESULTS.md); random crops stay on.
+        s("--no-jitter"),
         s("--out"),
         p(&model),
     ])?;
@@ -422,7 +425,7 @@ impl Report<'_> {
         let mut md = String::new();
         md += "# FusionLoc demo report\n\n";
         md += &format!(
-            "Site `{}` (simulated, 1 frame in {} of the 1.5 Hz run, seed {}); FusionLoc-BN, small backbone, {}x{} images, {} scan points, d_I = d_P = {}, N_h = {}, N_l = {}; {} epochs, batch {}, Adam lr {}. Total run time {:.0} s (training {:.0} s).\n\n",
+            "Site `{}` (simulated, 1 frame in {} of the 1.5 Hz run, seed {}); FusionLoc-BN, small backbone, {}x{} images, {} scan points, d_I = d_P = {}, N_h = {}, N_l = {}; {} epochs, batch {}, Adam lr {}, random crops without colour jitter. Total run time {:.0} s (training {:.0} s).\n\n",
             st.site, st.stride, st.seed, st.image_size, st.image_size, st.points, st.d, st.heads, st.layers,
             st.epochs, st.batch, st.lr, self.total_s, self.train_s
         );
