@@ -23,7 +23,7 @@ services:
   # One-shot: writes a small simulated set01 into the shared data volume.
   dataset:
     build: { context: .., dockerfile: docker/Dockerfile }
-    command: ["sim", "generate", "--site", "set01", "--scale", "0.1", "--out", "/data/set01"]
+    command: ["sim", "generate", "--site", "set01", "--stride", "10", "--out", "/data/set01"]
     volumes: ["data:/data"]
 
   fleet:
