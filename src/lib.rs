@@ -7,6 +7,7 @@
 
 pub mod client;
 pub mod data;
+pub mod fsutil;
 pub mod model;
 pub mod proto;
 pub mod registry;

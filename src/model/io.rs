@@ -13,7 +13,6 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use safetensors::SafeTensors;
 use std::collections::{BTreeMap, HashMap};
-use std::io::Write;
 use std::path::Path;
 
 pub const CONFIG_KEY: &str = "fusionloc.config";
@@ -85,32 +84,9 @@ pub fn model_to_bytes(varmap: &VarMap, cfg: &ModelConfig) -> Result<Vec<u8>, Mod
     tensors_to_bytes(&varmap_tensors(varmap), cfg)
 }
 
-/// Writes bytes atomically: a temporary file in the same folder, fsync, rename.
+/// Writes bytes atomically (see [`crate::fsutil::write_atomic`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => std::path::PathBuf::from("."),
-    };
-    let name = path
-        .file_name()
-        .ok_or_else(|| ModelError::Format(format!("not a file path: {}", path.display())))?;
-    static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}-{n}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
-    let res = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if res.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    Ok(res?)
+    Ok(crate::fsutil::write_atomic(path, bytes)?)
 }
 
 /// Saves the model (atomic write).

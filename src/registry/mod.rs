@@ -22,8 +22,7 @@
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
-use std::fs::{self, File};
-use std::io::Write;
+use std::fs;
 use std::path::{Path, PathBuf};
 
 /// Longest site id accepted.
@@ -122,26 +121,9 @@ struct SiteEntry {
     versions: BTreeMap<u64, VersionMeta>,
 }
 
-/// Writes `bytes` to `path` atomically: temporary file, fsync, rename, fsync folder.
+/// Writes `bytes` to `path` atomically (see [`crate::fsutil::write_atomic`]).
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), RegistryError> {
-    let dir = path.parent().unwrap_or_else(|| Path::new("."));
-    fs::create_dir_all(dir).map_err(io_err(dir))?;
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".tmp-{}-{name}", std::process::id()));
-    {
-        let mut f = File::create(&tmp).map_err(io_err(&tmp))?;
-        f.write_all(bytes).map_err(io_err(&tmp))?;
-        f.sync_all().map_err(io_err(&tmp))?;
-    }
-    fs::rename(&tmp, path).map_err(io_err(path))?;
-    if let Ok(d) = File::open(dir) {
-        // fsync of a directory is not supported everywhere; the rename is still atomic.
-        let _ = d.sync_all();
-    }
-    Ok(())
+    crate::fsutil::write_atomic(path, bytes).map_err(io_err(path))
 }
 
 /// Hex sha256 of a byte string.
@@ -232,7 +214,7 @@ impl Registry {
                     .file_name()
                     .map(|n| n.to_string_lossy().into_owned())
                     .unwrap_or_default();
-                if name.starts_with(".tmp-") {
+                if name.starts_with(crate::fsutil::TMP_PREFIX) {
                     tracing::info!(file = %path.display(), "removing interrupted registry write");
                     let _ = fs::remove_file(path);
                     continue;

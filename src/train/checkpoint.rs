@@ -14,7 +14,6 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::Path;
 
 pub const CHECKPOINT_METADATA_KEY: &str = "fusionloc.checkpoint";
@@ -186,23 +185,9 @@ pub(crate) fn read_safetensors(
     Ok((out, meta))
 }
 
-/// Writes `bytes` to a temporary file beside `path`, fsyncs it and renames it over `path`.
+/// Writes `bytes` atomically (see [`crate::fsutil::write_atomic`]).
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| TrainError::Invalid(format!("{} is not a file path", path.display())))?;
-    let tmp = path.with_file_name(format!(".{}.tmp", file_name.to_string_lossy()));
-    let res = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(e) = res {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(TrainError::io(path, e));
-    }
-    Ok(())
+    crate::fsutil::write_atomic(path, bytes).map_err(|e| TrainError::io(path, e))
 }
 
 /// A fresh seeded RNG for the trainer (stream 0).
