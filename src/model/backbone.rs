@@ -6,7 +6,7 @@
 //! `C = widths[3]` (512 for ResNet-18/34, 64 for `small`).
 
 use super::config::Backbone;
-use super::fast::{conv2d_nhwc, FusedBlock, FusedConv, FusedResNet};
+use super::fast::{conv2d_nhwc, ConvEngine, FusedBlock, FusedConv, FusedResNet};
 use super::layers::BatchNorm;
 use candle_core::{Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Module, VarBuilder};
@@ -70,12 +70,12 @@ impl BasicBlock {
         })
     }
 
-    fn fuse(&self) -> Result<FusedBlock> {
+    fn fuse(&self, engine: ConvEngine) -> Result<FusedBlock> {
         Ok(FusedBlock {
-            conv1: FusedConv::new(&self.conv1, &self.bn1)?,
-            conv2: FusedConv::new(&self.conv2, &self.bn2)?,
+            conv1: FusedConv::with_engine(&self.conv1, &self.bn1, engine)?,
+            conv2: FusedConv::with_engine(&self.conv2, &self.bn2, engine)?,
             downsample: match &self.downsample {
-                Some((c, bn)) => Some(FusedConv::new(c, bn)?),
+                Some((c, bn)) => Some(FusedConv::with_engine(c, bn, engine)?),
                 None => None,
             },
         })
@@ -156,13 +156,18 @@ impl ResNet {
     /// The eval-mode CPU fast path with the current weights and running
     /// statistics folded in (see `fast.rs`); rebuild it after weights change.
     pub fn fuse(&self) -> Result<FusedResNet> {
+        self.fuse_with(ConvEngine::best())
+    }
+
+    /// [`ResNet::fuse`] with a chosen conv engine (benchmarks, tests).
+    pub fn fuse_with(&self, engine: ConvEngine) -> Result<FusedResNet> {
         Ok(FusedResNet {
-            stem: FusedConv::new(&self.conv1, &self.bn1)?,
+            stem: FusedConv::with_engine(&self.conv1, &self.bn1, engine)?,
             blocks: self
                 .layers
                 .iter()
                 .flatten()
-                .map(|b| b.fuse())
+                .map(|b| b.fuse(engine))
                 .collect::<Result<_>>()?,
         })
     }
@@ -242,27 +247,88 @@ fn max_pool_3x3_s2_dims(x: &Tensor, dh: usize, dw: usize) -> Result<Tensor> {
     pool(&pool(x, dh)?, dw)
 }
 
-/// Multiply-accumulates of the backbone for one `s x s` image.
-pub fn backbone_macs(kind: Backbone, s: usize) -> u64 {
-    let out = |h: usize, k: usize, st: usize, p: usize| (h + 2 * p - k) / st + 1;
+/// One convolution of the backbone as it runs on an `s x s` image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct ConvLayerShape {
+    pub cin: usize,
+    pub cout: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub pad: usize,
+    /// Input height = width, pixels.
+    pub size_in: usize,
+}
+
+impl ConvLayerShape {
+    /// Output height = width, pixels.
+    pub fn size_out(&self) -> usize {
+        (self.size_in + 2 * self.pad - self.k) / self.stride + 1
+    }
+
+    /// Multiply-accumulates per image.
+    pub fn macs(&self) -> u64 {
+        let o = self.size_out();
+        (o * o * self.cout * self.cin * self.k * self.k) as u64
+    }
+}
+
+/// Every convolution of the backbone in execution order (stem, then per
+/// block conv1, conv2 and the downsample if any) for an `s x s` image.
+pub fn conv_layers(kind: Backbone, s: usize) -> Vec<ConvLayerShape> {
     let widths = kind.widths();
-    let mut h = out(s, 7, 2, 3);
-    let mut macs = (h * h * widths[0] * 3 * 49) as u64;
-    h = out(h, 3, 2, 1);
+    let stem = ConvLayerShape {
+        cin: 3,
+        cout: widths[0],
+        k: 7,
+        stride: 2,
+        pad: 3,
+        size_in: s,
+    };
+    let mut out = vec![stem];
+    // after the stem and the 3x3/2 max pool
+    let mut h = (stem.size_out() + 2 - 3) / 2 + 1;
     let mut cin = widths[0];
     for (i, (&w, &n)) in widths.iter().zip(kind.blocks().iter()).enumerate() {
         for j in 0..n {
-            let st = if i > 0 && j == 0 { 2 } else { 1 };
-            let ho = out(h, 3, st, 1);
-            macs += (ho * ho * w * cin * 9) as u64 + (ho * ho * w * w * 9) as u64;
-            if st != 1 || cin != w {
-                macs += (ho * ho * w * cin) as u64;
+            let stride = if i > 0 && j == 0 { 2 } else { 1 };
+            let c1 = ConvLayerShape {
+                cin,
+                cout: w,
+                k: 3,
+                stride,
+                pad: 1,
+                size_in: h,
+            };
+            let ho = c1.size_out();
+            out.push(c1);
+            out.push(ConvLayerShape {
+                cin: w,
+                cout: w,
+                k: 3,
+                stride: 1,
+                pad: 1,
+                size_in: ho,
+            });
+            if stride != 1 || cin != w {
+                out.push(ConvLayerShape {
+                    cin,
+                    cout: w,
+                    k: 1,
+                    stride,
+                    pad: 0,
+                    size_in: h,
+                });
             }
             h = ho;
             cin = w;
         }
     }
-    macs
+    out
+}
+
+/// Multiply-accumulates of the backbone for one `s x s` image.
+pub fn backbone_macs(kind: Backbone, s: usize) -> u64 {
+    conv_layers(kind, s).iter().map(ConvLayerShape::macs).sum()
 }
 
 #[cfg(test)]

@@ -1,0 +1,513 @@
+//! Packed single-precision GEMM for the eval-only convolutions (x86-64 with
+//! AVX-512F, detected at run time).
+//!
+//! `C (M x N) = A (M x K) . B (K x N) + bias (N) [+ R (M x N)] [ReLU]`, all
+//! row-major. In a convolution `M` = output pixels `(b, oy, ox)`, `K` =
+//! `(kh, kw, c_in)`, `N` = `c_out`, so `C` is the NHWC output.
+//!
+//! * `B` (the BN-folded weights) is packed once at load time into panels of
+//!   [`NR`] columns, `K`-major ([`PackedB`]).
+//! * `A` is never materialised: each task gathers (im2col) its rows of the
+//!   NHWC input straight into a cache-sized buffer of [`MR`]-row panels, one
+//!   [`KC`]-deep slice of `K` at a time ([`ImageRows`]).
+//! * A 14x32 register tile (28 zmm accumulators) does the FMAs; bias,
+//!   residual and ReLU are applied as the last `K` slice is stored.
+//!
+//! Each output value is summed in the same order (k slices in order, k in
+//! order within a slice) wherever its row lies in a block and whatever the
+//! number of threads or the batch size, so a batch is bit-identical to single
+//! calls.
+
+use rayon::prelude::*;
+use std::cell::RefCell;
+
+/// Rows of the register tile.
+pub const MR: usize = 14;
+/// Columns of the register tile (two zmm registers).
+pub const NR: usize = 32;
+/// Depth of one `K` slice (256 and 128 measured alike within the noise of
+/// this shared machine; 96 and 64 slower).
+pub const KC: usize = 256;
+/// Floats between two rows of a packed `A` panel: `KC` plus one cache line,
+/// so the 14 rows do not share cache sets.
+const A_STRIDE: usize = KC + 16;
+/// Rows per task (and per packed `A` block): 8 register tiles.
+const MC: usize = 8 * MR;
+
+/// Whether this CPU runs the packed kernels.
+pub fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// A zero-initialised f32 buffer whose first element is 64-byte aligned.
+#[derive(Debug, Clone)]
+pub struct AlignedBuf {
+    raw: Vec<f32>,
+    off: usize,
+    len: usize,
+}
+
+impl AlignedBuf {
+    pub fn zeros(len: usize) -> Self {
+        let raw = vec![0f32; len + 16];
+        let misalign = (raw.as_ptr() as usize % 64) / 4;
+        let off = (16 - misalign) % 16;
+        Self { raw, off, len }
+    }
+
+    pub fn from_slice(v: &[f32]) -> Self {
+        let mut b = Self::zeros(v.len());
+        b.as_mut_slice().copy_from_slice(v);
+        b
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    pub fn as_slice(&self) -> &[f32] {
+        &self.raw[self.off..self.off + self.len]
+    }
+
+    pub fn as_mut_slice(&mut self) -> &mut [f32] {
+        &mut self.raw[self.off..self.off + self.len]
+    }
+
+    /// Grows (never shrinks) to at least `len` floats; contents unspecified.
+    fn reserve_len(&mut self, len: usize) {
+        if self.len < len {
+            *self = Self::zeros(len);
+        }
+    }
+}
+
+/// `B (K x N)` packed into `ceil(N / NR)` panels of `K x NR` (zero-padded
+/// columns), each 64-byte aligned.
+#[derive(Debug, Clone)]
+pub struct PackedB {
+    data: AlignedBuf,
+    k: usize,
+    n: usize,
+}
+
+impl PackedB {
+    /// `w`: row-major `(k, n)`.
+    pub fn new(w: &[f32], k: usize, n: usize) -> Self {
+        assert_eq!(w.len(), k * n, "PackedB::new: weight is not k x n");
+        let panels = n.div_ceil(NR);
+        let mut data = AlignedBuf::zeros(panels * k * NR);
+        let d = data.as_mut_slice();
+        for j in 0..panels {
+            let cols = NR.min(n - j * NR);
+            for kk in 0..k {
+                let src = &w[kk * n + j * NR..][..cols];
+                d[(j * k + kk) * NR..][..cols].copy_from_slice(src);
+            }
+        }
+        Self { data, k, n }
+    }
+
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    fn panels(&self) -> usize {
+        self.n.div_ceil(NR)
+    }
+
+    /// Panel `j`, rows `k0..`.
+    fn panel(&self, j: usize, k0: usize) -> &[f32] {
+        &self.data.as_slice()[(j * self.k + k0) * NR..(j + 1) * self.k * NR]
+    }
+}
+
+/// Where the rows of `A` come from: the im2col view of a contiguous NHWC
+/// image batch `(b, h, w, c)` for a square `k x k` conv (zero padding).
+#[derive(Debug, Clone, Copy)]
+pub struct ImageRows<'a> {
+    pub x: &'a [f32],
+    pub b: usize,
+    pub h: usize,
+    pub w: usize,
+    pub c: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub pad: usize,
+}
+
+impl ImageRows<'_> {
+    pub fn out_hw(&self) -> (usize, usize) {
+        (
+            (self.h + 2 * self.pad - self.k) / self.stride + 1,
+            (self.w + 2 * self.pad - self.k) / self.stride + 1,
+        )
+    }
+
+    /// `M`.
+    pub fn rows(&self) -> usize {
+        let (ho, wo) = self.out_hw();
+        self.b * ho * wo
+    }
+
+    /// `K`.
+    pub fn depth(&self) -> usize {
+        self.k * self.k * self.c
+    }
+
+    /// Writes columns `k0..k0 + dst.len()` of row `m` into `dst`.
+    fn gather(&self, m: usize, k0: usize, dst: &mut [f32]) {
+        let (ho, wo) = self.out_hw();
+        let (c, k) = (self.c, self.k);
+        let bi = m / (ho * wo);
+        let oy = (m / wo) % ho;
+        let ox = m % wo;
+        let iy0 = (oy * self.stride) as isize - self.pad as isize;
+        let ix0 = (ox * self.stride) as isize - self.pad as isize;
+        let end = k0 + dst.len();
+        let mut kk = k0;
+        while kk < end {
+            let t = kk / c;
+            let c0 = kk % c;
+            let (kh, kw) = (t / k, t % k);
+            let iy = iy0 + kh as isize;
+            let ix = ix0 + kw as isize;
+            let out = &mut dst[kk - k0..];
+            let len = if iy < 0 || iy >= self.h as isize {
+                // the rest of this kernel row is padding
+                let len = ((k - kw) * c - c0).min(end - kk);
+                out[..len].fill(0.0);
+                len
+            } else if ix < 0 || ix >= self.w as isize {
+                let len = (c - c0).min(end - kk);
+                out[..len].fill(0.0);
+                len
+            } else {
+                // kernel columns kw.. that stay inside the image are contiguous in NHWC
+                let kw_end = k.min((self.w as isize - ix0) as usize);
+                let len = ((kw_end - kw) * c - c0).min(end - kk);
+                let src = ((bi * self.h + iy as usize) * self.w + ix as usize) * c + c0;
+                out[..len].copy_from_slice(&self.x[src..src + len]);
+                len
+            };
+            kk += len;
+        }
+    }
+}
+
+/// What is applied to the finished sums before they are stored.
+#[derive(Debug, Clone, Copy)]
+pub struct Epilogue<'a> {
+    /// `(N,)`.
+    pub bias: &'a [f32],
+    /// `(M, N)`, added after the bias.
+    pub residual: Option<&'a [f32]>,
+    pub relu: bool,
+}
+
+thread_local! {
+    static A_BLOCK: RefCell<AlignedBuf> = RefCell::new(AlignedBuf::zeros(0));
+}
+
+/// The output pointer shared by the tasks, which write disjoint tiles.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// (A method, so closures capture the whole `Sync` wrapper.)
+    fn at(self, off: usize) -> *mut f32 {
+        self.0.wrapping_add(off)
+    }
+}
+
+/// `out (M x N) = im2col(a) . b` with the epilogue; runs on rayon's pool.
+/// Panics unless [`available`] (callers check once at load time) and the
+/// shapes agree (checked by the conv layer).
+pub fn conv_gemm(a: &ImageRows<'_>, b: &PackedB, epi: &Epilogue<'_>, out: &mut [f32]) {
+    assert!(available(), "packed GEMM needs AVX-512F");
+    let (m, n, k) = (a.rows(), b.n(), b.k());
+    assert_eq!(a.depth(), k, "conv_gemm: depth mismatch");
+    assert_eq!(out.len(), m * n, "conv_gemm: output size");
+    assert_eq!(epi.bias.len(), n, "conv_gemm: bias size");
+    if let Some(r) = epi.residual {
+        assert_eq!(r.len(), m * n, "conv_gemm: residual size");
+    }
+    let panels = b.panels();
+    let m_blocks = m.div_ceil(MC);
+    // Enough tasks for every thread: split the columns when there are few
+    // row blocks (the last ResNet stage at batch 1 has 64 rows).
+    let want = 2 * rayon::current_num_threads();
+    let mut n_chunks = 1;
+    while m_blocks * n_chunks < want && n_chunks * 2 <= panels {
+        n_chunks *= 2;
+    }
+    let per_chunk = panels.div_ceil(n_chunks);
+    let optr = OutPtr(out.as_mut_ptr());
+    (0..m_blocks * n_chunks).into_par_iter().for_each(|t| {
+        let (mb, nc) = (t / n_chunks, t % n_chunks);
+        let m0 = mb * MC;
+        let rows = MC.min(m - m0);
+        let p0 = nc * per_chunk;
+        let p1 = panels.min(p0 + per_chunk);
+        if p0 >= p1 {
+            return;
+        }
+        let tiles = rows.div_ceil(MR);
+        A_BLOCK.with(|buf| {
+            let mut buf = buf.borrow_mut();
+            buf.reserve_len(MC.div_ceil(MR) * MR * A_STRIDE);
+            let abuf = buf.as_mut_slice();
+            let mut k0 = 0;
+            while k0 < k {
+                let kc = KC.min(k - k0);
+                for i in 0..tiles * MR {
+                    let dst = &mut abuf[i * A_STRIDE..][..kc];
+                    if i < rows {
+                        a.gather(m0 + i, k0, dst);
+                    } else {
+                        dst.fill(0.0);
+                    }
+                }
+                let last = k0 + kc == k;
+                for j in p0..p1 {
+                    let bp = b.panel(j, k0);
+                    let cols = NR.min(n - j * NR);
+                    for tile in 0..tiles {
+                        let r0 = m0 + tile * MR;
+                        let tile_rows = MR.min(m - r0);
+                        let ap = &abuf[tile * MR * A_STRIDE..][..MR * A_STRIDE];
+                        let off = r0 * n + j * NR;
+                        let bias = &epi.bias[j * NR..];
+                        let res = epi.residual.map(|r| &r[off..]);
+                        // SAFETY: AVX-512F was checked above; the tile
+                        // `rows r0..r0+tile_rows, cols j*NR..+cols` lies inside
+                        // `out` (and `res`), and no other task writes it.
+                        unsafe {
+                            kernel::tile_14x32(
+                                kc,
+                                ap.as_ptr(),
+                                bp.as_ptr(),
+                                optr.at(off),
+                                n,
+                                tile_rows,
+                                cols,
+                                k0 > 0,
+                                last.then_some((bias.as_ptr(), res.map(|r| r.as_ptr()), epi.relu)),
+                            );
+                        }
+                    }
+                }
+                k0 += kc;
+            }
+        });
+    });
+}
+
+#[cfg(target_arch = "x86_64")]
+mod kernel {
+    use super::{A_STRIDE, MR, NR};
+    use std::arch::x86_64::*;
+
+    /// One `MR x NR` tile: `C = [C +] A_panel . B_panel`, then optionally
+    /// `+ bias [+ R]` and ReLU. `a`: `MR` rows `A_STRIDE` apart, `kc` deep;
+    /// `b`: `kc x NR`, 64-byte aligned; `c`/`res`: row stride `ldc`; only
+    /// `rows x cols` are read or written.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn tile_14x32(
+        kc: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        rows: usize,
+        cols: usize,
+        accumulate: bool,
+        epi: Option<(*const f32, Option<*const f32>, bool)>,
+    ) {
+        let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+        let mut ap = a;
+        let mut bp = b;
+        for _ in 0..kc {
+            let b0 = _mm512_load_ps(bp);
+            let b1 = _mm512_load_ps(bp.add(16));
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let av = _mm512_set1_ps(*ap.add(r * A_STRIDE));
+                acc_r[0] = _mm512_fmadd_ps(av, b0, acc_r[0]);
+                acc_r[1] = _mm512_fmadd_ps(av, b1, acc_r[1]);
+            }
+            ap = ap.add(1);
+            bp = bp.add(NR);
+        }
+        let masks: [__mmask16; 2] = [
+            if cols >= 16 {
+                0xffff
+            } else {
+                (1u16 << cols) - 1
+            },
+            if cols >= 32 {
+                0xffff
+            } else if cols > 16 {
+                (1u16 << (cols - 16)) - 1
+            } else {
+                0
+            },
+        ];
+        let zero = _mm512_setzero_ps();
+        for (r, acc_r) in acc.iter().enumerate() {
+            if r >= rows {
+                break;
+            }
+            let cr = c.add(r * ldc);
+            for h in 0..2 {
+                let mk = masks[h];
+                let mut v = acc_r[h];
+                if accumulate {
+                    v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(mk, cr.add(16 * h)));
+                }
+                if let Some((bias, res, relu)) = epi {
+                    v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(mk, bias.add(16 * h)));
+                    if let Some(res) = res {
+                        let rr = res.add(r * ldc + 16 * h);
+                        v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(mk, rr));
+                    }
+                    if relu {
+                        v = _mm512_max_ps(v, zero);
+                    }
+                }
+                _mm512_mask_storeu_ps(cr.add(16 * h), mk, v);
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+mod kernel {
+    /// Never called: [`super::available`] is false off x86-64.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn tile_14x32(
+        _kc: usize,
+        _a: *const f32,
+        _b: *const f32,
+        _c: *mut f32,
+        _ldc: usize,
+        _rows: usize,
+        _cols: usize,
+        _accumulate: bool,
+        _epi: Option<(*const f32, Option<*const f32>, bool)>,
+    ) {
+        unreachable!("packed GEMM needs AVX-512F")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Plain triple loop in f64.
+    fn reference(a: &ImageRows<'_>, w: &[f32], n: usize, epi: &Epilogue<'_>) -> Vec<f32> {
+        let (m, k) = (a.rows(), a.depth());
+        let mut row = vec![0f32; k];
+        let mut out = vec![0f32; m * n];
+        for i in 0..m {
+            a.gather(i, 0, &mut row);
+            for j in 0..n {
+                let mut s = 0f64;
+                for kk in 0..k {
+                    s += row[kk] as f64 * w[kk * n + j] as f64;
+                }
+                let mut v = s as f32 + epi.bias[j];
+                if let Some(r) = epi.residual {
+                    v += r[i * n + j];
+                }
+                if epi.relu {
+                    v = v.max(0.0);
+                }
+                out[i * n + j] = v;
+            }
+        }
+        out
+    }
+
+    fn pseudo(len: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2654435761).wrapping_add(1);
+        (0..len)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                (s % 2000) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn packed_gemm_matches_a_triple_loop_on_ragged_shapes() {
+        if !available() {
+            eprintln!("no AVX-512F: packed GEMM not tested on this CPU");
+            return;
+        }
+        // (b, h, w, c, k, stride, pad, n): ragged M (not a multiple of 14 or
+        // 112), K over several slices and not a multiple of 256, N with a
+        // partial panel and a partial half-panel.
+        for (i, &(b, h, w, c, k, stride, pad, n)) in [
+            (1, 9, 7, 3, 7, 2, 3, 20),
+            (2, 11, 13, 37, 3, 1, 1, 48),
+            (1, 12, 12, 5, 3, 2, 1, 7),
+            (3, 6, 5, 130, 1, 2, 0, 64),
+            (1, 17, 15, 64, 3, 1, 1, 70),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let x = pseudo(b * h * w * c, i as u32);
+            let a = ImageRows {
+                x: &x,
+                b,
+                h,
+                w,
+                c,
+                k,
+                stride,
+                pad,
+            };
+            let kdim = a.depth();
+            let wt = pseudo(kdim * n, 100 + i as u32);
+            let bias = pseudo(n, 200 + i as u32);
+            let res = pseudo(a.rows() * n, 300 + i as u32);
+            let pb = PackedB::new(&wt, kdim, n);
+            for (residual, relu) in [(None, false), (Some(&res[..]), true)] {
+                let epi = Epilogue {
+                    bias: &bias,
+                    residual,
+                    relu,
+                };
+                let want = reference(&a, &wt, n, &epi);
+                let mut got = vec![f32::NAN; a.rows() * n];
+                conv_gemm(&a, &pb, &epi, &mut got);
+                for (g, r) in got.iter().zip(&want) {
+                    assert!(
+                        (g - r).abs() <= 1e-4 * (1.0 + r.abs()),
+                        "case {i}: {g} vs {r}"
+                    );
+                }
+            }
+        }
+    }
+}
