@@ -31,7 +31,7 @@ pub struct SelfAttention {
 impl SelfAttention {
     /// Tensors `g`, `theta`, `phi` (`(d/8, d)` + bias) and `w` (`(d, d/8)` + bias).
     pub fn new(d: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
-        if heads == 0 || d % (8 * heads) != 0 {
+        if heads == 0 || !d.is_multiple_of(8 * heads) {
             candle_core::bail!("attention width {d} is not a positive multiple of 8 * {heads}");
         }
         let inner = d / 8;

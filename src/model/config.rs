@@ -351,7 +351,7 @@ impl ModelConfig {
             ));
         }
         let unit = 8 * self.heads;
-        if self.uses_image() && (self.d_img == 0 || self.d_img % 8 != 0) {
+        if self.uses_image() && (self.d_img == 0 || !self.d_img.is_multiple_of(8)) {
             return err(format!(
                 "d_img = {} must be a positive multiple of 8",
                 self.d_img
@@ -360,7 +360,7 @@ impl ModelConfig {
         if self.uses_scan() && self.d_scan == 0 {
             return err("d_scan must be positive".into());
         }
-        if self.variant == Variant::PointLoc && self.d_scan % 8 != 0 {
+        if self.variant == Variant::PointLoc && !self.d_scan.is_multiple_of(8) {
             return err(format!(
                 "d_scan = {} must be a positive multiple of 8",
                 self.d_scan
