@@ -46,7 +46,12 @@ pub fn available() -> bool {
     }
 }
 
-/// A zero-initialised f32 buffer whose first element is 64-byte aligned.
+/// An f32 buffer whose first element is 64-byte aligned.
+///
+/// Dropped buffers of 16 KiB or more go to a small per-thread pool that
+/// [`AlignedBuf::recycled`] draws from: a forward pass allocates the same
+/// activation sizes every time, and fresh multi-megabyte allocations are
+/// mapped pages whose first-touch faults cost as much as a small conv.
 #[derive(Debug, Clone)]
 pub struct AlignedBuf {
     raw: Vec<f32>,
@@ -54,16 +59,52 @@ pub struct AlignedBuf {
     len: usize,
 }
 
+/// Per-thread pool limits: entries and total floats (64 MiB).
+const POOL_ENTRIES: usize = 12;
+const POOL_FLOATS: usize = 16 << 20;
+
+thread_local! {
+    static POOL: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
+}
+
 impl AlignedBuf {
-    pub fn zeros(len: usize) -> Self {
-        let raw = vec![0f32; len + 16];
+    fn with_raw(raw: Vec<f32>, len: usize) -> Self {
+        debug_assert!(raw.len() >= len + 16);
         let misalign = (raw.as_ptr() as usize % 64) / 4;
         let off = (16 - misalign) % 16;
         Self { raw, off, len }
     }
 
+    pub fn zeros(len: usize) -> Self {
+        Self::with_raw(vec![0f32; len + 16], len)
+    }
+
+    /// A buffer of `len` floats whose contents are unspecified (stale values
+    /// of an earlier buffer, or zeros), for outputs that are written whole.
+    pub fn recycled(len: usize) -> Self {
+        let need = len + 16;
+        let hit = POOL
+            .try_with(|p| {
+                let mut p = p.borrow_mut();
+                // the smallest pooled buffer that fits, if not much too big
+                let i = p
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, v)| v.len() >= need && v.len() <= 2 * need)
+                    .min_by_key(|(_, v)| v.len())
+                    .map(|(i, _)| i)?;
+                Some(p.swap_remove(i))
+            })
+            .ok()
+            .flatten();
+        match hit {
+            Some(raw) => Self::with_raw(raw, len),
+            None => Self::zeros(len),
+        }
+    }
+
     pub fn from_slice(v: &[f32]) -> Self {
-        let mut b = Self::zeros(v.len());
+        let mut b = Self::recycled(v.len());
         b.as_mut_slice().copy_from_slice(v);
         b
     }
@@ -89,6 +130,22 @@ impl AlignedBuf {
         if self.len < len {
             *self = Self::zeros(len);
         }
+    }
+}
+
+impl Drop for AlignedBuf {
+    fn drop(&mut self) {
+        if self.raw.len() < 4096 {
+            return;
+        }
+        let raw = std::mem::take(&mut self.raw);
+        let _ = POOL.try_with(|p| {
+            let mut p = p.borrow_mut();
+            let total: usize = p.iter().map(Vec::len).sum();
+            if p.len() < POOL_ENTRIES && total + raw.len() <= POOL_FLOATS {
+                p.push(raw);
+            }
+        });
     }
 }
 
@@ -136,6 +193,41 @@ impl PackedB {
     }
 }
 
+/// Where the rows of `A` come from.
+pub trait RowSource: Sync {
+    /// `M`.
+    fn rows(&self) -> usize;
+    /// `K`.
+    fn depth(&self) -> usize;
+    /// Writes columns `k0..k0 + dst.len()` of row `m` into `dst`.
+    fn gather(&self, m: usize, k0: usize, dst: &mut [f32]);
+}
+
+/// A plain row-major matrix: row `m` is `x[m * ld + off..][..depth]`.
+#[derive(Debug, Clone, Copy)]
+pub struct StridedRows<'a> {
+    pub x: &'a [f32],
+    pub rows: usize,
+    pub depth: usize,
+    pub ld: usize,
+    pub off: usize,
+}
+
+impl RowSource for StridedRows<'_> {
+    fn rows(&self) -> usize {
+        self.rows
+    }
+
+    fn depth(&self) -> usize {
+        self.depth
+    }
+
+    fn gather(&self, m: usize, k0: usize, dst: &mut [f32]) {
+        let src = m * self.ld + self.off + k0;
+        dst.copy_from_slice(&self.x[src..src + dst.len()]);
+    }
+}
+
 /// Where the rows of `A` come from: the im2col view of a contiguous NHWC
 /// image batch `(b, h, w, c)` for a square `k x k` conv (zero padding).
 #[derive(Debug, Clone, Copy)]
@@ -157,19 +249,18 @@ impl ImageRows<'_> {
             (self.w + 2 * self.pad - self.k) / self.stride + 1,
         )
     }
+}
 
-    /// `M`.
-    pub fn rows(&self) -> usize {
+impl RowSource for ImageRows<'_> {
+    fn rows(&self) -> usize {
         let (ho, wo) = self.out_hw();
         self.b * ho * wo
     }
 
-    /// `K`.
-    pub fn depth(&self) -> usize {
+    fn depth(&self) -> usize {
         self.k * self.k * self.c
     }
 
-    /// Writes columns `k0..k0 + dst.len()` of row `m` into `dst`.
     fn gather(&self, m: usize, k0: usize, dst: &mut [f32]) {
         let (ho, wo) = self.out_hw();
         let (c, k) = (self.c, self.k);
@@ -236,17 +327,20 @@ impl OutPtr {
     }
 }
 
-/// `out (M x N) = im2col(a) . b` with the epilogue; runs on rayon's pool.
-/// Panics unless [`available`] (callers check once at load time) and the
-/// shapes agree (checked by the conv layer).
-pub fn conv_gemm(a: &ImageRows<'_>, b: &PackedB, epi: &Epilogue<'_>, out: &mut [f32]) {
+/// `out (M x N) = a . b` with the epilogue, row `i` of the result at
+/// `out[i * ldc..][..N]` (the residual has the same layout); runs on
+/// rayon's pool. Panics unless [`available`] (callers check once at load
+/// time) and the shapes agree (checked by the conv layers).
+pub fn gemm<A: RowSource>(a: &A, b: &PackedB, epi: &Epilogue<'_>, out: &mut [f32], ldc: usize) {
     assert!(available(), "packed GEMM needs AVX-512F");
     let (m, n, k) = (a.rows(), b.n(), b.k());
-    assert_eq!(a.depth(), k, "conv_gemm: depth mismatch");
-    assert_eq!(out.len(), m * n, "conv_gemm: output size");
-    assert_eq!(epi.bias.len(), n, "conv_gemm: bias size");
+    assert_eq!(a.depth(), k, "gemm: depth mismatch");
+    assert!(ldc >= n, "gemm: output row stride");
+    let need = if m == 0 { 0 } else { (m - 1) * ldc + n };
+    assert!(out.len() >= need, "gemm: output size");
+    assert_eq!(epi.bias.len(), n, "gemm: bias size");
     if let Some(r) = epi.residual {
-        assert_eq!(r.len(), m * n, "conv_gemm: residual size");
+        assert!(r.len() >= need, "gemm: residual size");
     }
     let panels = b.panels();
     let m_blocks = m.div_ceil(MC);
@@ -292,7 +386,7 @@ pub fn conv_gemm(a: &ImageRows<'_>, b: &PackedB, epi: &Epilogue<'_>, out: &mut [
                         let r0 = m0 + tile * MR;
                         let tile_rows = MR.min(m - r0);
                         let ap = &abuf[tile * MR * A_STRIDE..][..MR * A_STRIDE];
-                        let off = r0 * n + j * NR;
+                        let off = r0 * ldc + j * NR;
                         let bias = &epi.bias[j * NR..];
                         let res = epi.residual.map(|r| &r[off..]);
                         // SAFETY: AVX-512F was checked above; the tile
@@ -304,7 +398,7 @@ pub fn conv_gemm(a: &ImageRows<'_>, b: &PackedB, epi: &Epilogue<'_>, out: &mut [
                                 ap.as_ptr(),
                                 bp.as_ptr(),
                                 optr.at(off),
-                                n,
+                                ldc,
                                 tile_rows,
                                 cols,
                                 k0 > 0,
@@ -421,7 +515,7 @@ mod tests {
     use super::*;
 
     /// Plain triple loop in f64.
-    fn reference(a: &ImageRows<'_>, w: &[f32], n: usize, epi: &Epilogue<'_>) -> Vec<f32> {
+    fn reference(a: &impl RowSource, w: &[f32], n: usize, epi: &Epilogue<'_>) -> Vec<f32> {
         let (m, k) = (a.rows(), a.depth());
         let mut row = vec![0f32; k];
         let mut out = vec![0f32; m * n];
@@ -500,7 +594,7 @@ mod tests {
                 };
                 let want = reference(&a, &wt, n, &epi);
                 let mut got = vec![f32::NAN; a.rows() * n];
-                conv_gemm(&a, &pb, &epi, &mut got);
+                gemm(&a, &pb, &epi, &mut got, n);
                 for (g, r) in got.iter().zip(&want) {
                     assert!(
                         (g - r).abs() <= 1e-4 * (1.0 + r.abs()),

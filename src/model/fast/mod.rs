@@ -9,12 +9,14 @@
 //! (checked in the tests). Training never uses this path.
 
 pub mod gemm;
+pub mod winograd;
 
 use super::layers::BatchNorm;
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use candle_nn::Conv2d;
 use gemm::{AlignedBuf, Epilogue, ImageRows, PackedB};
 use rayon::prelude::*;
+use winograd::Winograd23;
 
 /// im2col of a contiguous NHWC `(B, H, W, C)` f32 tensor: rows
 /// `(b, oy, ox)`, columns `(kh, kw, c)`; zero padding. Differentiable
@@ -240,6 +242,10 @@ impl CustomOp1 for MaxPool3x3s2Nhwc {
 /// Which implementation the fused convolutions use.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ConvEngine {
+    /// [`ConvEngine::Packed`], with the 3x3 stride-1 convs (91 % of
+    /// ResNet-34's multiply-adds) as Winograd F(2x2, 3x3) (`winograd.rs`).
+    /// x86-64 with AVX-512F only.
+    Winograd,
     /// Pre-packed weights and our AVX-512 GEMM with im2col fused into the
     /// packing and bias/residual/ReLU fused into the store (`gemm.rs`).
     /// x86-64 with AVX-512F only.
@@ -252,7 +258,7 @@ impl ConvEngine {
     /// The fastest engine this CPU runs.
     pub fn best() -> Self {
         if gemm::available() {
-            Self::Packed
+            Self::Winograd
         } else {
             Self::Candle
         }
@@ -261,6 +267,7 @@ impl ConvEngine {
 
 #[derive(Debug, Clone)]
 enum ConvWeights {
+    Winograd(Winograd23),
     Packed {
         w: PackedB,
         /// `(C_out,)`.
@@ -347,9 +354,10 @@ impl Nhwc {
         Tensor::from_vec(out, (self.b, c), device)
     }
 
-    fn max_pool_3x3_s2(&self) -> Self {
+    /// torch `MaxPool2d(3, 2, padding=1)`.
+    pub fn max_pool_3x3_s2(&self) -> Self {
         let (ho, wo) = pool_hw(self.h, self.w);
-        let mut data = AlignedBuf::zeros(self.b * ho * wo * self.c);
+        let mut data = AlignedBuf::recycled(self.b * ho * wo * self.c);
         max_pool_3x3_s2(
             self.data.as_slice(),
             (self.b, self.h, self.w, self.c),
@@ -396,14 +404,23 @@ impl FusedConv {
             .reshape((cout, k * k * cin))?
             .broadcast_mul(&scale.reshape((cout, 1))?)?;
         let weights = match engine {
-            ConvEngine::Packed => {
+            ConvEngine::Packed | ConvEngine::Winograd => {
                 if !gemm::available() {
-                    candle_core::bail!("the packed conv engine needs AVX-512F");
+                    candle_core::bail!("the {engine:?} conv engine needs AVX-512F");
                 }
                 let kn = w.t()?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-                ConvWeights::Packed {
-                    w: PackedB::new(&kn, k * k * cin, cout),
-                    b: shift.to_vec1::<f32>()?,
+                let b = shift.to_vec1::<f32>()?;
+                let cfg = conv.config();
+                if engine == ConvEngine::Winograd
+                    && (k, cfg.stride, cfg.padding, cfg.dilation) == (3, 1, 1, 1)
+                    && Winograd23::suits(cin, cout)
+                {
+                    ConvWeights::Winograd(Winograd23::new(&kn, &b, cin, cout))
+                } else {
+                    ConvWeights::Packed {
+                        w: PackedB::new(&kn, k * k * cin, cout),
+                        b,
+                    }
                 }
             }
             ConvEngine::Candle => {
@@ -431,8 +448,11 @@ impl FusedConv {
         })
     }
 
+    /// The engine this layer runs on (a layer built for `Winograd` that
+    /// cannot use it reports `Packed`).
     pub fn engine(&self) -> ConvEngine {
         match self.weights {
+            ConvWeights::Winograd(_) => ConvEngine::Winograd,
             ConvWeights::Packed { .. } => ConvEngine::Packed,
             ConvWeights::Candle { .. } => ConvEngine::Candle,
         }
@@ -472,8 +492,12 @@ impl FusedConv {
     /// Packed engine: `x (B, H, W, C_in)` -> `(B, H', W', C_out)`, with
     /// `residual (B, H', W', C_out)` added before the optional ReLU.
     pub fn forward_nhwc(&self, x: &Nhwc, residual: Option<&Nhwc>, relu: bool) -> Result<Nhwc> {
-        let ConvWeights::Packed { w, b } = &self.weights else {
-            candle_core::bail!("forward_nhwc needs the packed conv engine");
+        let (w, b) = match &self.weights {
+            ConvWeights::Packed { w, b } => (w, b),
+            ConvWeights::Winograd(wg) => return wg.forward(x, residual, relu),
+            ConvWeights::Candle { .. } => {
+                candle_core::bail!("forward_nhwc needs the packed conv engine")
+            }
         };
         if x.c != self.cin {
             candle_core::bail!("conv: input has {} channels, expected {}", x.c, self.cin);
@@ -497,13 +521,13 @@ impl FusedConv {
                 candle_core::bail!("conv: residual shape does not match the output");
             }
         }
-        let mut data = AlignedBuf::zeros(x.b * ho * wo * self.cout);
+        let mut data = AlignedBuf::recycled(x.b * ho * wo * self.cout);
         let epi = Epilogue {
             bias: b,
             residual: residual.map(|r| r.data.as_slice()),
             relu,
         };
-        gemm::conv_gemm(&rows, w, &epi, data.as_mut_slice());
+        gemm::gemm(&rows, w, &epi, data.as_mut_slice(), self.cout);
         Ok(Nhwc {
             data,
             b: x.b,
@@ -552,8 +576,9 @@ pub struct FusedResNet {
 }
 
 impl FusedResNet {
-    pub fn engine(&self) -> ConvEngine {
-        self.stem.engine()
+    /// Whether the convs run on `Nhwc` buffers (packed or Winograd).
+    fn packed(&self) -> bool {
+        self.stem.engine() != ConvEngine::Candle
     }
 
     /// `(B, 3, S, S)` NCHW -> `(B, C)` global average pool.
@@ -564,7 +589,7 @@ impl FusedResNet {
     /// candle engine runs the samples one at a time, so that every GEMM has
     /// the same shape whatever the batch size.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if self.engine() == ConvEngine::Packed {
+        if self.packed() {
             let mut h = Nhwc::from_nchw(x)?;
             h = self.stem.forward_nhwc(&h, None, true)?.max_pool_3x3_s2();
             for b in &self.blocks {
@@ -650,6 +675,7 @@ mod tests {
         let mut e = vec![ConvEngine::Candle];
         if gemm::available() {
             e.push(ConvEngine::Packed);
+            e.push(ConvEngine::Winograd);
         } else {
             eprintln!("no AVX-512F on this CPU: the packed engine is not tested");
         }
@@ -694,6 +720,9 @@ mod tests {
             let x_nhwc = x.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap();
             for engine in engines() {
                 let fused = FusedConv::with_engine(&conv, &bn, engine).unwrap();
+                if engine == ConvEngine::Winograd && (l.k, l.stride) == (3, 1) {
+                    assert_eq!(fused.engine(), ConvEngine::Winograd, "{l:?}");
+                }
                 for relu in [false, true] {
                     let got = fused
                         .forward(&x_nhwc, relu)
@@ -731,6 +760,9 @@ mod tests {
             (3, 1, 1, 5, 4),
             (3, 2, 1, 4, 6),
             (1, 2, 0, 4, 6),
+            // Winograd-eligible (16k channels) on the odd 13x10 input
+            (3, 1, 1, 16, 32),
+            (3, 1, 1, 48, 16),
         ] {
             let vm = VarMap::new();
             let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);

@@ -1,0 +1,193 @@
+//! One benchmark per layer kind of the eval-mode CPU path, at the shapes
+//! FusionLoc runs (ResNet-34, 256x256 images, d_I = d_P = 256, N_h = 2):
+//!
+//! * `conv/<shape>/{packed,candle,conv2d_bn}`: every distinct backbone conv
+//!   at batch 1 (and the last stage's 3x3 at batch 8) through Winograd
+//!   F(2x2,3x3) (3x3 stride 1 only), the direct packed AVX-512 engine, the
+//!   candle-matmul engine, and candle's own conv2d plus
+//!   batch norm (the training path). Throughput is in FLOP (2 per MAC), so
+//!   criterion's `elem/s` reads as FLOP/s.
+//! * `backbone/{winograd,packed,candle}/{1,8}`: the whole fused ResNet-34.
+//! * `pool/max_3x3s2`, `fusion/block`, `heads/pose`: the rest of the network.
+//!
+//! Run: `cargo bench --bench layers` (`FUSIONLOC_BENCH_SECS` sets the
+//! measurement time per point, default 3 s; results in docs/PERFORMANCE.md).
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{Conv2d, Conv2dConfig, Module, VarBuilder, VarMap};
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use fusionloc::model::backbone::{conv_layers, ConvLayerShape, ResNet};
+use fusionloc::model::fast::{gemm, ConvEngine, FusedConv, Nhwc};
+use fusionloc::model::fusion::FusionBlock;
+use fusionloc::model::heads::PoseHeads;
+use fusionloc::model::layers::BatchNorm;
+use fusionloc::model::{Backbone, ModelConfig, Norm, Variant};
+use std::time::Duration;
+
+fn secs() -> Duration {
+    Duration::from_secs_f64(
+        std::env::var("FUSIONLOC_BENCH_SECS")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(3.0),
+    )
+}
+
+fn engines() -> Vec<ConvEngine> {
+    if gemm::available() {
+        vec![ConvEngine::Winograd, ConvEngine::Packed, ConvEngine::Candle]
+    } else {
+        vec![ConvEngine::Candle]
+    }
+}
+
+fn engine_name(e: ConvEngine) -> &'static str {
+    match e {
+        ConvEngine::Winograd => "winograd",
+        ConvEngine::Packed => "packed",
+        ConvEngine::Candle => "candle",
+    }
+}
+
+fn conv_bn(l: &ConvLayerShape, dev: &Device) -> (Conv2d, BatchNorm) {
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, dev);
+    let w = Tensor::randn(0f32, 0.05, (l.cout, l.cin, l.k, l.k), dev).expect("weight");
+    let conv = Conv2d::new(
+        w,
+        None,
+        Conv2dConfig {
+            padding: l.pad,
+            stride: l.stride,
+            ..Default::default()
+        },
+    );
+    (conv, BatchNorm::new(l.cout, vb).expect("bn"))
+}
+
+fn name(l: &ConvLayerShape) -> String {
+    format!(
+        "{k}x{k}s{s}_{ci}-{co}_{h}px",
+        k = l.k,
+        s = l.stride,
+        ci = l.cin,
+        co = l.cout,
+        h = l.size_in
+    )
+}
+
+fn convs(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let mut shapes: Vec<(ConvLayerShape, usize)> = Vec::new();
+    for l in conv_layers(Backbone::Resnet34, 256) {
+        if !shapes.iter().any(|(s, _)| *s == l) {
+            shapes.push((l, 1));
+        }
+    }
+    // the last stage's 3x3 has only 64 output pixels per image: batch 8 too
+    if let Some(&(last, _)) = shapes.iter().rfind(|(l, _)| l.k == 3 && l.stride == 1) {
+        shapes.push((last, 8));
+    }
+    let mut g = c.benchmark_group("conv");
+    g.sample_size(10)
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(secs());
+    for (l, b) in shapes {
+        let (conv, bn) = conv_bn(&l, &dev);
+        let x = Tensor::randn(0f32, 1.0, (b, l.cin, l.size_in, l.size_in), &dev).expect("x");
+        let x_nhwc = x.permute((0, 2, 3, 1)).expect("p").contiguous().expect("c");
+        let id = format!("{}_b{b}", name(&l));
+        g.throughput(Throughput::Elements(2 * l.macs() * b as u64));
+        for e in engines() {
+            let f = FusedConv::with_engine(&conv, &bn, e).expect("fuse");
+            if f.engine() != e {
+                continue; // Winograd asked for, direct packed built: measured already
+            }
+            match e {
+                ConvEngine::Packed | ConvEngine::Winograd => {
+                    let xa = Nhwc::from_nhwc(&x_nhwc).expect("nhwc");
+                    g.bench_function(BenchmarkId::new(&id, engine_name(e)), |bn| {
+                        bn.iter(|| f.forward_nhwc(&xa, None, true).expect("conv"))
+                    });
+                }
+                ConvEngine::Candle => {
+                    g.bench_function(BenchmarkId::new(&id, engine_name(e)), |bn| {
+                        bn.iter(|| f.forward(&x_nhwc, true).expect("conv"))
+                    });
+                }
+            }
+        }
+        g.bench_function(BenchmarkId::new(&id, "conv2d_bn"), |bencher| {
+            bencher.iter(|| {
+                bn.forward_axis(&conv.forward(&x).expect("conv"), 1, false)
+                    .expect("bn")
+                    .relu()
+                    .expect("relu")
+            })
+        });
+    }
+    g.finish();
+}
+
+fn backbone(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let net = ResNet::new(
+        Backbone::Resnet34,
+        VarBuilder::from_varmap(&vm, DType::F32, &dev),
+    )
+    .expect("resnet");
+    let flops = 2 * fusionloc::model::backbone::backbone_macs(Backbone::Resnet34, 256);
+    let mut g = c.benchmark_group("backbone_resnet34_256");
+    g.sample_size(10)
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(secs());
+    for e in engines() {
+        let f = net.fuse_with(e).expect("fuse");
+        for b in [1usize, 8] {
+            let x = Tensor::randn(0f32, 1.0, (b, 3, 256, 256), &dev).expect("x");
+            g.throughput(Throughput::Elements(flops * b as u64));
+            g.bench_function(BenchmarkId::new(engine_name(e), b), |bn| {
+                bn.iter(|| f.forward(&x).expect("forward"))
+            });
+        }
+    }
+    g.finish();
+}
+
+fn others(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let mut g = c.benchmark_group("other");
+    g.sample_size(20)
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(secs());
+    // after the stem: (1, 128, 128, 64)
+    let x = Tensor::randn(0f32, 1.0, (1, 128, 128, 64), &dev).expect("x");
+    let xa = Nhwc::from_nhwc(&x).expect("nhwc");
+    g.bench_function("max_pool_3x3s2_64ch_128px", |bn| {
+        bn.iter(|| xa.max_pool_3x3_s2())
+    });
+    // one fusion block over d = d_I + d_P, and the two pose heads, batch 8, eval
+    let cfg = ModelConfig::new(Variant::FusionLoc);
+    let d = cfg.d_img + cfg.d_scan;
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+    let blk = FusionBlock::new(d, cfg.heads, Norm::Bn, vb.pp("f")).expect("fusion");
+    let heads = PoseHeads::new(d, &cfg.head_hidden, vb.pp("h")).expect("heads");
+    let f = Tensor::randn(0f32, 1.0, (8, d), &dev).expect("f");
+    g.bench_function(format!("fusion_block_d{d}_b8"), |bn| {
+        bn.iter(|| blk.forward(&f, false).expect("fusion"))
+    });
+    g.bench_function(format!("pose_heads_d{d}_b8"), |bn| {
+        bn.iter(|| {
+            (
+                heads.position.forward(&f).expect("position"),
+                heads.orientation.forward(&f).expect("orientation"),
+            )
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, convs, backbone, others);
+criterion_main!(benches);
