@@ -2,12 +2,11 @@
 //! FusionLoc runs (ResNet-34, 256x256 images, d_I = d_P = 256, N_h = 2):
 //!
 //! * `conv/<shape>/{packed,candle,conv2d_bn}`: every distinct backbone conv
-//!   at batch 1 (and the last stage's 3x3 at batch 8) through Winograd
-//!   F(2x2,3x3) (3x3 stride 1 only), the direct packed AVX-512 engine, the
-//!   candle-matmul engine, and candle's own conv2d plus
+//!   at batch 1 (and the last stage's 3x3 at batch 8) through the packed
+//!   AVX-512 engine, the candle-matmul engine, and candle's own conv2d plus
 //!   batch norm (the training path). Throughput is in FLOP (2 per MAC), so
 //!   criterion's `elem/s` reads as FLOP/s.
-//! * `backbone/{winograd,packed,candle}/{1,8}`: the whole fused ResNet-34.
+//! * `backbone/{packed,candle}/{1,8}`: the whole fused ResNet-34.
 //! * `pool/max_3x3s2`, `fusion/block`, `heads/pose`: the rest of the network.
 //!
 //! Run: `cargo bench --bench layers` (`FUSIONLOC_BENCH_SECS` sets the
@@ -35,7 +34,7 @@ fn secs() -> Duration {
 
 fn engines() -> Vec<ConvEngine> {
     if gemm::available() {
-        vec![ConvEngine::Winograd, ConvEngine::Packed, ConvEngine::Candle]
+        vec![ConvEngine::Packed, ConvEngine::Candle]
     } else {
         vec![ConvEngine::Candle]
     }
@@ -43,7 +42,6 @@ fn engines() -> Vec<ConvEngine> {
 
 fn engine_name(e: ConvEngine) -> &'static str {
     match e {
-        ConvEngine::Winograd => "winograd",
         ConvEngine::Packed => "packed",
         ConvEngine::Candle => "candle",
     }
@@ -100,11 +98,8 @@ fn convs(c: &mut Criterion) {
         g.throughput(Throughput::Elements(2 * l.macs() * b as u64));
         for e in engines() {
             let f = FusedConv::with_engine(&conv, &bn, e).expect("fuse");
-            if f.engine() != e {
-                continue; // Winograd asked for, direct packed built: measured already
-            }
             match e {
-                ConvEngine::Packed | ConvEngine::Winograd => {
+                ConvEngine::Packed => {
                     let xa = Nhwc::from_nhwc(&x_nhwc).expect("nhwc");
                     g.bench_function(BenchmarkId::new(&id, engine_name(e)), |bn| {
                         bn.iter(|| f.forward_nhwc(&xa, None, true).expect("conv"))

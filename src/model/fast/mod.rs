@@ -9,7 +9,6 @@
 //! (checked in the tests). Training never uses this path.
 
 pub mod gemm;
-pub mod winograd;
 
 use super::layers::BatchNorm;
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
@@ -242,10 +241,6 @@ impl CustomOp1 for MaxPool3x3s2Nhwc {
 /// Which implementation the fused convolutions use.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ConvEngine {
-    /// [`ConvEngine::Packed`], with the 3x3 stride-1 convs (91 % of
-    /// ResNet-34's multiply-adds) as Winograd F(2x2, 3x3) (`winograd.rs`).
-    /// x86-64 with AVX-512F only.
-    Winograd,
     /// Pre-packed weights and our AVX-512 GEMM with im2col fused into the
     /// packing and bias/residual/ReLU fused into the store (`gemm.rs`).
     /// x86-64 with AVX-512F only.
@@ -258,7 +253,7 @@ impl ConvEngine {
     /// The fastest engine this CPU runs.
     pub fn best() -> Self {
         if gemm::available() {
-            Self::Winograd
+            Self::Packed
         } else {
             Self::Candle
         }
@@ -267,7 +262,6 @@ impl ConvEngine {
 
 #[derive(Debug, Clone)]
 enum ConvWeights {
-    Winograd(Winograd23),
     Packed {
         w: PackedB,
         /// `(C_out,)`.
@@ -404,23 +398,14 @@ impl FusedConv {
             .reshape((cout, k * k * cin))?
             .broadcast_mul(&scale.reshape((cout, 1))?)?;
         let weights = match engine {
-            ConvEngine::Packed | ConvEngine::Winograd => {
+            ConvEngine::Packed => {
                 if !gemm::available() {
-                    candle_core::bail!("the {engine:?} conv engine needs AVX-512F");
+                    candle_core::bail!("the packed conv engine needs AVX-512F");
                 }
                 let kn = w.t()?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-                let b = shift.to_vec1::<f32>()?;
-                let cfg = conv.config();
-                if engine == ConvEngine::Winograd
-                    && (k, cfg.stride, cfg.padding, cfg.dilation) == (3, 1, 1, 1)
-                    && Winograd23::suits(cin, cout)
-                {
-                    ConvWeights::Winograd(Winograd23::new(&kn, &b, cin, cout))
-                } else {
-                    ConvWeights::Packed {
-                        w: PackedB::new(&kn, k * k * cin, cout),
-                        b,
-                    }
+                ConvWeights::Packed {
+                    w: PackedB::new(&kn, k * k * cin, cout),
+                    b: shift.to_vec1::<f32>()?,
                 }
             }
             ConvEngine::Candle => {
@@ -448,11 +433,8 @@ impl FusedConv {
         })
     }
 
-    /// The engine this layer runs on (a layer built for `Winograd` that
-    /// cannot use it reports `Packed`).
     pub fn engine(&self) -> ConvEngine {
         match self.weights {
-            ConvWeights::Winograd(_) => ConvEngine::Winograd,
             ConvWeights::Packed { .. } => ConvEngine::Packed,
             ConvWeights::Candle { .. } => ConvEngine::Candle,
         }
@@ -492,12 +474,8 @@ impl FusedConv {
     /// Packed engine: `x (B, H, W, C_in)` -> `(B, H', W', C_out)`, with
     /// `residual (B, H', W', C_out)` added before the optional ReLU.
     pub fn forward_nhwc(&self, x: &Nhwc, residual: Option<&Nhwc>, relu: bool) -> Result<Nhwc> {
-        let (w, b) = match &self.weights {
-            ConvWeights::Packed { w, b } => (w, b),
-            ConvWeights::Winograd(wg) => return wg.forward(x, residual, relu),
-            ConvWeights::Candle { .. } => {
-                candle_core::bail!("forward_nhwc needs the packed conv engine")
-            }
+        let ConvWeights::Packed { w, b } = &self.weights else {
+            candle_core::bail!("forward_nhwc needs the packed conv engine");
         };
         if x.c != self.cin {
             candle_core::bail!("conv: input has {} channels, expected {}", x.c, self.cin);
@@ -576,9 +554,8 @@ pub struct FusedResNet {
 }
 
 impl FusedResNet {
-    /// Whether the convs run on `Nhwc` buffers (packed or Winograd).
-    fn packed(&self) -> bool {
-        self.stem.engine() != ConvEngine::Candle
+    pub fn engine(&self) -> ConvEngine {
+        self.stem.engine()
     }
 
     /// `(B, 3, S, S)` NCHW -> `(B, C)` global average pool.
@@ -589,7 +566,7 @@ impl FusedResNet {
     /// candle engine runs the samples one at a time, so that every GEMM has
     /// the same shape whatever the batch size.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if self.packed() {
+        if self.engine() == ConvEngine::Packed {
             let mut h = Nhwc::from_nchw(x)?;
             h = self.stem.forward_nhwc(&h, None, true)?.max_pool_3x3_s2();
             for b in &self.blocks {
@@ -675,7 +652,6 @@ mod tests {
         let mut e = vec![ConvEngine::Candle];
         if gemm::available() {
             e.push(ConvEngine::Packed);
-            e.push(ConvEngine::Winograd);
         } else {
             eprintln!("no AVX-512F on this CPU: the packed engine is not tested");
         }
@@ -720,9 +696,6 @@ mod tests {
             let x_nhwc = x.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap();
             for engine in engines() {
                 let fused = FusedConv::with_engine(&conv, &bn, engine).unwrap();
-                if engine == ConvEngine::Winograd && (l.k, l.stride) == (3, 1) {
-                    assert_eq!(fused.engine(), ConvEngine::Winograd, "{l:?}");
-                }
                 for relu in [false, true] {
                     let got = fused
                         .forward(&x_nhwc, relu)
@@ -760,9 +733,7 @@ mod tests {
             (3, 1, 1, 5, 4),
             (3, 2, 1, 4, 6),
             (1, 2, 0, 4, 6),
-            // Winograd-eligible (16k channels) on the odd 13x10 input
             (3, 1, 1, 16, 32),
-            (3, 1, 1, 48, 16),
         ] {
             let vm = VarMap::new();
             let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
