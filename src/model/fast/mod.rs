@@ -15,7 +15,6 @@ use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use candle_nn::Conv2d;
 use gemm::{AlignedBuf, Epilogue, ImageRows, PackedB};
 use rayon::prelude::*;
-use winograd::Winograd23;
 
 /// im2col of a contiguous NHWC `(B, H, W, C)` f32 tensor: rows
 /// `(b, oy, ox)`, columns `(kh, kw, c)`; zero padding. Differentiable
