@@ -52,9 +52,13 @@ async fn robots_get_predictor_poses_from_the_registry_model() {
             .unwrap();
         reg.activate("cafe", meta.version).unwrap();
 
+        // Two inference threads with a compute pool of one thread each (the
+        // poses must still equal `predict`'s, bit for bit).
         let batching = BatchConfig {
             max_batch_size: 4,
             max_queue_delay_ms: 20,
+            inference_threads: 2,
+            compute_threads: 1,
             ..Default::default()
         };
         let service = Service::new(batching.clone(), Limits::default(), 2).unwrap();

@@ -74,6 +74,7 @@ async fn concurrent_load_forms_batches_and_sites_never_share_one() {
             max_queue_delay_ms: 50,
             queue_capacity: 64,
             inference_threads: 1,
+            compute_threads: 0,
         };
         let srv = start_server(
             vec![
@@ -325,6 +326,7 @@ async fn full_queue_answers_overloaded_at_once_and_the_rest_succeed() {
             max_queue_delay_ms: 0,
             queue_capacity: 3,
             inference_threads: 1,
+            compute_threads: 0,
         };
         let srv = start_server(
             vec![("cafe", Some(b.clone() as Arc<dyn PoseBackend>))],
@@ -381,6 +383,7 @@ async fn queued_past_its_deadline_is_answered_deadline_exceeded() {
             max_queue_delay_ms: 0,
             queue_capacity: 8,
             inference_threads: 1,
+            compute_threads: 0,
         };
         let srv = start_server(
             vec![("cafe", Some(b.clone() as Arc<dyn PoseBackend>))],
@@ -440,6 +443,7 @@ async fn hot_swap_finishes_the_batch_in_flight_on_the_old_model() {
             max_queue_delay_ms: 0,
             queue_capacity: 16,
             inference_threads: 2,
+            compute_threads: 0,
         };
         let srv = start_server(
             vec![("cafe", Some(old.clone() as Arc<dyn PoseBackend>))],
@@ -487,6 +491,7 @@ async fn graceful_shutdown_answers_what_it_accepted() {
             max_queue_delay_ms: 0,
             queue_capacity: 16,
             inference_threads: 1,
+            compute_threads: 0,
         };
         let srv = start_server(
             vec![("cafe", Some(b.clone() as Arc<dyn PoseBackend>))],

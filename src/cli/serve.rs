@@ -65,6 +65,10 @@ pub struct ServeArgs {
     /// Inference threads per site.
     #[arg(long)]
     pub inference_threads: Option<usize>,
+    /// Threads per forward pass (0: all inference threads share one pool of
+    /// one thread per core; n: each inference thread gets its own n).
+    #[arg(long)]
+    pub compute_threads: Option<usize>,
     /// One request per forward pass (same as --max-batch 1 --max-queue-delay-ms 0).
     #[arg(long)]
     pub no_batching: bool,
@@ -125,6 +129,9 @@ fn config_from(a: &ServeArgs) -> anyhow::Result<ServeConfig> {
     }
     if let Some(v) = a.inference_threads {
         b.inference_threads = v;
+    }
+    if let Some(v) = a.compute_threads {
+        b.compute_threads = v;
     }
     if a.no_batching {
         *b = b.unbatched();
@@ -214,6 +221,7 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
             max_queue_delay_ms = b.max_queue_delay_ms,
             queue_capacity = b.queue_capacity,
             inference_threads = b.inference_threads,
+            compute_threads = b.compute_threads,
             "site ready"
         );
     }

@@ -22,6 +22,12 @@ pub struct BatchConfig {
     /// Dedicated inference threads (std threads) of the site, each running
     /// its own batches.
     pub inference_threads: usize,
+    /// Threads one forward pass uses: `0` shares the process-wide compute
+    /// pool (one thread per core) between all inference threads; `n > 0`
+    /// gives each inference thread a pool of its own with `n` threads. On 2
+    /// cores, 2 inference threads x 1 compute thread served 33 % more
+    /// samples/s at batch 8 than 1 x 2, at 1.5x the latency (docs/PERFORMANCE.md).
+    pub compute_threads: usize,
 }
 
 impl Default for BatchConfig {
@@ -31,6 +37,7 @@ impl Default for BatchConfig {
             max_queue_delay_ms: 5,
             queue_capacity: 64,
             inference_threads: 1,
+            compute_threads: 0,
         }
     }
 }
@@ -225,6 +232,11 @@ impl ServeConfig {
             if b.max_batch_size == 0 || b.queue_capacity == 0 || b.inference_threads == 0 {
                 return bad(format!(
                     "{name}: max_batch_size, queue_capacity and inference_threads must be >= 1"
+                ));
+            }
+            if b.compute_threads > 1024 || b.inference_threads > 1024 {
+                return bad(format!(
+                    "{name}: inference_threads and compute_threads must be <= 1024"
                 ));
             }
         }

@@ -90,7 +90,7 @@ impl Site {
             let cfg = config.clone();
             let h = std::thread::Builder::new()
                 .name(format!("infer-{name}-{i}"))
-                .spawn(move || batcher::run_worker(&shared, &cfg, &rx))
+                .spawn(move || run_inference_thread(&shared, &cfg, &rx))
                 .map_err(|source| SiteError::Spawn {
                     site: name.to_string(),
                     source,
@@ -189,5 +189,32 @@ impl Drop for Site {
     fn drop(&mut self) {
         // Closing the channel lets the threads exit; they are not joined here.
         drop(self.tx.lock().take());
+    }
+}
+
+/// One inference thread: its batches run on the process-wide compute pool,
+/// or on a pool of its own when `compute_threads > 0`.
+fn run_inference_thread(
+    shared: &SiteShared,
+    cfg: &BatchConfig,
+    rx: &crossbeam_channel::Receiver<Job>,
+) {
+    if cfg.compute_threads == 0 {
+        return batcher::run_worker(shared, cfg, rx);
+    }
+    let name = shared.name.clone();
+    match rayon::ThreadPoolBuilder::new()
+        .num_threads(cfg.compute_threads)
+        .thread_name(move |i| format!("compute-{name}-{i}"))
+        .build()
+    {
+        // The worker loop itself runs on the pool, so the forward passes'
+        // parallel loops stay inside it.
+        Ok(pool) => pool.install(|| batcher::run_worker(shared, cfg, rx)),
+        Err(e) => {
+            tracing::warn!(site = %shared.name, error = %e,
+                "no compute pool of its own; using the shared one");
+            batcher::run_worker(shared, cfg, rx)
+        }
     }
 }
