@@ -3,6 +3,7 @@
 use anyhow::{bail, Context};
 use candle_core::Device;
 use clap::{Args, Subcommand};
+use fusionloc::model::fast::ConvEngine;
 use fusionloc::model::predictor::synthetic_sample;
 use fusionloc::model::preprocess::PreparedSample;
 use fusionloc::model::{
@@ -209,15 +210,21 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
     let dev = device(a.cuda)?;
     let p = Predictor::load(&a.model, &dev)?;
     let cfg = p.config().clone();
+    let engine = match p.net().conv_engine() {
+        Some(ConvEngine::Packed) => "packed AVX-512 GEMM",
+        Some(ConvEngine::Candle) => "im2col + candle matmul",
+        None if cfg.uses_image() => "candle conv2d",
+        None => "none (no image branch)",
+    };
     println!(
-        "{} ({}, {}x{}, {} points), device {:?}, {} threads",
+        "{} ({}, {}x{}, {} points), device {:?}, {} threads, convs: {engine}",
         a.model.display(),
         cfg.variant,
         cfg.preprocess.image_size,
         cfg.preprocess.image_size,
         cfg.preprocess.num_points,
         dev,
-        candle_core::utils::get_num_threads()
+        rayon::current_num_threads()
     );
     let mut results = Vec::new();
     for &b in &a.batch {

@@ -131,6 +131,14 @@ impl PoseNet {
         Ok(())
     }
 
+    /// The CPU conv engine of the frozen image backbone, if there is one.
+    pub fn conv_engine(&self) -> Option<super::fast::ConvEngine> {
+        self.image
+            .as_ref()
+            .and_then(|b| b.fused.as_ref())
+            .map(|f| f.engine())
+    }
+
     /// Whether [`PoseNet::freeze_for_inference`] is in effect.
     pub fn is_frozen(&self) -> bool {
         self.image.as_ref().is_some_and(|b| b.fused.is_some())
