@@ -189,30 +189,33 @@ fn max_pool_3x3_s2(x: &[f32], (b, h, w, c): (usize, usize, usize, usize), out: &
     let ho = (h + 2 - 3) / 2 + 1;
     let wo = (w + 2 - 3) / 2 + 1;
     debug_assert_eq!(out.len(), b * ho * wo * c);
-    out.par_chunks_mut(c).enumerate().for_each(|(r, dst)| {
-        dst.fill(f32::NEG_INFINITY);
-        let bi = r / (ho * wo);
-        let oy = (r / wo) % ho;
-        let ox = r % wo;
-        for kh in 0..3 {
-            let iy = (oy * 2 + kh) as isize - 1;
-            if iy < 0 || iy >= h as isize {
-                continue;
-            }
-            for kw in 0..3 {
-                let ix = (ox * 2 + kw) as isize - 1;
-                if ix < 0 || ix >= w as isize {
-                    continue;
-                }
-                let src = ((bi * h + iy as usize) * w + ix as usize) * c;
-                for (d, v) in dst.iter_mut().zip(&x[src..src + c]) {
-                    if *v > *d {
-                        *d = *v;
+    // one output row per task (a task per pixel was measured 3.4 ms for the
+    // 64-channel 128x128 map: scheduling, not work)
+    out.par_chunks_mut(wo * c)
+        .enumerate()
+        .for_each(|(row, dst_row)| {
+            let bi = row / ho;
+            let oy = row % ho;
+            for (ox, dst) in dst_row.chunks_mut(c).enumerate() {
+                dst.fill(f32::NEG_INFINITY);
+                for kh in 0..3 {
+                    let iy = (oy * 2 + kh) as isize - 1;
+                    if iy < 0 || iy >= h as isize {
+                        continue;
+                    }
+                    for kw in 0..3 {
+                        let ix = (ox * 2 + kw) as isize - 1;
+                        if ix < 0 || ix >= w as isize {
+                            continue;
+                        }
+                        let src = ((bi * h + iy as usize) * w + ix as usize) * c;
+                        for (d, v) in dst.iter_mut().zip(&x[src..src + c]) {
+                            *d = d.max(*v);
+                        }
                     }
                 }
             }
-        }
-    });
+        });
 }
 
 fn pool_hw(h: usize, w: usize) -> (usize, usize) {
