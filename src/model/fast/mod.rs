@@ -13,7 +13,7 @@ pub mod gemm;
 use super::layers::BatchNorm;
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use candle_nn::Conv2d;
-use gemm::{AlignedBuf, Epilogue, ImageRows, PackedB};
+use gemm::{AlignedBuf, Epilogue, ImageRows, PackedB, RowSource};
 use rayon::prelude::*;
 
 /// im2col of a contiguous NHWC `(B, H, W, C)` f32 tensor: rows
@@ -53,36 +53,22 @@ impl CustomOp1 for Im2ColNhwc {
         let (b, h, w, c) = l.shape().dims4()?;
         let (ho, wo) = self.out_hw(h, w);
         let (k, st, pad) = (self.k, self.stride, self.pad);
-        let row = k * k * c;
+        let rows = ImageRows {
+            x,
+            b,
+            h,
+            w,
+            c,
+            k,
+            stride: st,
+            pad,
+        };
+        let row = rows.depth();
         let mut out = vec![0f32; b * ho * wo * row];
-        out.par_chunks_mut(row).enumerate().for_each(|(r, dst)| {
-            let bi = r / (ho * wo);
-            let oy = (r / wo) % ho;
-            let ox = r % wo;
-            for kh in 0..k {
-                let iy = (oy * st + kh) as isize - pad as isize;
-                if iy < 0 || iy >= h as isize {
-                    continue;
-                }
-                let ix0 = (ox * st) as isize - pad as isize;
-                if ix0 >= 0 && ix0 as usize + k <= w {
-                    // The whole kernel row is inside: one run of k*C floats.
-                    let src = ((bi * h + iy as usize) * w + ix0 as usize) * c;
-                    let d = kh * k * c;
-                    dst[d..d + k * c].copy_from_slice(&x[src..src + k * c]);
-                    continue;
-                }
-                for kw in 0..k {
-                    let ix = ix0 + kw as isize;
-                    if ix < 0 || ix >= w as isize {
-                        continue;
-                    }
-                    let src = ((bi * h + iy as usize) * w + ix as usize) * c;
-                    let d = (kh * k + kw) * c;
-                    dst[d..d + c].copy_from_slice(&x[src..src + c]);
-                }
-            }
-        });
+        // the packed engine's gather, one whole row at a time
+        out.par_chunks_mut(row)
+            .enumerate()
+            .for_each(|(r, dst)| rows.gather(r, 0, dst));
         Ok((CpuStorage::F32(out), Shape::from((b * ho * wo, row))))
     }
 
@@ -184,7 +170,7 @@ pub fn conv2d_nhwc(x: &Tensor, weight: &Tensor, stride: usize, pad: usize) -> Re
 }
 
 /// torch `MaxPool2d(3, 2, padding=1)` over a contiguous NHWC `(b, h, w, c)`
-/// slice (padding ignored, as -inf); returns `(ho, wo)`.
+/// slice (padding ignored, as -inf) into `out`, `(b, ho, wo, c)`.
 fn max_pool_3x3_s2(x: &[f32], (b, h, w, c): (usize, usize, usize, usize), out: &mut [f32]) {
     let ho = (h + 2 - 3) / 2 + 1;
     let wo = (w + 2 - 3) / 2 + 1;
