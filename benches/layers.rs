@@ -168,7 +168,7 @@ fn others(c: &mut Criterion) {
     let vm = VarMap::new();
     let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
     let blk = FusionBlock::new(d, cfg.heads, Norm::Bn, vb.pp("f")).expect("fusion");
-    let heads = PoseHeads::new(d, &cfg.head_hidden, vb.pp("h")).expect("heads");
+    let heads = PoseHeads::new(d, &cfg.head_hidden, false, vb.pp("h")).expect("heads");
     let f = Tensor::randn(0f32, 1.0, (8, d), &dev).expect("f");
     g.bench_function(format!("fusion_block_d{d}_b8"), |bn| {
         bn.iter(|| blk.forward(&f, false).expect("fusion"))

@@ -11,6 +11,8 @@
 # Every setting can be overridden from the environment, e.g.
 #   EPOCHS=2 SCALE01=0.02 SCALE02=0.005 scripts/compare.sh          (smoke test)
 #   OUT=/tmp/cmp EPOCHS=60 scripts/compare.sh
+#   UNCERTAINTY=1 METHODS="atloc fusionloc-bn" scripts/compare.sh  (models with the
+#       uncertainty head; summary.md then also has the keep-fraction tables)
 # Sites already generated (data/<site>/site.toml present) are reused; runs
 # whose results/<site>-<method>.json exists are skipped (delete to rerun).
 set -euo pipefail
@@ -37,6 +39,7 @@ HEADS=${HEADS:-2}
 LAYERS=${LAYERS:-2}
 DEVICE=${DEVICE:-cpu}
 JITTER=${JITTER:-1}          # 0: no colour jitter (random crops stay on)
+UNCERTAINTY=${UNCERTAINTY:-0} # 1: train with --uncertainty (docs/MODEL.md)
 
 if [[ -z "$BIN" ]]; then
   cargo build --release --quiet
@@ -45,8 +48,9 @@ fi
 
 jitter=()
 [[ "$JITTER" == 0 ]] && jitter=(--no-jitter)
+[[ "$UNCERTAINTY" == 1 ]] && jitter+=(--uncertainty)
 mkdir -p "$OUT/data" "$OUT/models" "$OUT/results" "$OUT/plots"
-echo "settings: epochs=$EPOCHS batch=$BATCH lr=$LR wd=$WD backbone=$BACKBONE image=$IMAGE_SIZE points=$POINTS d=$D heads=$HEADS layers=$LAYERS jitter=$JITTER seed=$SEED scale01=$SCALE01 stride01=$STRIDE01 scale02=$SCALE02 stride02=$STRIDE02" | tee "$OUT/settings.txt"
+echo "settings: epochs=$EPOCHS batch=$BATCH lr=$LR wd=$WD backbone=$BACKBONE image=$IMAGE_SIZE points=$POINTS d=$D heads=$HEADS layers=$LAYERS jitter=$JITTER uncertainty=$UNCERTAINTY seed=$SEED scale01=$SCALE01 stride01=$STRIDE01 scale02=$SCALE02 stride02=$STRIDE02" | tee "$OUT/settings.txt"
 
 for site in $SITES; do
   case $site in
@@ -103,6 +107,28 @@ done
       jq -r '.report.average | "\(.median_position_m) \(.median_orientation_deg) \(.mean_position_m) \(.mean_orientation_deg)"' "$f" |
         awk -v m="$method" '{ printf "| %s | %.2f m, %.2f° | %.2f m, %.2f° |\n", m, $1, $2, $3, $4 }' 
     done
+    if [[ "$UNCERTAINTY" == 1 ]]; then
+      echo
+      echo "Keeping the most certain predictions (pooled mean / median errors; reduction of the mean vs keeping all):"
+      echo
+      echo "| method | keep | mean | median | mean reduction (pos / ori) |"
+      echo "|---|---|---|---|---|"
+      for method in $METHODS; do
+        f="$OUT/results/$site-$method.json"
+        [[ -f "$f" ]] || continue
+        jq -r '.uncertainty.keep[] | "\(.keep_percent) \(.mean_position_m) \(.mean_orientation_deg) \(.median_position_m) \(.median_orientation_deg) \(.mean_position_reduction_pct) \(.mean_orientation_reduction_pct)"' "$f" |
+          awk -v m="$method" '{ printf "| %s | %d %% | %.2f m, %.2f° | %.2f m, %.2f° | %.1f %% / %.1f %% |\n", m, $1, $2, $3, $4, $5, $6, $7 }'
+      done
+      echo
+      echo "| method | AUSE pos / ori (combined) | ±2σ coverage x / y / θ (raw aleatoric) | ±2σ x / y / θ (calibrated, 2-fold) |"
+      echo "|---|---|---|---|"
+      for method in $METHODS; do
+        f="$OUT/results/$site-$method.json"
+        [[ -f "$f" ]] || continue
+        jq -r '.uncertainty | "\(.ause_by_score.combined.position) \(.ause_by_score.combined.orientation) \(.calibration.check.aleatoric_raw.within_2sigma | map(.*100) | join(" ")) \(.calibration.check.total_calibrated.within_2sigma | map(.*100) | join(" "))"' "$f" |
+          awk -v m="$method" '{ printf "| %s | %.3f / %.3f | %.0f / %.0f / %.0f %% | %.0f / %.0f / %.0f %% |\n", m, $1, $2, $3, $4, $5, $6, $7, $8 }'
+      done
+    fi
   done
 } > "$OUT/summary.md"
 cat "$OUT/summary.md"

@@ -1,7 +1,7 @@
 //! The architecture options shared by `model init` and `train`.
 
 use clap::Args;
-use fusionloc::model::{Backbone, ModelConfig, Norm, Variant};
+use fusionloc::model::{Backbone, ModelConfig, Norm, UncertaintyConfig, Variant};
 
 #[derive(Debug, Args)]
 pub struct ArchArgs {
@@ -30,6 +30,17 @@ pub struct ArchArgs {
     /// centroid counts of Table II (256/128/64) are capped at N/2, N/4, N/8.
     #[arg(long, default_value_t = 1024)]
     pub points: usize,
+    /// Add the uncertainty head (per-sample aleatoric scales + MC-dropout
+    /// epistemic estimate; docs/MODEL.md "Uncertainty").
+    #[arg(long)]
+    pub uncertainty: bool,
+    /// T: MC-dropout passes of the heads per pose (with --uncertainty).
+    #[arg(long, default_value_t = 16)]
+    pub uncertainty_samples: usize,
+    /// Dropout on the heads' last-layer input, in training and the T passes
+    /// (with --uncertainty).
+    #[arg(long, default_value_t = 0.2)]
+    pub uncertainty_dropout: f32,
 }
 
 impl ArchArgs {
@@ -44,6 +55,13 @@ impl ArchArgs {
         cfg.layers = self.layers;
         cfg.preprocess.image_size = self.image_size;
         cfg.set_num_points(self.points);
+        if self.uncertainty {
+            cfg.uncertainty = Some(UncertaintyConfig {
+                samples: self.uncertainty_samples,
+                dropout: self.uncertainty_dropout,
+                seed: 0,
+            });
+        }
         cfg
     }
 }

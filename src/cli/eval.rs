@@ -6,6 +6,8 @@ use fusionloc::data::Dataset;
 use fusionloc::model::Predictor;
 use fusionloc::train::log::{metrics_csv_path, read_records};
 use fusionloc::train::metrics::{EvalReport, SampleError};
+use fusionloc::model::io::with_calibration;
+use fusionloc::train::uncertainty::UncertaintyReport;
 use fusionloc::train::{evaluate_split, plots};
 use std::path::PathBuf;
 
@@ -36,6 +38,10 @@ pub struct EvalArgs {
     /// cpu | cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// With the uncertainty head: do not store the calibration (score
+    /// percentiles, σ scales, coverage) in the model file.
+    #[arg(long)]
+    pub no_calibrate: bool,
 }
 
 fn file_stem(s: &str) -> String {
@@ -64,7 +70,17 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     }
     let errors = evaluate_split(&predictor, &dataset, &a.split, a.batch)?;
     let report = EvalReport::from_samples(&errors)?;
-    let json = serde_json::json!({
+    let uncertainty = if predictor.has_uncertainty() {
+        Some(UncertaintyReport::from_samples(
+            &errors,
+            &cfg.pose_stats,
+            &a.split,
+            &dataset.meta.name,
+        )?)
+    } else {
+        None
+    };
+    let mut json = serde_json::json!({
         "model": a.model.display().to_string(),
         "data": a.data.display().to_string(),
         "split": a.split,
@@ -73,6 +89,9 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         "site_id": cfg.site_id,
         "report": report,
     });
+    if let Some(u) = &uncertainty {
+        json["uncertainty"] = serde_json::to_value(u)?;
+    }
     if let Some(p) = &a.json_out {
         std::fs::write(p, serde_json::to_string_pretty(&json)?)
             .with_context(|| format!("writing {}", p.display()))?;
@@ -93,6 +112,25 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
             a.split
         );
         print!("{}", report.table());
+        if let Some(u) = &uncertainty {
+            println!("\nkeeping the most certain predictions (combined score, all samples pooled):\n");
+            print!("{}", u.table());
+        }
+    }
+    if let (Some(u), false) = (&uncertainty, a.no_calibrate) {
+        if a.split == "train" {
+            tracing::warn!("calibrating on the train split: percentiles and σ scales will be optimistic");
+        }
+        let bytes = std::fs::read(&a.model)
+            .with_context(|| format!("reading {}", a.model.display()))?;
+        let bytes = with_calibration(&bytes, Some(u.calibration.clone()))?;
+        fusionloc::model::io::write_atomic(&a.model, &bytes)?;
+        eprintln!(
+            "stored the calibration ({} samples of split '{}') in {}",
+            u.calibration.samples,
+            a.split,
+            a.model.display()
+        );
     }
     if let Some(dir) = &a.plots {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -110,6 +148,12 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
             let path = dir.join(format!("errors-{}.png", file_stem(&seq.sequence)));
             let title = format!("{} {} {}", cfg.variant, dataset.meta.name, seq.sequence);
             plots::error_map(&of, &title, &path)?;
+            eprintln!("wrote {}", path.display());
+        }
+        if let Some(u) = &uncertainty {
+            let path = dir.join("sparsification.png");
+            let title = format!("{} {} sparsification", cfg.variant, dataset.meta.name);
+            plots::sparsification(u, &title, &path)?;
             eprintln!("wrote {}", path.display());
         }
         let csv = metrics_csv_path(&a.model);

@@ -188,6 +188,31 @@ fn summary(path: &PathBuf, json: bool) -> anyhow::Result<()> {
         cfg.pose_stats.std,
         cfg.site_id.as_deref().unwrap_or("-")
     );
+    if let Some(u) = &cfg.uncertainty {
+        println!(
+            "uncertainty  aleatoric scale head {:?} -> 3, MC dropout {} x {} passes of the last layers",
+            cfg.head_hidden, u.dropout, u.samples
+        );
+        match &cfg.calibration {
+            Some(c) => println!(
+                "calibration  {} samples of '{}' ({}): p50 {:.4} p80 {:.4} p90 {:.4} p95 {:.4}; σ scales {:.3} {:.3} {:.3}; ±2σ x {:.0} % y {:.0} % θ {:.0} %",
+                c.samples,
+                c.split,
+                c.site,
+                c.threshold(50.0),
+                c.threshold(80.0),
+                c.threshold(90.0),
+                c.threshold(95.0),
+                c.sigma_scale[0],
+                c.sigma_scale[1],
+                c.sigma_scale[2],
+                100.0 * c.check.total_calibrated.within_2sigma[0],
+                100.0 * c.check.total_calibrated.within_2sigma[1],
+                100.0 * c.check.total_calibrated.within_2sigma[2]
+            ),
+            None => println!("calibration  none (run `fusionloc eval` on the model)"),
+        }
+    }
     println!("parameters   {params}");
     println!(
         "FLOPs/sample {:.3} G (image {:.3}, scan {:.4}, fusion {:.4}, heads {:.5}; 2 x MACs)",
@@ -240,11 +265,23 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
                 .max((a.y - b.y).abs())
                 .max(fusionloc::sensor::angle_diff(a.theta, b.theta).abs());
         }
+        let uncertain = p.has_uncertainty();
+        if uncertain {
+            p.predict_with_uncertainty(&batch)?; // warm-up
+        }
+        // Pose-only and pose + uncertainty passes alternate, so both see the
+        // same machine load.
         let mut times = Vec::with_capacity(a.iters);
+        let mut times_u = Vec::with_capacity(a.iters);
         for _ in 0..a.iters {
             let t = Instant::now();
             p.predict(&batch)?;
             times.push(t.elapsed().as_secs_f64() * 1e3);
+            if uncertain {
+                let t = Instant::now();
+                p.predict_with_uncertainty(&batch)?;
+                times_u.push(t.elapsed().as_secs_f64() * 1e3);
+            }
         }
         times.sort_by(f64::total_cmp);
         let median = times[times.len() / 2];
@@ -256,9 +293,26 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
             times[0],
             times[times.len() - 1]
         );
-        results.push(serde_json::json!({
+        let mut row = serde_json::json!({
             "batch": b, "ms_per_sample": per, "ms_per_batch": median, "batch_vs_single_max_dev": dev_max
-        }));
+        });
+        if uncertain {
+            times_u.sort_by(f64::total_cmp);
+            let median_u = times_u[times_u.len() / 2];
+            // Min over runs is the least noisy estimate on a shared machine.
+            let overhead = 100.0 * (median_u / median - 1.0);
+            let overhead_min = 100.0 * (times_u[0] / times[0] - 1.0);
+            println!(
+                "           with uncertainty {:8.2} ms/sample ({median_u:.1} ms/batch median, min {:.1}): \
+                 +{overhead:.1} % (median), +{overhead_min:.1} % (min) over the pose-only forward",
+                median_u / b as f64,
+                times_u[0]
+            );
+            row["uncertainty_ms_per_batch"] = serde_json::json!(median_u);
+            row["uncertainty_overhead_pct"] = serde_json::json!(overhead);
+            row["uncertainty_overhead_pct_min"] = serde_json::json!(overhead_min);
+        }
+        results.push(row);
     }
     println!("{}", serde_json::json!({ "bench": results }));
     Ok(())

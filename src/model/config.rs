@@ -3,6 +3,7 @@
 
 use super::error::ModelError;
 use super::preprocess::PreprocessConfig;
+use super::uncertainty::{Calibration, UncertaintyConfig};
 use serde::{Deserialize, Serialize};
 
 /// Largest feature / layer width a config may ask for.
@@ -219,6 +220,13 @@ pub struct ModelConfig {
     /// Training summary written by the trainer.
     #[serde(default)]
     pub training: Option<serde_json::Value>,
+    /// The optional uncertainty head (absent: no head, the file and the
+    /// network are exactly those of a model without one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub uncertainty: Option<UncertaintyConfig>,
+    /// Written by `fusionloc eval` on a model with the uncertainty head.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<Calibration>,
 }
 
 impl ModelConfig {
@@ -241,6 +249,8 @@ impl ModelConfig {
             pose_stats: PoseStats::default(),
             site_id: None,
             training: None,
+            uncertainty: None,
+            calibration: None,
         }
     }
 
@@ -383,6 +393,16 @@ impl ModelConfig {
         }
         if self.head_hidden.contains(&0) {
             return err("head_hidden widths must be positive".into());
+        }
+        if let Some(u) = &self.uncertainty {
+            u.validate()?;
+        }
+        match (&self.calibration, &self.uncertainty) {
+            (Some(_), None) => {
+                return err("calibration is only meaningful with an uncertainty head".into())
+            }
+            (Some(c), Some(_)) => c.validate()?,
+            _ => {}
         }
         let pp = &self.preprocess;
         if self.uses_image() && pp.image_size < 32 {

@@ -162,6 +162,18 @@ pub fn load_model_bytes(
     Ok((cfg, out))
 }
 
+/// A model file's bytes with its config's `calibration` replaced (tensors
+/// unchanged, checked as on load). What `fusionloc eval` writes.
+pub fn with_calibration(
+    bytes: &[u8],
+    calibration: Option<super::uncertainty::Calibration>,
+) -> Result<Vec<u8>, ModelError> {
+    let (mut cfg, tensors) = load_model_bytes(bytes, &Device::Cpu)?;
+    cfg.calibration = calibration;
+    cfg.validate()?;
+    tensors_to_bytes(&tensors.into_iter().collect(), &cfg)
+}
+
 /// [`load_model_bytes`] on a file.
 pub fn load_model_file(
     path: &Path,

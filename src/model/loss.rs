@@ -2,6 +2,14 @@
 //! `L = |p - p^|_1 e^-beta + beta + |q - q^|_1 e^-gamma + gamma`, where
 //! `|.|_1` is torch's `L1Loss` (mean absolute error over batch and both
 //! coordinates), as in AtLoc's `criterion`.
+//!
+//! With the uncertainty head (`PoseOutput::log_scale` present) beta and gamma
+//! become per-sample log-scales `s = (s_x, s_y, s_q)` and the loss is the
+//! matching Laplace negative log-likelihood (constants dropped), averaged over
+//! the batch: `mean_i [ (sum_a |p_ia - p^_ia| e^-s_ia + s_ia) / 2
+//! + r_i e^-s_iq + s_iq ]` with `r_i = mean_c |q_ic - q^_ic|`. With every
+//! `s_x = s_y = beta`, `s_q = gamma` it is the loss above. `loss.beta` and
+//! `loss.gamma` are then unused (kept so every file has the same tensors).
 
 use super::net::PoseOutput;
 use candle_core::{Result, Tensor};
@@ -46,8 +54,24 @@ impl PoseLoss {
         target_p_norm: &Tensor,
         target_q: &Tensor,
     ) -> Result<LossParts> {
-        let lp = (&out.position - target_p_norm)?.abs()?.mean_all()?;
-        let lq = (&out.orientation - target_q)?.abs()?.mean_all()?;
+        let dp = (&out.position - target_p_norm)?.abs()?;
+        let dq = (&out.orientation - target_q)?.abs()?;
+        let lp = dp.mean_all()?;
+        let lq = dq.mean_all()?;
+        if let Some(s) = &out.log_scale {
+            // (B, 2) position log-scales, (B,) orientation log-scale.
+            let sp = s.narrow(1, 0, 2)?;
+            let sq = s.narrow(1, 2, 1)?.squeeze(1)?;
+            let rq = dq.mean(1)?;
+            let pos = ((dp * sp.neg()?.exp()?)? + &sp)?.mean(1)?;
+            let ori = ((rq * sq.neg()?.exp()?)? + &sq)?;
+            let total = (pos + ori)?.mean_all()?;
+            return Ok(LossParts {
+                total,
+                position: lp,
+                orientation: lq,
+            });
+        }
         let beta = self.beta.reshape(())?;
         let gamma = self.gamma.reshape(())?;
         let total =

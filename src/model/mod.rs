@@ -17,6 +17,7 @@ pub mod preprocess;
 pub mod scan;
 pub mod set_abstraction;
 pub mod spec;
+pub mod uncertainty;
 pub mod validate;
 
 pub use config::{Backbone, ModelConfig, Norm, PoseStats, SaConfig, Variant};
@@ -26,10 +27,11 @@ pub use io::{
     read_config, save_model,
 };
 pub use loss::{LossParts, PoseLoss};
-pub use net::{count_macs, MacCount, PoseNet, PoseOutput};
-pub use predictor::Predictor;
+pub use net::{count_macs, MacCount, PoseNet, PoseOutput, UncertainOutput};
+pub use predictor::{Prediction, Predictor};
 pub use spec::{
     build_model, expected_tensors, init_varmap, named_trainable_vars, parameter_count,
     trainable_vars,
 };
+pub use uncertainty::{Calibration, PoseUncertainty, UncertaintyConfig};
 pub use validate::validate_model_bytes;

@@ -8,7 +8,7 @@ use super::backbone::{backbone_macs, ResNet};
 use super::config::{ModelConfig, Variant};
 use super::fast::FusedResNet;
 use super::fusion::FusionBlock;
-use super::heads::{Branch, PoseHeads};
+use super::heads::{Branch, PoseHeads, LOG_SCALE_OFFSETS};
 use super::layers::{dropout, linear};
 use super::scan::ScanBranch;
 use candle_core::{Result, Tensor, D};
@@ -23,6 +23,50 @@ pub const BACKBONE_PREFIX: &str = "image.backbone.";
 pub struct PoseOutput {
     pub position: Tensor,
     pub orientation: Tensor,
+    /// With the uncertainty head: `(B, 3)` Laplace log-scales
+    /// `(s_x, s_y, s_q)` of the normalised position residuals and of the
+    /// per-sample mean `|q - q^|` (see [`super::loss`]).
+    pub log_scale: Option<Tensor>,
+}
+
+/// [`PoseNet::forward_uncertain`]: the deterministic output (with
+/// `log_scale`) and the T MC-dropout passes of the heads.
+#[derive(Debug, Clone)]
+pub struct UncertainOutput {
+    pub output: PoseOutput,
+    /// `(T, B, 2)` normalised positions of the T passes.
+    pub mc_position: Tensor,
+    /// `(T, B, 2)` `(cos, sin)` of the T passes.
+    pub mc_orientation: Tensor,
+}
+
+/// The T fixed serving masks (already scaled by `1 / (1 - p)`), `(T, H)`
+/// for the last-layer input of the position and orientation branches.
+#[derive(Debug, Clone)]
+struct McMasks {
+    position: Tensor,
+    orientation: Tensor,
+}
+
+/// How the heads' last-layer inputs are dropped out.
+enum HiddenDrop<'a> {
+    Off,
+    Candle(f32),
+    Rng(f32, &'a mut dyn rand::RngCore),
+}
+
+fn rng_mask(
+    rng: &mut dyn rand::RngCore,
+    p: f32,
+    shape: (usize, usize),
+    dev: &candle_core::Device,
+) -> Result<Tensor> {
+    use rand::Rng;
+    let keep = 1.0 / (1.0 - p);
+    let mask: Vec<f32> = (0..shape.0 * shape.1)
+        .map(|_| if rng.random::<f32>() < p { 0.0 } else { keep })
+        .collect();
+    Tensor::from_vec(mask, shape, dev)
 }
 
 /// AtLoc's image feature extractor: ResNet -> GAP -> Linear(C, d_img) ->
@@ -68,6 +112,7 @@ pub struct PoseNet {
     scan: Option<ScanBranch>,
     fusion: Vec<FusionBlock>,
     heads: PoseHeads,
+    mc: Option<McMasks>,
 }
 
 impl PoseNet {
@@ -103,13 +148,37 @@ impl PoseNet {
                 )?);
             }
         }
+        let heads = PoseHeads::new(
+            d,
+            &cfg.head_hidden,
+            cfg.uncertainty.is_some(),
+            vb.pp("heads"),
+        )?;
+        let mc = match &cfg.uncertainty {
+            Some(u) => {
+                use rand::SeedableRng;
+                let h = cfg.head_hidden.last().copied().unwrap_or(d);
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(u.seed);
+                Some(McMasks {
+                    position: rng_mask(&mut rng, u.dropout, (u.samples, h), vb.device())?,
+                    orientation: rng_mask(&mut rng, u.dropout, (u.samples, h), vb.device())?,
+                })
+            }
+            None => None,
+        };
         Ok(Self {
             cfg: cfg.clone(),
             image,
             scan,
             fusion,
-            heads: PoseHeads::new(d, &cfg.head_hidden, vb.pp("heads"))?,
+            heads,
+            mc,
         })
+    }
+
+    /// Whether the network has the uncertainty head.
+    pub fn has_uncertainty(&self) -> bool {
+        self.heads.scale.is_some()
     }
 
     pub fn config(&self) -> &ModelConfig {
@@ -155,7 +224,56 @@ impl PoseNet {
     ) -> Result<PoseOutput> {
         let f = self.features(images, points, train)?;
         let f = dropout(&f, self.cfg.effective_dropout(), train)?;
-        self.heads_of(&f)
+        let drop = match (&self.cfg.uncertainty, train) {
+            (Some(u), true) => HiddenDrop::Candle(u.dropout),
+            _ => HiddenDrop::Off,
+        };
+        self.heads_of(&f, drop, true)
+    }
+
+    /// Eval mode, pose only: like [`PoseNet::forward`] with `train = false`
+    /// but without the uncertainty head's branch (`log_scale` is `None`).
+    pub fn forward_pose(&self, images: Option<&Tensor>, points: Option<&Tensor>) -> Result<PoseOutput> {
+        let f = self.features(images, points, false)?;
+        self.heads_of(&f, HiddenDrop::Off, false)
+    }
+
+    /// Eval mode with the uncertainty head: one backbone + fusion pass, the
+    /// deterministic heads (no dropout, with `log_scale`), and the T passes
+    /// of the position and orientation branches' last layer under the fixed
+    /// MC-dropout masks. An error for a network without the head.
+    pub fn forward_uncertain(
+        &self,
+        images: Option<&Tensor>,
+        points: Option<&Tensor>,
+    ) -> Result<UncertainOutput> {
+        let Some(mc) = &self.mc else {
+            candle_core::bail!("this model has no uncertainty head");
+        };
+        let f = self.features(images, points, false)?;
+        let b = f.dim(0)?;
+        let passes = |branch: &Branch, masks: &Tensor| -> Result<(Tensor, Tensor)> {
+            let h = branch.hidden(&f)?;
+            let (t, hd) = masks.dims2()?;
+            // (T, B, H): every pass's mask on every sample, as one matmul.
+            let hm = h
+                .unsqueeze(0)?
+                .broadcast_mul(&masks.unsqueeze(1)?)?
+                .reshape((t * b, hd))?;
+            let mc = branch.last(&hm)?.reshape((t, b, 2))?;
+            Ok((branch.last(&h)?, mc))
+        };
+        let (position, mc_position) = passes(&self.heads.position, &mc.position)?;
+        let (orientation, mc_orientation) = passes(&self.heads.orientation, &mc.orientation)?;
+        Ok(UncertainOutput {
+            output: PoseOutput {
+                position,
+                orientation,
+                log_scale: self.log_scale_of(&f)?,
+            },
+            mc_position,
+            mc_orientation,
+        })
     }
 
     /// Train-mode forward whose dropout mask is drawn from `rng` (on the
@@ -168,27 +286,56 @@ impl PoseNet {
         points: Option<&Tensor>,
         rng: &mut dyn rand::RngCore,
     ) -> Result<PoseOutput> {
-        use rand::Rng;
         let f = self.features(images, points, true)?;
         let p = self.cfg.effective_dropout();
         let f = if p > 0.0 {
             let (b, d) = f.dims2()?;
-            let keep = 1.0 / (1.0 - p);
-            let mask: Vec<f32> = (0..b * d)
-                .map(|_| if rng.random::<f32>() < p { 0.0 } else { keep })
-                .collect();
-            f.mul(&Tensor::from_vec(mask, (b, d), f.device())?)?
+            f.mul(&rng_mask(rng, p, (b, d), f.device())?)?
         } else {
             f
         };
-        self.heads_of(&f)
+        let drop = match &self.cfg.uncertainty {
+            Some(u) => HiddenDrop::Rng(u.dropout, rng),
+            None => HiddenDrop::Off,
+        };
+        self.heads_of(&f, drop, true)
     }
 
-    fn heads_of(&self, f: &Tensor) -> Result<PoseOutput> {
+    fn heads_of(&self, f: &Tensor, mut drop: HiddenDrop, with_scale: bool) -> Result<PoseOutput> {
+        let mut branch = |b: &Branch| -> Result<Tensor> {
+            let h = b.hidden(f)?;
+            let h = match &mut drop {
+                HiddenDrop::Off => h,
+                HiddenDrop::Candle(p) => dropout(&h, *p, true)?,
+                HiddenDrop::Rng(p, rng) => {
+                    let m = rng_mask(&mut **rng, *p, h.dims2()?, h.device())?;
+                    h.mul(&m)?
+                }
+            };
+            b.last(&h)
+        };
+        let position = branch(&self.heads.position)?;
+        let orientation = branch(&self.heads.orientation)?;
         Ok(PoseOutput {
-            position: self.heads.position.forward(f)?,
-            orientation: self.heads.orientation.forward(f)?,
+            position,
+            orientation,
+            log_scale: if with_scale {
+                self.log_scale_of(f)?
+            } else {
+                None
+            },
         })
+    }
+
+    /// `(B, 3)` log-scales from the scale branch plus [`LOG_SCALE_OFFSETS`].
+    fn log_scale_of(&self, f: &Tensor) -> Result<Option<Tensor>> {
+        match &self.heads.scale {
+            Some(b) => {
+                let off = Tensor::new(&LOG_SCALE_OFFSETS, f.device())?.unsqueeze(0)?;
+                Ok(Some(b.forward(f)?.broadcast_add(&off)?))
+            }
+            None => Ok(None),
+        }
     }
 
     /// The feature entering the heads, `(B, feature_dim)`.
@@ -297,5 +444,10 @@ pub fn count_macs(cfg: &ModelConfig) -> MacCount {
         m.fusion = cfg.layers as u64 * SelfAttention::macs(d, cfg.heads);
     }
     m.heads = 2 * Branch::macs(d, &cfg.head_hidden);
+    if let Some(u) = &cfg.uncertainty {
+        // The scale branch, plus T extra passes of the two last layers.
+        let h = cfg.head_hidden.last().copied().unwrap_or(d) as u64;
+        m.heads += Branch::macs_out(d, &cfg.head_hidden, 3) + 2 * u.samples as u64 * h * 2;
+    }
     m
 }

@@ -3,7 +3,8 @@
 use super::config::ModelConfig;
 use super::error::ModelError;
 use super::io::load_model_bytes;
-use super::net::PoseNet;
+use super::net::{PoseNet, UncertainOutput};
+use super::uncertainty::{combined_score, scale_cov, PoseUncertainty};
 use super::preprocess::PreparedSample;
 use crate::sensor::{wrap_angle, Pose2};
 use candle_core::{DType, Device, Tensor};
@@ -171,32 +172,189 @@ impl Predictor {
             for i in 0..batch.len() {
                 let img = images.as_ref().map(|t| t.narrow(0, i, 1)).transpose()?;
                 let pts = points.as_ref().map(|t| t.narrow(0, i, 1)).transpose()?;
-                let out = self.net.forward(img.as_ref(), pts.as_ref(), false)?;
+                let out = self.net.forward_pose(img.as_ref(), pts.as_ref())?;
                 p.extend(out.position.to_dtype(DType::F32)?.to_vec2::<f32>()?);
                 q.extend(out.orientation.to_dtype(DType::F32)?.to_vec2::<f32>()?);
             }
         } else {
-            let out = self.net.forward(images.as_ref(), points.as_ref(), false)?;
+            let out = self.net.forward_pose(images.as_ref(), points.as_ref())?;
             p = out.position.to_dtype(DType::F32)?.to_vec2::<f32>()?;
             q = out.orientation.to_dtype(DType::F32)?.to_vec2::<f32>()?;
         }
-        let st = &self.cfg.pose_stats;
         p.iter()
             .zip(q.iter())
             .enumerate()
             .map(|(i, (p, q))| {
                 if p.iter().chain(q.iter()).any(|v| !v.is_finite()) {
-                    return Err(ModelError::Input(format!(
-                        "sample {i}: the network produced a non-finite pose (non-finite input or weights?)"
-                    )));
+                    return Err(non_finite(i));
                 }
-                let x = p[0] as f64 * st.std[0] as f64 + st.mean[0] as f64;
-                let y = p[1] as f64 * st.std[1] as f64 + st.mean[1] as f64;
-                let theta = wrap_angle((q[1] as f64).atan2(q[0] as f64));
-                Ok(Pose2::new(x, y, theta))
+                Ok(self.pose_of(p, q))
             })
             .collect()
     }
+
+    fn pose_of(&self, p: &[f32], q: &[f32]) -> Pose2 {
+        let st = &self.cfg.pose_stats;
+        let x = p[0] as f64 * st.std[0] as f64 + st.mean[0] as f64;
+        let y = p[1] as f64 * st.std[1] as f64 + st.mean[1] as f64;
+        let theta = wrap_angle((q[1] as f64).atan2(q[0] as f64));
+        Pose2::new(x, y, theta)
+    }
+
+    /// Whether the model has the uncertainty head.
+    pub fn has_uncertainty(&self) -> bool {
+        self.net.has_uncertainty()
+    }
+
+    /// Like [`Predictor::predict`], plus each pose's uncertainty when the
+    /// model has the head (`None` otherwise, at the cost of `predict`). The
+    /// poses equal `predict`'s bit for bit; batches are again bit-identical
+    /// to single calls on the CPU.
+    pub fn predict_with_uncertainty(
+        &self,
+        batch: &[PreparedSample],
+    ) -> Result<Vec<Prediction>, ModelError> {
+        if !self.net.has_uncertainty() {
+            return Ok(self
+                .predict(batch)?
+                .into_iter()
+                .map(|pose| Prediction {
+                    pose,
+                    uncertainty: None,
+                })
+                .collect());
+        }
+        if batch.is_empty() {
+            return Ok(Vec::new());
+        }
+        let (images, points) = self.batch_tensors(batch)?;
+        let mut raw: Vec<RawUncertain> = Vec::with_capacity(batch.len());
+        let host = |o: &UncertainOutput| -> Result<Vec<RawUncertain>, ModelError> {
+            let p = o.output.position.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+            let q = o.output.orientation.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+            let s = match &o.output.log_scale {
+                Some(s) => s.to_dtype(DType::F32)?.to_vec2::<f32>()?,
+                None => return Err(ModelError::Input("no log-scales".into())),
+            };
+            let mp = o.mc_position.to_dtype(DType::F32)?.to_vec3::<f32>()?;
+            let mq = o.mc_orientation.to_dtype(DType::F32)?.to_vec3::<f32>()?;
+            Ok((0..p.len())
+                .map(|i| RawUncertain {
+                    p: [p[i][0], p[i][1]],
+                    q: [q[i][0], q[i][1]],
+                    s: [s[i][0], s[i][1], s[i][2]],
+                    mc_p: mp.iter().map(|t| [t[i][0], t[i][1]]).collect(),
+                    mc_q: mq.iter().map(|t| [t[i][0], t[i][1]]).collect(),
+                })
+                .collect())
+        };
+        if self.device.is_cpu() {
+            // One sample at a time, as `predict` (bit-identical batches).
+            for i in 0..batch.len() {
+                let img = images.as_ref().map(|t| t.narrow(0, i, 1)).transpose()?;
+                let pts = points.as_ref().map(|t| t.narrow(0, i, 1)).transpose()?;
+                raw.extend(host(&self.net.forward_uncertain(img.as_ref(), pts.as_ref())?)?);
+            }
+        } else {
+            raw = host(&self.net.forward_uncertain(images.as_ref(), points.as_ref())?)?;
+        }
+        raw.iter()
+            .enumerate()
+            .map(|(i, r)| self.uncertain_of(i, r))
+            .collect()
+    }
+
+    fn uncertain_of(&self, i: usize, r: &RawUncertain) -> Result<Prediction, ModelError> {
+        let finite = r
+            .p
+            .iter()
+            .chain(&r.q)
+            .chain(&r.s)
+            .chain(r.mc_p.iter().flatten())
+            .chain(r.mc_q.iter().flatten())
+            .all(|v| v.is_finite());
+        if !finite {
+            return Err(non_finite(i));
+        }
+        let pose = self.pose_of(&r.p, &r.q);
+        let st = &self.cfg.pose_stats;
+        // Laplace scales b; sigma = sqrt(2) b. Positions: normalised units times
+        // the pose std. Heading: the loss scales r = (|dcos| + |dsin|) / 2,
+        // which is |dtheta| (|cos| + |sin|) / 2 to first order.
+        let b = |k: usize| (r.s[k] as f64).clamp(-30.0, 30.0).exp();
+        let kappa = pose.theta.cos().abs() + pose.theta.sin().abs();
+        let sqrt2 = std::f64::consts::SQRT_2;
+        let aleatoric_std = [
+            sqrt2 * b(0) * st.std[0] as f64,
+            sqrt2 * b(1) * st.std[1] as f64,
+            sqrt2 * 2.0 * b(2) / kappa,
+        ];
+        // MC passes in the map frame, headings unwrapped around the pose.
+        let t = r.mc_p.len();
+        let vals: Vec<[f64; 3]> = (0..t)
+            .map(|k| {
+                let pk = self.pose_of(&r.mc_p[k], &r.mc_q[k]);
+                [pk.x, pk.y, wrap_angle(pk.theta - pose.theta)]
+            })
+            .collect();
+        let mut mean = [0.0; 3];
+        for v in &vals {
+            for a in 0..3 {
+                mean[a] += v[a] / t as f64;
+            }
+        }
+        let mut epistemic_cov = [[0.0; 3]; 3];
+        let denom = (t.max(2) - 1) as f64;
+        for v in &vals {
+            for a in 0..3 {
+                for c in 0..3 {
+                    epistemic_cov[a][c] += (v[a] - mean[a]) * (v[c] - mean[c]) / denom;
+                }
+            }
+        }
+        let mut raw_cov = epistemic_cov;
+        for a in 0..3 {
+            raw_cov[a][a] += aleatoric_std[a] * aleatoric_std[a];
+        }
+        let score = combined_score(&raw_cov, st.std);
+        let (covariance, percentile) = match &self.cfg.calibration {
+            Some(c) => (scale_cov(&raw_cov, c.sigma_scale), Some(c.percentile_of(score))),
+            None => (raw_cov, None),
+        };
+        Ok(Prediction {
+            pose,
+            uncertainty: Some(PoseUncertainty {
+                aleatoric_std,
+                epistemic_cov,
+                raw_cov,
+                covariance,
+                score,
+                percentile,
+            }),
+        })
+    }
+}
+
+/// A pose and, for a model with the uncertainty head, its uncertainty.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Prediction {
+    pub pose: Pose2,
+    pub uncertainty: Option<PoseUncertainty>,
+}
+
+/// Host copies of one sample's uncertain forward.
+struct RawUncertain {
+    p: [f32; 2],
+    q: [f32; 2],
+    s: [f32; 3],
+    mc_p: Vec<[f32; 2]>,
+    mc_q: Vec<[f32; 2]>,
+}
+
+fn non_finite(i: usize) -> ModelError {
+    ModelError::Input(format!(
+        "sample {i}: the network produced a non-finite pose (non-finite input or weights?)"
+    ))
 }
 
 /// A deterministic synthetic input for benchmarks and smoke tests: a fixed

@@ -27,5 +27,12 @@ pub fn validate_model_bytes(bytes: &[u8], device: &Device) -> Result<Predictor, 
             )));
         }
     }
+    if predictor.has_uncertainty() {
+        predictor.predict_with_uncertainty(&batch).map_err(|e| {
+            ModelError::Format(format!(
+                "dummy forward pass of the uncertainty head fails: {e}"
+            ))
+        })?;
+    }
     Ok(predictor)
 }

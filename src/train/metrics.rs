@@ -18,6 +18,9 @@ pub struct SampleError {
     pub position_m: f64,
     /// Absolute heading error, degrees in [0, 180].
     pub orientation_deg: f64,
+    /// The prediction's uncertainty (models with the uncertainty head).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub uncertainty: Option<crate::model::PoseUncertainty>,
 }
 
 impl SampleError {
@@ -29,7 +32,17 @@ impl SampleError {
             predicted,
             position_m: truth.position_error(&predicted),
             orientation_deg: truth.orientation_error_deg(&predicted),
+            uncertainty: None,
         }
+    }
+
+    /// The signed errors `(x^ - x, y^ - y, wrap(theta^ - theta))`, metres and radians.
+    pub fn axis_errors(&self) -> [f64; 3] {
+        [
+            self.predicted.x - self.truth.x,
+            self.predicted.y - self.truth.y,
+            crate::sensor::wrap_angle(self.predicted.theta - self.truth.theta),
+        ]
     }
 }
 

@@ -12,6 +12,7 @@ pub mod metrics;
 pub mod optim;
 pub mod plots;
 pub mod trainer;
+pub mod uncertainty;
 
 pub use trainer::{
     evaluate_samples, evaluate_split, pose_stats, prepare_sample, train, train_until, TrainConfig,

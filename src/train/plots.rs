@@ -386,6 +386,46 @@ pub fn error_map(samples: &[SampleError], title: &str, path: &Path) -> Result<()
     cv.save(path)
 }
 
+/// Writes the sparsification plot of `fusionloc eval` on a model with the
+/// uncertainty head: for position and orientation, the mean error of the
+/// kept predictions (normalised by the mean over all) against the percentage
+/// removed, least certain first (blue) and largest error first (the oracle,
+/// red); AUSE is the area between them.
+pub fn sparsification(
+    report: &super::uncertainty::UncertaintyReport,
+    title: &str,
+    path: &Path,
+) -> Result<(), TrainError> {
+    let (w, h) = (1200i64, 520i64);
+    let mut cv = Canvas::new(w as u32, h as u32);
+    cv.text_centered(w / 2, 10, title, 2, BLACK);
+    let pw = w / 2;
+    for (i, (name, c)) in [("POSITION", &report.position), ("ORIENTATION", &report.orientation)]
+        .iter()
+        .enumerate()
+    {
+        let pts = |v: &[f64]| -> Vec<(f64, f64)> {
+            c.removed
+                .iter()
+                .zip(v)
+                .map(|(r, e)| (100.0 * r, *e))
+                .collect()
+        };
+        curve_panel(
+            &mut cv,
+            (i as i64 * pw, 36, pw, h - 36),
+            &format!("{name} (AUSE {:.3})", c.ause),
+            &[
+                ("BY SCORE", BLUE, pts(&c.by_score)),
+                ("ORACLE", RED, pts(&c.oracle)),
+            ],
+            (0.0, 100.0 * c.removed.last().copied().unwrap_or(0.0)),
+            "PERCENT REMOVED",
+        );
+    }
+    cv.save(path)
+}
+
 /// A named, coloured series of (epoch, value) points.
 type Series<'a> = (&'a str, Rgb<u8>, Vec<(f64, f64)>);
 
@@ -396,6 +436,7 @@ fn curve_panel(
     title: &str,
     series: &[Series<'_>],
     x_range: (f64, f64),
+    x_label: &str,
 ) {
     let (left, top, right, bottom) = (64i64, 40i64, 20i64, 56i64);
     let (ax, ay, aw, ah) = (px + left, py + top, pw - left - right, ph - top - bottom);
@@ -450,7 +491,7 @@ fn curve_panel(
         cv.rect(x, ay + ah, 1, 6, BLACK);
         cv.text_centered(x, ay + ah + 10, &tick_label(t, xs.max(1.0)), 1, BLACK);
     }
-    cv.text_centered(ax + aw / 2, ay + ah + 26, "EPOCH", 1, BLACK);
+    cv.text_centered(ax + aw / 2, ay + ah + 26, x_label, 1, BLACK);
     for (i, (name, c, pts)) in series.iter().enumerate() {
         let pts: Vec<(f64, f64)> = pts.iter().filter(|p| p.1.is_finite()).copied().collect();
         for w in pts.windows(2) {
@@ -494,6 +535,7 @@ pub fn error_curves(records: &[EpochRecord], title: &str, path: &Path) -> Result
         "TRAINING LOSS",
         &[("LOSS", BLACK, loss)],
         x_range,
+        "EPOCH",
     );
     curve_panel(
         &mut cv,
@@ -504,6 +546,7 @@ pub fn error_curves(records: &[EpochRecord], title: &str, path: &Path) -> Result
             ("MEAN", RED, ev(|r| r.eval.map(|e| e.mean_position_m))),
         ],
         x_range,
+        "EPOCH",
     );
     curve_panel(
         &mut cv,
@@ -518,6 +561,7 @@ pub fn error_curves(records: &[EpochRecord], title: &str, path: &Path) -> Result
             ("MEAN", RED, ev(|r| r.eval.map(|e| e.mean_orientation_deg))),
         ],
         x_range,
+        "EPOCH",
     );
     cv.save(path)
 }

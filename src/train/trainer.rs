@@ -183,9 +183,11 @@ pub fn evaluate_samples(
             .par_iter()
             .map(|s| prepare_sample(predictor.config(), s))
             .collect::<Result<_, _>>()?;
-        let poses = predictor.predict(&prepared)?;
-        for (s, p) in chunk.iter().zip(poses) {
-            out.push(SampleError::new(&s.seq, &s.stamp_ns.to_string(), s.pose, p));
+        let preds = predictor.predict_with_uncertainty(&prepared)?;
+        for (s, p) in chunk.iter().zip(preds) {
+            let mut e = SampleError::new(&s.seq, &s.stamp_ns.to_string(), s.pose, p.pose);
+            e.uncertainty = p.uncertainty;
+            out.push(e);
         }
     }
     Ok(out)
@@ -336,16 +338,23 @@ fn same_architecture(a: &ModelConfig, b: &ModelConfig) -> Result<(), String> {
         let mut c = c.clone();
         c.training = None;
         c.site_id = None;
+        c.calibration = None;
         serde_json::to_value(c).unwrap_or_default()
     };
     let (va, vb) = (strip(a), strip(b));
     if let (Some(ma), Some(mb)) = (va.as_object(), vb.as_object()) {
-        for (k, x) in ma {
-            if mb.get(k) != Some(x) {
+        // Both ways: optional settings (the uncertainty head) are absent from
+        // one side's JSON when off.
+        for k in ma.keys().chain(mb.keys()) {
+            let (x, y) = (ma.get(k), mb.get(k));
+            if x != y {
+                let show = |v: Option<&serde_json::Value>| {
+                    v.map(|v| v.to_string()).unwrap_or_else(|| "none".into())
+                };
                 return Err(format!(
                     "model setting `{k}` differs: checkpoint {}, now {}",
-                    mb.get(k).map(|v| v.to_string()).unwrap_or_default(),
-                    x
+                    show(y),
+                    show(x)
                 ));
             }
         }
@@ -441,6 +450,7 @@ pub fn train(
     cfg.pose_stats = pose_stats(&train_samples.iter().map(|s| s.pose).collect::<Vec<_>>());
     cfg.site_id = Some(site_id.clone());
     cfg.training = None;
+    cfg.calibration = None;
     cfg.validate()?;
 
     let csv = metrics_csv_path(&run.out);

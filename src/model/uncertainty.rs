@@ -1,0 +1,286 @@
+//! The optional uncertainty head (see docs/MODEL.md, "Uncertainty"):
+//! configuration, the per-pose result, the combined score and the
+//! calibration that `fusionloc eval` stores in the model file.
+//!
+//! - **Aleatoric**: a third head branch (`heads.scale.*`) predicts per-sample
+//!   Laplace log-scales `s = (s_x, s_y, s_q)`; the loss is the matching
+//!   negative log-likelihood `|r| e^-s + s` per term (the paper's beta/gamma
+//!   weighting, one value per sample instead of one per model).
+//! - **Epistemic**: MC dropout on the input of the last linear layer of the
+//!   position and orientation branches, `samples` fixed masks (drawn once
+//!   from `seed`), evaluated over one backbone + fusion pass.
+//!
+//! Covariances are of `(x, y, theta)` in the site's map frame: metres²,
+//! metre·radians, radians².
+
+use super::error::ModelError;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// Percentiles named in [`Calibration::percentiles`].
+pub const NAMED_PERCENTILES: [u32; 5] = [50, 70, 80, 90, 95];
+
+fn default_samples() -> usize {
+    16
+}
+
+fn default_mc_dropout() -> f32 {
+    0.2
+}
+
+/// Configuration of the uncertainty head (part of [`super::ModelConfig`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct UncertaintyConfig {
+    /// T: MC-dropout passes of the heads per pose (2..=64).
+    #[serde(default = "default_samples")]
+    pub samples: usize,
+    /// Dropout probability on the input of the heads' last linear layer, in
+    /// training and in the T passes.
+    #[serde(default = "default_mc_dropout")]
+    pub dropout: f32,
+    /// Seed of the T fixed serving masks (deterministic answers).
+    #[serde(default)]
+    pub seed: u64,
+}
+
+impl Default for UncertaintyConfig {
+    fn default() -> Self {
+        Self {
+            samples: default_samples(),
+            dropout: default_mc_dropout(),
+            seed: 0,
+        }
+    }
+}
+
+impl UncertaintyConfig {
+    pub fn validate(&self) -> Result<(), ModelError> {
+        if !(2..=64).contains(&self.samples) {
+            return Err(ModelError::Config(format!(
+                "uncertainty.samples = {} must be in 2..=64",
+                self.samples
+            )));
+        }
+        if !(self.dropout > 0.0 && self.dropout < 1.0) {
+            return Err(ModelError::Config(format!(
+                "uncertainty.dropout = {} must be in (0, 1)",
+                self.dropout
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Fraction of errors inside the predicted ±1σ and ±2σ bounds, per axis
+/// `(x, y, theta)`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Coverage {
+    pub within_1sigma: [f64; 3],
+    pub within_2sigma: [f64; 3],
+}
+
+/// The calibration check stored with a [`Calibration`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationCheck {
+    /// Aleatoric σ alone, as the network predicts it (no scaling).
+    pub aleatoric_raw: Coverage,
+    /// Aleatoric + epistemic σ, no scaling.
+    pub total_raw: Coverage,
+    /// Aleatoric + epistemic σ scaled by [`Calibration::sigma_scale`], where
+    /// each half of the set is checked with the scale fitted on the other
+    /// half (2-fold cross-fitting, so the number is not fitted to itself).
+    pub total_calibrated: Coverage,
+}
+
+/// What `fusionloc eval` learns about a model's uncertainty on a split, and
+/// what a server needs to turn a score into a percentile.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Calibration {
+    /// Dataset split (and site) the calibration set came from.
+    pub split: String,
+    pub site: String,
+    pub samples: usize,
+    /// The 0th, 1st, ..., 100th percentile of the combined score over the
+    /// calibration set (101 non-decreasing values).
+    pub score_quantiles: Vec<f64>,
+    /// The 50/70/80/90/95th percentiles, for reading (from `score_quantiles`).
+    pub percentiles: BTreeMap<String, f64>,
+    /// Per-axis factor on σ (x, y, theta) that makes the predicted total σ
+    /// match the calibration errors (Laplace maximum likelihood); served
+    /// covariances are `D Σ D` with `D = diag(sigma_scale)`.
+    pub sigma_scale: [f64; 3],
+    pub check: CalibrationCheck,
+}
+
+impl Calibration {
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let bad = |m: &str| Err(ModelError::Config(format!("calibration: {m}")));
+        if self.score_quantiles.len() != 101 {
+            return bad("score_quantiles must hold 101 values (percentiles 0..=100)");
+        }
+        if self.score_quantiles.iter().any(|v| !v.is_finite() || *v < 0.0)
+            || self.score_quantiles.windows(2).any(|w| w[1] < w[0])
+        {
+            return bad("score_quantiles must be finite, non-negative and non-decreasing");
+        }
+        if self.sigma_scale.iter().any(|k| !(k.is_finite() && *k > 0.0)) {
+            return bad("sigma_scale must be positive");
+        }
+        Ok(())
+    }
+
+    /// The score at percentile `p` (0..=100) of the calibration set, linear
+    /// between the stored whole percentiles.
+    pub fn threshold(&self, p: f64) -> f64 {
+        let q = &self.score_quantiles;
+        let p = p.clamp(0.0, 100.0);
+        let i = (p.floor() as usize).min(99);
+        let f = p - i as f64;
+        q[i] + f * (q[i + 1] - q[i])
+    }
+
+    /// Where `score` falls among the calibration set, 0..=100 (the inverse
+    /// of [`Calibration::threshold`]; the largest percentile on ties).
+    pub fn percentile_of(&self, score: f64) -> f64 {
+        let q = &self.score_quantiles;
+        if !score.is_finite() || score >= q[100] {
+            return 100.0;
+        }
+        if score < q[0] {
+            return 0.0;
+        }
+        // Last i with q[i] <= score (< q[100]), so i <= 99 and q[i+1] > score.
+        let i = q.partition_point(|v| *v <= score) - 1;
+        let (lo, hi) = (q[i], q[i + 1]);
+        let f = if hi > lo { (score - lo) / (hi - lo) } else { 0.0 };
+        (i as f64 + f).min(100.0)
+    }
+
+    /// Builds the quantile table from calibration-set scores.
+    pub fn quantiles_of(scores: &[f64]) -> Vec<f64> {
+        let mut v: Vec<f64> = scores.iter().copied().filter(|s| s.is_finite()).collect();
+        v.sort_by(f64::total_cmp);
+        (0..=100)
+            .map(|p| quantile_sorted(&v, p as f64 / 100.0))
+            .collect()
+    }
+}
+
+/// Linear-interpolated quantile (numpy's default) of sorted values; 0 when empty.
+pub fn quantile_sorted(v: &[f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let pos = q.clamp(0.0, 1.0) * (v.len() - 1) as f64;
+    let i = pos.floor() as usize;
+    let j = (i + 1).min(v.len() - 1);
+    v[i] + (pos - i as f64) * (v[j] - v[i])
+}
+
+/// The uncertainty of one predicted pose.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PoseUncertainty {
+    /// Aleatoric standard deviations (σx m, σy m, σθ rad) of the Laplace
+    /// scales the head predicts (σ = √2 b), unscaled.
+    pub aleatoric_std: [f64; 3],
+    /// Epistemic covariance: sample covariance of the T MC-dropout poses
+    /// around their mean (θ unwrapped around the deterministic pose).
+    pub epistemic_cov: [[f64; 3]; 3],
+    /// `diag(aleatoric²) + epistemic_cov`, unscaled.
+    pub raw_cov: [[f64; 3]; 3],
+    /// What a robot gets: `raw_cov` with the calibration's σ scales applied
+    /// (equal to `raw_cov` for an uncalibrated model). Symmetric PSD.
+    pub covariance: [[f64; 3]; 3],
+    /// Combined score (dimensionless, larger = less certain), see [`combined_score`].
+    pub score: f64,
+    /// The score's percentile among the calibration set (None: uncalibrated).
+    pub percentile: Option<f64>,
+}
+
+/// The combined score of an (unscaled) covariance: position σ relative to
+/// the site's extent (`pose_std`, the training set's per-axis position
+/// std) plus the heading σ in radians,
+/// `sqrt(Σxx/sx² + Σyy/sy²) + sqrt(Σθθ)`.
+pub fn combined_score(cov: &[[f64; 3]; 3], pose_std: [f32; 2]) -> f64 {
+    let sx = pose_std[0] as f64;
+    let sy = pose_std[1] as f64;
+    (cov[0][0].max(0.0) / (sx * sx) + cov[1][1].max(0.0) / (sy * sy)).sqrt()
+        + cov[2][2].max(0.0).sqrt()
+}
+
+/// `D Σ D` with `D = diag(k)`.
+pub fn scale_cov(cov: &[[f64; 3]; 3], k: [f64; 3]) -> [[f64; 3]; 3] {
+    let mut out = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            out[i][j] = cov[i][j] * k[i] * k[j];
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cal(q: Vec<f64>) -> Calibration {
+        Calibration {
+            split: "eval".into(),
+            site: "s".into(),
+            samples: 10,
+            score_quantiles: q,
+            percentiles: BTreeMap::new(),
+            sigma_scale: [1.0; 3],
+            check: CalibrationCheck {
+                aleatoric_raw: Coverage {
+                    within_1sigma: [0.0; 3],
+                    within_2sigma: [0.0; 3],
+                },
+                total_raw: Coverage {
+                    within_1sigma: [0.0; 3],
+                    within_2sigma: [0.0; 3],
+                },
+                total_calibrated: Coverage {
+                    within_1sigma: [0.0; 3],
+                    within_2sigma: [0.0; 3],
+                },
+            },
+        }
+    }
+
+    #[test]
+    fn percentile_inverts_threshold() {
+        let scores: Vec<f64> = (0..200).map(|i| (i as f64 * 0.37).sin().abs() + 0.1).collect();
+        let c = cal(Calibration::quantiles_of(&scores));
+        c.validate().unwrap();
+        for p in [0.5, 10.0, 50.0, 80.0, 95.0, 99.5] {
+            let t = c.threshold(p);
+            assert!((c.percentile_of(t) - p).abs() < 1e-6, "{p}");
+            assert!(c.percentile_of(t + 1e-9) >= p);
+            assert!(c.percentile_of(t - 1e-3) < p);
+        }
+        assert_eq!(c.percentile_of(-1.0), 0.0);
+        assert_eq!(c.percentile_of(1e9), 100.0);
+        assert_eq!(c.percentile_of(f64::NAN), 100.0);
+    }
+
+    #[test]
+    fn validate_rejects_bad_tables() {
+        assert!(cal(vec![0.0; 100]).validate().is_err());
+        let mut q: Vec<f64> = (0..=100).map(|i| i as f64).collect();
+        q[50] = 0.0;
+        assert!(cal(q).validate().is_err());
+        let mut c = cal((0..=100).map(|i| i as f64).collect());
+        c.sigma_scale[2] = 0.0;
+        assert!(c.validate().is_err());
+    }
+
+    #[test]
+    fn quantiles_match_numpy() {
+        let v = [1.0, 2.0, 3.0, 4.0];
+        assert_eq!(quantile_sorted(&v, 0.5), 2.5);
+        assert_eq!(quantile_sorted(&v, 1.0), 4.0);
+        assert_eq!(quantile_sorted(&v, 0.0), 1.0);
+        assert!((quantile_sorted(&v, 0.9) - 3.7).abs() < 1e-12);
+    }
+}
