@@ -246,3 +246,85 @@ fn pretrained_backbone_is_loaded_before_training() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("conv1.weight"));
 }
+
+#[test]
+fn uncertainty_head_trains_evaluates_calibrates_and_benches() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("u.safetensors");
+    let o = exe()
+        .args([
+            "train",
+            "--variant",
+            "fusionloc",
+            "--uncertainty",
+            "--uncertainty-samples",
+            "4",
+            "--epochs",
+            "2",
+            "--lr",
+            "1e-3",
+            "--quiet",
+            "--data",
+        ])
+        .arg(site_dir())
+        .args(TINY)
+        .arg("--out")
+        .arg(&out)
+        .env("FUSIONLOC_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (cfg, t) = fusionloc::model::load_model_file(&out, &Device::Cpu).unwrap();
+    assert_eq!(cfg.uncertainty.as_ref().unwrap().samples, 4);
+    assert!(cfg.calibration.is_none());
+    assert!(t.contains_key("heads.scale.0.weight"));
+    // Resuming without --uncertainty is refused with the setting named.
+    let o = exe()
+        .args(["train", "--variant", "fusionloc", "--epochs", "3", "--quiet", "--data"])
+        .arg(site_dir())
+        .args(TINY)
+        .arg("--resume")
+        .arg(checkpoint_path(&out))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("uncertainty"));
+
+    let json = dir.path().join("eval.json");
+    let plots = dir.path().join("plots");
+    let o = exe()
+        .args(["eval", "--model"])
+        .arg(&out)
+        .arg("--data")
+        .arg(site_dir())
+        .arg("--json-out")
+        .arg(&json)
+        .arg("--plots")
+        .arg(&plots)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("AUSE") && text.contains(" 80 %"), "{text}");
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let keep = v["uncertainty"]["keep"].as_array().unwrap();
+    assert_eq!(keep.len(), 4);
+    assert_eq!(keep[2]["keep_percent"], 80);
+    assert!(v["uncertainty"]["position"]["ause"].is_number());
+    assert!(plots.join("sparsification.png").exists());
+    let (cfg, _) = fusionloc::model::load_model_file(&out, &Device::Cpu).unwrap();
+    let cal = cfg.calibration.expect("eval stored the calibration");
+    assert_eq!(cal.score_quantiles.len(), 101);
+    assert_eq!(cal.split, "eval");
+    let o = exe().args(["model", "summary"]).arg(&out).output().unwrap();
+    assert!(String::from_utf8_lossy(&o.stdout).contains("calibration  "));
+    let o = exe()
+        .args(["model", "bench", "--batch", "1", "--iters", "2"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("with uncertainty"));
+}
