@@ -160,6 +160,7 @@ impl Status {
             Status::Internal => "internal",
             Status::ShuttingDown => "shutting_down",
             Status::PayloadTooLarge => "payload_too_large",
+            Status::LowConfidence => "low_confidence",
         }
     }
 }

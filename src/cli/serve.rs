@@ -163,8 +163,10 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
         cfg.limits.clone(),
         cfg.preprocess_threads,
     )?;
-    for name in cfg.sites.keys() {
-        service.add_site(name, Some(cfg.batching_for(name)))?;
+    for (name, settings) in &cfg.sites {
+        service
+            .add_site(name, Some(cfg.batching_for(name)))?
+            .set_reject_above_percentile(settings.reject_above_percentile)?;
     }
     let registry = Registry::open(&cfg.registry)
         .with_context(|| format!("opening registry {}", cfg.registry.display()))?;

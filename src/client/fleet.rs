@@ -49,6 +49,7 @@ struct Relocated {
     queue: Duration,
     inference: Duration,
     batch_size: u32,
+    low_confidence: bool,
 }
 
 /// Percentiles and means of a set of durations, milliseconds.
@@ -78,7 +79,12 @@ pub struct FleetReport {
     pub rate_hz: f64,
     pub duration_s: f64,
     pub requests: usize,
+    /// Poses answered OK (accepted).
     pub ok: usize,
+    /// Poses answered LOW_CONFIDENCE (the site's uncertainty policy).
+    pub low_confidence: usize,
+    /// `ok / (ok + low_confidence)`: the share of poses the policy accepted.
+    pub acceptance_rate: f64,
     /// Error replies by status name, plus `timeout` and `transport`.
     pub errors: BTreeMap<String, usize>,
     /// Successful replies per second over the run.
@@ -100,7 +106,10 @@ pub struct FleetReport {
     pub service_overhead_ms: f64,
     /// `service_overhead_ms / mean_inference_ms`.
     pub overhead_vs_model: f64,
+    /// Over every reply that carried a pose (OK and LOW_CONFIDENCE).
     pub pose_error: PoseErrorSummary,
+    /// Over the accepted (OK) replies only.
+    pub pose_error_accepted: PoseErrorSummary,
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -239,6 +248,7 @@ pub async fn run_fleet(
                             queue: r.timings.queue,
                             inference: r.timings.inference,
                             batch_size: r.timings.batch_size,
+                            low_confidence: r.low_confidence,
                         })
                         .map_err(|e| error_name(&e)),
                 });
@@ -264,6 +274,8 @@ fn report(cfg: &FleetConfig, samples: &[Sample], elapsed_s: f64) -> FleetReport 
     let mut server = Vec::new();
     let (mut pre, mut queue, mut inf, mut bs) = (vec![], vec![], vec![], vec![]);
     let mut pairs = Vec::new();
+    let mut accepted_pairs = Vec::new();
+    let mut low = 0usize;
     for s in samples {
         match &s.result {
             Ok(r) => {
@@ -273,8 +285,14 @@ fn report(cfg: &FleetConfig, samples: &[Sample], elapsed_s: f64) -> FleetReport 
                 queue.push(r.queue.as_secs_f64() * 1e3);
                 inf.push(r.inference.as_secs_f64() * 1e3);
                 bs.push(r.batch_size as f64);
+                if r.low_confidence {
+                    low += 1;
+                }
                 if let Some(t) = r.truth {
                     pairs.push((r.pose, t));
+                    if !r.low_confidence {
+                        accepted_pairs.push((r.pose, t));
+                    }
                 }
             }
             Err(name) => *errors.entry(name.clone()).or_default() += 1,
@@ -287,7 +305,13 @@ fn report(cfg: &FleetConfig, samples: &[Sample], elapsed_s: f64) -> FleetReport 
         rate_hz: cfg.rate_hz,
         duration_s: elapsed_s,
         requests: samples.len(),
-        ok: rtt.len(),
+        ok: rtt.len() - low,
+        low_confidence: low,
+        acceptance_rate: if rtt.is_empty() {
+            0.0
+        } else {
+            (rtt.len() - low) as f64 / rtt.len() as f64
+        },
         errors,
         throughput_rps: if elapsed_s > 0.0 {
             rtt.len() as f64 / elapsed_s
@@ -312,6 +336,7 @@ fn report(cfg: &FleetConfig, samples: &[Sample], elapsed_s: f64) -> FleetReport 
         mean_inference_ms,
         mean_batch_size: mean(&bs),
         pose_error: summarize_pose_errors(&pairs),
+        pose_error_accepted: summarize_pose_errors(&accepted_pairs),
     }
 }
 
@@ -354,6 +379,21 @@ impl FleetReport {
                 "pose error over {} answers: position median {:.3} m, mean {:.3} m; orientation median {:.2} deg, mean {:.2} deg\n",
                 p.count, p.median_position_m, p.mean_position_m, p.median_orientation_deg, p.mean_orientation_deg
             );
+        }
+        if self.low_confidence > 0 || self.pose_error_accepted.count != p.count {
+            let a = &self.pose_error_accepted;
+            s += &format!(
+                "uncertainty policy: {} OK, {} LOW_CONFIDENCE, acceptance rate {:.1}%\n",
+                self.ok,
+                self.low_confidence,
+                100.0 * self.acceptance_rate
+            );
+            if a.count > 0 {
+                s += &format!(
+                    "pose error over {} accepted answers: position median {:.3} m, mean {:.3} m; orientation median {:.2} deg, mean {:.2} deg\n",
+                    a.count, a.median_position_m, a.mean_position_m, a.median_orientation_deg, a.mean_orientation_deg
+                );
+            }
         }
         s
     }

@@ -102,6 +102,39 @@ pub struct Relocalization {
     pub request_id: u64,
     /// Send to receipt on the robot.
     pub round_trip: Duration,
+    /// The pose's uncertainty, when the model has an uncertainty head.
+    pub uncertainty: Option<ReplyUncertainty>,
+    /// The server answered LOW_CONFIDENCE: the pose is above the site's
+    /// `reject_above_percentile`; it is still here for the robot to judge.
+    pub low_confidence: bool,
+}
+
+/// The uncertainty fields of a reply.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReplyUncertainty {
+    /// Row-major covariance of (x, y, theta), map frame (m², m·rad, rad²).
+    pub covariance: [[f64; 3]; 3],
+    pub score: f64,
+    /// Percentile among the model's calibration set, if it has one.
+    pub percentile: Option<f64>,
+}
+
+impl ReplyUncertainty {
+    /// From a response; `None` when it has no (well-formed) covariance.
+    pub fn from_response(r: &RelocalizeResponse) -> Option<Self> {
+        if r.covariance.len() != 9 {
+            return None;
+        }
+        let mut covariance = [[0.0; 3]; 3];
+        for (i, v) in r.covariance.iter().enumerate() {
+            covariance[i / 3][i % 3] = *v;
+        }
+        Some(Self {
+            covariance,
+            score: r.uncertainty_score.unwrap_or(f64::NAN),
+            percentile: r.score_percentile,
+        })
+    }
 }
 
 /// Per-request options beyond the defaults of [`RobotClient::relocalize`].
@@ -274,15 +307,17 @@ impl RobotClient {
                 resp.request_id
             )));
         }
-        match resp.status() {
-            Status::Ok => {}
+        let low_confidence = match resp.status() {
+            Status::Ok => false,
+            Status::LowConfidence => true,
             status => {
                 return Err(ClientError::Server {
                     status,
                     message: resp.message,
                 })
             }
-        }
+        };
+        let uncertainty = ReplyUncertainty::from_response(&resp);
         let pose = resp
             .pose
             .ok_or_else(|| ClientError::BadReply("OK reply without a pose".into()))?;
@@ -292,6 +327,8 @@ impl RobotClient {
             timings: resp.timings.as_ref().map(Into::into).unwrap_or_default(),
             request_id: id,
             round_trip,
+            uncertainty,
+            low_confidence,
         })
     }
 

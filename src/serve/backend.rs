@@ -1,6 +1,7 @@
 //! What the service needs from a model: its preprocessing and a batched forward pass.
 
 use crate::model::preprocess::{PreparedSample, PreprocessConfig};
+use crate::model::Prediction;
 use crate::sensor::Pose2;
 use std::sync::Arc;
 
@@ -34,6 +35,31 @@ pub trait PoseBackend: Send + Sync + 'static {
     /// One pose per sample, in order, in the site's map frame. Blocking: the
     /// service calls it on its dedicated inference threads only.
     fn infer(&self, batch: &[PreparedSample]) -> Result<Vec<Pose2>, BackendError>;
+    /// Like [`PoseBackend::infer`], plus each pose's uncertainty when the
+    /// model has one (same poses). Default: `infer` without uncertainty.
+    fn infer_with_uncertainty(
+        &self,
+        batch: &[PreparedSample],
+    ) -> Result<Vec<Prediction>, BackendError> {
+        Ok(self
+            .infer(batch)?
+            .into_iter()
+            .map(|pose| Prediction {
+                pose,
+                uncertainty: None,
+            })
+            .collect())
+    }
+    /// The uncertainty score at `percentile` (0..=100) of the model's
+    /// calibration set; `None` when the model has no calibration (a site's
+    /// `reject_above_percentile` then rejects nothing).
+    fn score_threshold(&self, _percentile: f64) -> Option<f64> {
+        None
+    }
+    /// Whether [`PoseBackend::infer_with_uncertainty`] gives uncertainties.
+    fn has_uncertainty(&self) -> bool {
+        false
+    }
 }
 
 /// A loaded model version, as held in a site's model slot.

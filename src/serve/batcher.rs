@@ -7,8 +7,8 @@ use super::backend::{ActiveModel, BackendError};
 use super::config::BatchConfig;
 use super::site::SiteShared;
 use crate::model::preprocess::PreparedSample;
+use crate::model::Prediction;
 use crate::proto::Status;
-use crate::sensor::Pose2;
 use crossbeam_channel::{Receiver, RecvTimeoutError};
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -25,10 +25,19 @@ pub(crate) struct Job {
     pub(crate) reply: oneshot::Sender<Outcome>,
 }
 
+/// A computed pose, its uncertainty, and the site's rejection threshold on
+/// the uncertainty score for the model that computed it (when the site has
+/// `reject_above_percentile` and the model a calibration).
+#[derive(Debug)]
+pub(crate) struct Answer {
+    pub(crate) prediction: Prediction,
+    pub(crate) score_threshold: Option<f64>,
+}
+
 /// What the batcher answers for one job.
 #[derive(Debug)]
 pub(crate) struct Outcome {
-    pub(crate) result: Result<Pose2, (Status, String)>,
+    pub(crate) result: Result<Answer, (Status, String)>,
     pub(crate) model_version: String,
     pub(crate) queue: Duration,
     pub(crate) inference: Duration,
@@ -160,7 +169,7 @@ fn run_group(shared: &SiteShared, model: &ActiveModel, jobs: Vec<Job>, start: In
     }
     let t0 = Instant::now();
     let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        model.backend.infer(&samples)
+        model.backend.infer_with_uncertainty(&samples)
     }))
     .unwrap_or_else(|_| Err(BackendError::Inference("model panicked".into())))
     .and_then(|poses| {
@@ -175,11 +184,17 @@ fn run_group(shared: &SiteShared, model: &ActiveModel, jobs: Vec<Job>, start: In
     });
     let inference = t0.elapsed();
     shared.stats.record_batch(n, inference);
+    let score_threshold = shared
+        .reject_above_percentile()
+        .and_then(|p| model.backend.score_threshold(p));
     match result {
         Ok(poses) => {
-            for ((enqueued, reply), pose) in rest.into_iter().zip(poses) {
+            for ((enqueued, reply), prediction) in rest.into_iter().zip(poses) {
                 let _ = reply.send(Outcome {
-                    result: Ok(pose),
+                    result: Ok(Answer {
+                        prediction,
+                        score_threshold,
+                    }),
                     model_version: model.version.clone(),
                     queue: start.saturating_duration_since(enqueued),
                     inference,
@@ -208,6 +223,7 @@ fn run_group(shared: &SiteShared, model: &ActiveModel, jobs: Vec<Job>, start: In
 mod tests {
     use super::*;
     use crate::model::preprocess::PreprocessConfig;
+    use crate::sensor::Pose2;
     use crate::serve::backend::PoseBackend;
 
     struct Null(PreprocessConfig);
@@ -295,6 +311,7 @@ mod tests {
             stats: SiteStats::default(),
             pending: AtomicUsize::new(0),
             batch_ids: Arc::new(AtomicU64::new(0)),
+            reject_above: AtomicU64::new(f64::NAN.to_bits()),
         };
         let now = Instant::now();
         // Current model with the same preprocessing: the old job runs on it.

@@ -130,6 +130,11 @@ impl Default for ZenohSettings {
 pub struct SiteSettings {
     /// Overrides `[batching]` for this site.
     pub batching: Option<BatchConfig>,
+    /// Answer poses whose uncertainty score is above this percentile
+    /// (0..=100) of the active model's calibration set with LOW_CONFIDENCE
+    /// (pose and covariance still sent). Absent: off. Settable at run time
+    /// with `PUT /v1/sites/{site}/policy`.
+    pub reject_above_percentile: Option<f64>,
 }
 
 /// The operator REST admin API (docs/API.md).
@@ -240,9 +245,13 @@ impl ServeConfig {
                 ));
             }
         }
-        for s in self.sites.keys() {
+        for (s, v) in &self.sites {
             if let Err(e) = super::keys::validate_id(s) {
                 return bad(format!("site {s:?}: {e}"));
+            }
+            if let Err(e) = super::site::validate_reject_above_percentile(v.reject_above_percentile)
+            {
+                return bad(format!("[sites.{s}]: {e}"));
             }
         }
         if let Some(id) = &self.server_id {

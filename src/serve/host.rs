@@ -2,7 +2,7 @@
 //! model versions into site slots (hot swap), and exposes per-site stats and
 //! Prometheus metrics.
 
-use super::admin::{Bucket, ModelHost, SiteStats};
+use super::admin::{Bucket, ModelHost, SitePolicy, SiteStats};
 use super::backend::{ActiveModel, ModelLoader};
 use super::config::BatchConfig;
 use super::endpoint::Server;
@@ -68,6 +68,7 @@ pub fn admin_stats(s: &SiteStatsSnapshot) -> SiteStats {
     SiteStats {
         requests: s.requests,
         ok: s.ok,
+        low_confidence: s.low_confidence,
         errors: s.errors.iter().map(|(k, v)| (upper(k), *v)).collect(),
         latency_ms,
         batch_sizes: s.batch_sizes.clone(),
@@ -115,6 +116,38 @@ impl ModelHost for ServiceHost {
     fn metrics(&self) -> String {
         prometheus_text(&self.service.stats())
     }
+
+    fn policy(&self, site: &str) -> Option<SitePolicy> {
+        Some(site_policy(&*self.service.site(site)?))
+    }
+
+    fn set_policy(
+        &self,
+        site: &str,
+        reject_above_percentile: Option<f64>,
+    ) -> Result<SitePolicy, String> {
+        let s = self
+            .service
+            .site(site)
+            .ok_or_else(|| format!("site '{site}' is not served"))?;
+        s.set_reject_above_percentile(reject_above_percentile)
+            .map_err(|e| e.to_string())?;
+        tracing::info!(site, ?reject_above_percentile, "uncertainty policy set");
+        Ok(site_policy(&s))
+    }
+}
+
+/// A site's policy and what its active model makes of it.
+pub fn site_policy(s: &super::site::Site) -> SitePolicy {
+    let p = s.reject_above_percentile();
+    let model = s.active_model();
+    let threshold = |pct: f64| model.as_ref().and_then(|m| m.backend.score_threshold(pct));
+    SitePolicy {
+        reject_above_percentile: p,
+        model_has_uncertainty: model.as_ref().is_some_and(|m| m.backend.has_uncertainty()),
+        model_calibrated: threshold(50.0).is_some(),
+        score_threshold: p.and_then(threshold),
+    }
 }
 
 /// Service metrics in the Prometheus text exposition format.
@@ -130,6 +163,11 @@ pub fn prometheus_text(stats: &[SiteStatsSnapshot]) -> String {
             o,
             "fusionloc_requests_total{{site=\"{}\",status=\"OK\"}} {}",
             s.site, s.ok
+        );
+        let _ = writeln!(
+            o,
+            "fusionloc_requests_total{{site=\"{}\",status=\"LOW_CONFIDENCE\"}} {}",
+            s.site, s.low_confidence
         );
         for (code, n) in &s.errors {
             let _ = writeln!(

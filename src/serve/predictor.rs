@@ -2,7 +2,7 @@
 
 use super::backend::{BackendError, ModelLoader, PoseBackend};
 use crate::model::preprocess::{PreparedSample, PreprocessConfig};
-use crate::model::Predictor;
+use crate::model::{Prediction, Predictor};
 use crate::sensor::Pose2;
 use candle_core::Device;
 use std::sync::Arc;
@@ -23,6 +23,25 @@ impl PoseBackend for Predictor {
     fn infer(&self, batch: &[PreparedSample]) -> Result<Vec<Pose2>, BackendError> {
         self.predict(batch)
             .map_err(|e| BackendError::Inference(e.to_string()))
+    }
+
+    fn infer_with_uncertainty(
+        &self,
+        batch: &[PreparedSample],
+    ) -> Result<Vec<Prediction>, BackendError> {
+        self.predict_with_uncertainty(batch)
+            .map_err(|e| BackendError::Inference(e.to_string()))
+    }
+
+    fn has_uncertainty(&self) -> bool {
+        Predictor::has_uncertainty(self)
+    }
+
+    fn score_threshold(&self, percentile: f64) -> Option<f64> {
+        self.config()
+            .calibration
+            .as_ref()
+            .map(|c| c.threshold(percentile))
     }
 }
 

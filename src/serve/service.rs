@@ -222,7 +222,7 @@ impl Service {
             }
         };
         match outcome {
-            Ok(()) => response.status = Status::Ok as i32,
+            Ok(status) => response.status = status as i32,
             Err(r) => {
                 response.status = r.status as i32;
                 response.message = r.message;
@@ -239,7 +239,7 @@ impl Service {
             Some(s) => s.record_reply(status, total),
             None => self.unrouted.record_reply(status, total),
         }
-        if status != Status::Ok {
+        if !matches!(status, Status::Ok | Status::LowConfidence) {
             tracing::debug!(site = key_site, robot = key_robot, request_id, status = status.code_name(), message = %response.message, "error reply");
         }
         Reply {
@@ -256,7 +256,7 @@ impl Service {
         site: Option<&Site>,
         received: Instant,
         response: &mut RelocalizeResponse,
-    ) -> Result<(), Rejection> {
+    ) -> Result<Status, Rejection> {
         if payload.len() > self.limits.max_message_bytes {
             return Err(reject(
                 Status::PayloadTooLarge,
@@ -374,11 +374,25 @@ impl Service {
         timings.batch_size = out.batch_size as u32;
         timings.batch_id = out.batch_id;
         response.model_version = out.model_version;
-        let pose = out
+        let answer = out
             .result
             .map_err(|(status, message)| reject(status, message))?;
-        response.pose = Some(pose.into());
-        Ok(())
+        response.pose = Some(answer.prediction.pose.into());
+        let mut status = Status::Ok;
+        if let Some(u) = &answer.prediction.uncertainty {
+            response.covariance = u.covariance.iter().flatten().copied().collect();
+            response.uncertainty_score = Some(u.score);
+            response.score_percentile = u.percentile;
+            if answer.score_threshold.is_some_and(|t| u.score > t) {
+                status = Status::LowConfidence;
+                response.message = format!(
+                    "uncertainty score {:.4} is above the site's reject_above_percentile ({:.4})",
+                    u.score,
+                    answer.score_threshold.unwrap_or_default()
+                );
+            }
+        }
+        Ok(status)
     }
 
     /// Graceful shutdown: new requests get SHUTTING_DOWN; waits (at most

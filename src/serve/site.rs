@@ -37,6 +37,30 @@ pub(crate) struct SiteShared {
     pub(crate) stats: SiteStats,
     pub(crate) pending: AtomicUsize,
     pub(crate) batch_ids: Arc<AtomicU64>,
+    /// `reject_above_percentile` as f64 bits; NaN: off.
+    pub(crate) reject_above: AtomicU64,
+}
+
+impl SiteShared {
+    /// The site's serving policy: answers whose uncertainty score is above
+    /// this percentile of the model's calibration set are LOW_CONFIDENCE.
+    pub(crate) fn reject_above_percentile(&self) -> Option<f64> {
+        let v = f64::from_bits(self.reject_above.load(Ordering::Acquire));
+        (!v.is_nan()).then_some(v)
+    }
+}
+
+/// Why a serving policy was refused.
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[error("reject_above_percentile = {0} must be in 0..=100")]
+pub struct PolicyError(pub f64);
+
+/// Checks a `reject_above_percentile` value.
+pub fn validate_reject_above_percentile(p: Option<f64>) -> Result<(), PolicyError> {
+    match p {
+        Some(v) if !(0.0..=100.0).contains(&v) => Err(PolicyError(v)),
+        _ => Ok(()),
+    }
 }
 
 /// A served site. Created by [`super::Service::add_site`].
@@ -79,6 +103,7 @@ impl Site {
             stats: SiteStats::default(),
             pending: AtomicUsize::new(0),
             batch_ids,
+            reject_above: AtomicU64::new(f64::NAN.to_bits()),
         });
         // Unbounded channel: its length is bounded by the pending reservations
         // (queue_capacity), taken before a request is decoded.
@@ -107,6 +132,20 @@ impl Site {
 
     pub fn name(&self) -> &str {
         &self.shared.name
+    }
+
+    /// Sets the serving policy (`None`: off, the default). Batches started
+    /// afterwards use it.
+    pub fn set_reject_above_percentile(&self, p: Option<f64>) -> Result<(), PolicyError> {
+        validate_reject_above_percentile(p)?;
+        self.shared
+            .reject_above
+            .store(p.unwrap_or(f64::NAN).to_bits(), Ordering::Release);
+        Ok(())
+    }
+
+    pub fn reject_above_percentile(&self) -> Option<f64> {
+        self.shared.reject_above_percentile()
     }
 
     pub fn batch_config(&self) -> &BatchConfig {

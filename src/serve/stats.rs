@@ -16,6 +16,7 @@ pub const LATENCY_BUCKETS_MS: [f64; 14] = [
 struct Inner {
     requests: u64,
     ok: u64,
+    low_confidence: u64,
     errors: BTreeMap<&'static str, u64>,
     /// `LATENCY_BUCKETS_MS.len() + 1` counts (last: slower than every bound).
     latency: Vec<u64>,
@@ -40,6 +41,9 @@ pub struct SiteStatsSnapshot {
     /// Requests answered (every reply counts once, success or error).
     pub requests: u64,
     pub ok: u64,
+    /// Poses answered with LOW_CONFIDENCE (above the site's
+    /// `reject_above_percentile`); not counted in `ok` nor in `errors`.
+    pub low_confidence: u64,
     /// Error replies by status code name (`overloaded`, `invalid_scan`, ...).
     pub errors: BTreeMap<String, u64>,
     /// End-to-end server latency (receipt to reply) of answered requests:
@@ -65,6 +69,8 @@ impl SiteStats {
         g.requests += 1;
         if status == Status::Ok {
             g.ok += 1;
+        } else if status == Status::LowConfidence {
+            g.low_confidence += 1;
         } else {
             *g.errors.entry(status.code_name()).or_default() += 1;
         }
@@ -105,6 +111,7 @@ impl SiteStats {
             active_version,
             requests: g.requests,
             ok: g.ok,
+            low_confidence: g.low_confidence,
             errors: g.errors.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
             latency_ms,
             latency_mean_ms: if g.requests > 0 {

@@ -34,6 +34,30 @@ pub trait ModelHost: Send + Sync + 'static {
     fn site_stats(&self, site: &str) -> Option<SiteStats>;
     /// The service's metrics in the Prometheus text format.
     fn metrics(&self) -> String;
+    /// A served site's uncertainty policy and what its active model offers.
+    fn policy(&self, site: &str) -> Option<SitePolicy>;
+    /// Sets a served site's `reject_above_percentile` (`None`: off).
+    fn set_policy(&self, site: &str, reject_above_percentile: Option<f64>)
+        -> Result<SitePolicy, String>;
+}
+
+/// A site's serving policy on uncertainty (docs/API.md).
+#[derive(Debug, Clone, Serialize, serde::Deserialize, ToSchema, Default, PartialEq)]
+pub struct SitePolicy {
+    /// Poses whose uncertainty score is above this percentile (0..=100) of
+    /// the active model's calibration set are answered LOW_CONFIDENCE;
+    /// `null`: off (the default).
+    pub reject_above_percentile: Option<f64>,
+    /// Whether the active model has an uncertainty head.
+    #[serde(default)]
+    pub model_has_uncertainty: bool,
+    /// Whether the active model carries a calibration (without one the
+    /// policy rejects nothing).
+    #[serde(default)]
+    pub model_calibrated: bool,
+    /// The score threshold the policy means for the active model.
+    #[serde(default)]
+    pub score_threshold: Option<f64>,
 }
 
 /// What the admin API needs from the model code: full validation of a file.
@@ -65,6 +89,8 @@ pub struct Bucket {
 pub struct SiteStats {
     pub requests: u64,
     pub ok: u64,
+    /// Poses answered LOW_CONFIDENCE (uncertainty above the site's policy).
+    pub low_confidence: u64,
     /// Error replies by status code name, e.g. `OVERLOADED`.
     pub errors: BTreeMap<String, u64>,
     /// End-to-end latency histogram, milliseconds (cumulative buckets).
@@ -144,11 +170,11 @@ pub fn load_active_models(registry: &Registry, host: &dyn ModelHost) -> Vec<(Str
     info(title = "FusionLoc admin API", description = "Upload, activate and roll back per-site relocalization models; service health and statistics."),
     paths(
         models::upload, models::list_sites, models::list_versions, models::describe,
-        models::activate, models::delete, models::site_stats,
+        models::activate, models::delete, models::site_stats, models::get_policy, models::put_policy,
         health::healthz, health::readyz, health::metrics, health::openapi_json
     ),
     components(schemas(
-        Problem, SiteStats, Bucket, models::SiteSummary, models::VersionView, models::ActivateReply,
+        Problem, SiteStats, SitePolicy, models::PolicyUpdate, Bucket, models::SiteSummary, models::VersionView, models::ActivateReply,
         health::Readiness
     )),
     modifiers(&BearerAuth)
@@ -186,6 +212,10 @@ pub fn router(state: AdminState) -> Router {
             post(models::activate),
         )
         .route("/v1/sites/{site}/stats", get(models::site_stats))
+        .route(
+            "/v1/sites/{site}/policy",
+            get(models::get_policy).put(models::put_policy),
+        )
         .route("/healthz", get(health::healthz))
         .route("/readyz", get(health::readyz))
         .route("/metrics", get(health::metrics))

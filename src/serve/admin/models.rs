@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
 use super::error::{ApiError, Problem};
-use super::{AdminState, SiteStats};
+use super::{AdminState, SitePolicy, SiteStats};
 use crate::registry::{validate_site_id, VersionMeta};
 
 /// A site as the registry and the service see it.
@@ -323,4 +323,58 @@ pub async fn site_stats(
         })),
         None => Err(ApiError::NotFound(format!("unknown site '{site}'"))),
     }
+}
+
+/// The body of `PUT /v1/sites/{site}/policy`.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyUpdate {
+    /// 0..=100, or `null` to turn rejection off.
+    pub reject_above_percentile: Option<f64>,
+}
+
+/// A served site's uncertainty policy, and whether the active model can apply it.
+#[utoipa::path(get, path = "/v1/sites/{site}/policy", tag = "sites",
+    params(("site" = String, Path, description = "Site id")),
+    responses((status = 200, body = SitePolicy),
+        (status = 404, body = Problem, content_type = "application/problem+json")))]
+pub async fn get_policy(
+    State(state): State<AdminState>,
+    Path(site): Path<String>,
+) -> Result<Json<SitePolicy>, ApiError> {
+    state
+        .host
+        .policy(&site)
+        .map(Json)
+        .ok_or_else(|| ApiError::NotFound(format!("site '{site}' is not served")))
+}
+
+/// Set a served site's `reject_above_percentile` (in effect for batches that
+/// start afterwards; not persisted: the serve config's value applies again
+/// after a restart).
+#[utoipa::path(put, path = "/v1/sites/{site}/policy", tag = "sites",
+    params(("site" = String, Path, description = "Site id")),
+    request_body = PolicyUpdate,
+    responses((status = 200, body = SitePolicy),
+        (status = 400, body = Problem, content_type = "application/problem+json"),
+        (status = 401, body = Problem, content_type = "application/problem+json"),
+        (status = 404, body = Problem, content_type = "application/problem+json")),
+    security(("bearer" = [])))]
+pub async fn put_policy(
+    State(state): State<AdminState>,
+    Path(site): Path<String>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<Json<SitePolicy>, ApiError> {
+    state.config.tokens.authorize(&headers)?;
+    let update: PolicyUpdate = serde_json::from_slice(&body)
+        .map_err(|e| ApiError::BadRequest(format!("invalid policy JSON: {e}")))?;
+    if state.host.policy(&site).is_none() {
+        return Err(ApiError::NotFound(format!("site '{site}' is not served")));
+    }
+    state
+        .host
+        .set_policy(&site, update.reject_above_percentile)
+        .map(Json)
+        .map_err(ApiError::BadRequest)
 }
