@@ -422,4 +422,52 @@ mod tests {
         assert!((p.mean_position_m - 2.0).abs() < 1e-9);
         assert!((p.median_orientation_deg - 0.1f64.to_degrees()).abs() < 1e-9);
     }
+
+    #[test]
+    fn report_separates_accepted_from_low_confidence() {
+        let t = Pose2::new(0.0, 0.0, 0.0);
+        let sample = |err: f64, low: bool| Sample {
+            round_trip: Duration::from_millis(10),
+            result: Ok(Relocated {
+                pose: Pose2::new(err, 0.0, 0.0),
+                truth: Some(t),
+                server_total: Duration::from_millis(5),
+                preprocess: Duration::ZERO,
+                queue: Duration::ZERO,
+                inference: Duration::from_millis(4),
+                batch_size: 1,
+                low_confidence: low,
+            }),
+        };
+        let samples = vec![
+            sample(1.0, false),
+            sample(1.0, false),
+            sample(1.0, false),
+            sample(9.0, true),
+            Sample {
+                round_trip: Duration::from_millis(1),
+                result: Err("overloaded".into()),
+            },
+        ];
+        let cfg = FleetConfig {
+            endpoints: vec![],
+            site: "s".into(),
+            robot_prefix: "r".into(),
+            count: 1,
+            rate_hz: 1.0,
+            duration: Duration::from_secs(1),
+            timeout: Duration::from_secs(1),
+            options: RequestOptions::default(),
+        };
+        let r = report(&cfg, &samples, 1.0);
+        assert_eq!((r.requests, r.ok, r.low_confidence), (5, 3, 1));
+        assert!((r.acceptance_rate - 0.75).abs() < 1e-12);
+        assert_eq!(r.pose_error.count, 4);
+        assert!((r.pose_error.mean_position_m - 3.0).abs() < 1e-9);
+        assert_eq!(r.pose_error_accepted.count, 3);
+        assert!((r.pose_error_accepted.mean_position_m - 1.0).abs() < 1e-9);
+        let text = r.to_text();
+        assert!(text.contains("acceptance rate 75.0%"), "{text}");
+        assert!(text.contains("3 accepted answers"), "{text}");
+    }
 }
