@@ -37,13 +37,19 @@ fn assert_psd(c: &[[f64; 3]; 3]) {
     for i in 0..3 {
         for j in 0..3 {
             assert!(c[i][j].is_finite());
-            assert!((c[i][j] - c[j][i]).abs() <= 1e-12 * (1.0 + c[i][j].abs()), "{c:?}");
+            assert!(
+                (c[i][j] - c[j][i]).abs() <= 1e-12 * (1.0 + c[i][j].abs()),
+                "{c:?}"
+            );
         }
     }
     let m = nalgebra::Matrix3::from_fn(|i, j| c[i][j]);
     let eig = m.symmetric_eigen().eigenvalues;
     let scale = eig.iter().fold(0f64, |a, v| a.max(v.abs()));
-    assert!(eig.iter().all(|v| *v >= -1e-9 * scale.max(1e-30)), "{eig:?}");
+    assert!(
+        eig.iter().all(|v| *v >= -1e-9 * scale.max(1e-30)),
+        "{eig:?}"
+    );
     assert!(c[0][0] > 0.0 && c[1][1] > 0.0 && c[2][2] > 0.0, "{c:?}");
 }
 
@@ -158,13 +164,24 @@ fn nll_trains_the_scale_branch() {
         want += pos / 2.0 + r * (-s[i][2] as f64).exp() + s[i][2] as f64;
     }
     want /= 4.0;
-    assert!((total as f64 - want).abs() < 1e-4 * want.abs().max(1.0), "{total} vs {want}");
+    assert!(
+        (total as f64 - want).abs() < 1e-4 * want.abs().max(1.0),
+        "{total} vs {want}"
+    );
     let grads = parts.total.backward().unwrap();
     let data = vm.data().lock().unwrap();
     let g = grads
         .get(data["heads.scale.0.weight"].as_tensor())
         .expect("scale branch gets a gradient");
-    assert!(g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+    assert!(
+        g.abs()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+            > 0.0
+    );
     assert!(grads.get(data["loss.beta"].as_tensor()).is_none());
 }
 
@@ -204,7 +221,11 @@ fn report_ranks_keeps_and_calibrates() {
     assert_eq!(r.keep[0].samples, 100);
     assert_eq!(r.keep[2].keep_percent, 80);
     assert_eq!(r.keep[2].samples, 80);
-    assert!(r.keep[2].mean_position_reduction_pct > 10.0, "{:?}", r.keep[2]);
+    assert!(
+        r.keep[2].mean_position_reduction_pct > 10.0,
+        "{:?}",
+        r.keep[2]
+    );
     assert!(r.keep[3].mean_position_m < r.keep[1].mean_position_m);
     assert!(r.position.ause < 0.05, "{}", r.position.ause);
     assert!((r.position.by_score[0] - 1.0).abs() < 1e-12);
@@ -212,7 +233,11 @@ fn report_ranks_keeps_and_calibrates() {
     c.validate().unwrap();
     assert_eq!(c.percentiles.len(), 5);
     // σ = 0.5 * score ≈ 0.5 * |e_x|: the ML scale is about √2 * 2.
-    assert!((c.sigma_scale[0] - 2.0 * std::f64::consts::SQRT_2).abs() < 0.3, "{:?}", c.sigma_scale);
+    assert!(
+        (c.sigma_scale[0] - 2.0 * std::f64::consts::SQRT_2).abs() < 0.3,
+        "{:?}",
+        c.sigma_scale
+    );
     for a in 0..3 {
         assert!(c.check.total_calibrated.within_2sigma[a] > 0.5);
     }
@@ -247,12 +272,19 @@ fn calibration_is_stored_and_served() {
     let c2 = cfg2.calibration.as_ref().unwrap();
     assert_eq!(c2.samples, r.calibration.samples);
     assert_eq!(c2.percentiles.len(), 5);
-    for (a, b) in c2.score_quantiles.iter().zip(&r.calibration.score_quantiles) {
+    for (a, b) in c2
+        .score_quantiles
+        .iter()
+        .zip(&r.calibration.score_quantiles)
+    {
         assert!((a - b).abs() <= 1e-12 * b.abs());
     }
     let p2 = Predictor::from_bytes(&cal_bytes, &Device::Cpu).unwrap();
     let k = c2.sigma_scale;
-    for (a, b) in preds.iter().zip(p2.predict_with_uncertainty(&batch).unwrap()) {
+    for (a, b) in preds
+        .iter()
+        .zip(p2.predict_with_uncertainty(&batch).unwrap())
+    {
         assert_eq!(a.pose, b.pose);
         let (ua, ub) = (a.uncertainty.as_ref().unwrap(), b.uncertainty.unwrap());
         assert_eq!(ua.score, ub.score);

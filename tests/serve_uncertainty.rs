@@ -107,10 +107,7 @@ async fn serve(bytes: &[u8]) -> Arc<Service> {
 }
 
 async fn ask(service: &Service, k: u32) -> RelocalizeResponse {
-    service
-        .relocalize(&request(k), "cafe", "r1")
-        .await
-        .response
+    service.relocalize(&request(k), "cafe", "r1").await.response
 }
 
 const N: u32 = 12;
@@ -144,9 +141,14 @@ async fn replies_carry_covariance_and_low_confidence_follows_the_percentile() {
         for k in 0..N {
             let r = ask(&service, k).await;
             assert_eq!(r.status(), Status::Ok, "{}", r.message);
-            let want = served.predict_with_uncertainty(&samples[k as usize..=k as usize]).unwrap();
+            let want = served
+                .predict_with_uncertainty(&samples[k as usize..=k as usize])
+                .unwrap();
             let u = want[0].uncertainty.as_ref().unwrap();
-            assert_eq!(fusionloc::sensor::Pose2::from(r.pose.unwrap()), want[0].pose);
+            assert_eq!(
+                fusionloc::sensor::Pose2::from(r.pose.unwrap()),
+                want[0].pose
+            );
             assert_psd(&r.covariance);
             let flat: Vec<f64> = u.covariance.iter().flatten().copied().collect();
             assert_eq!(r.covariance, flat);

@@ -280,7 +280,15 @@ fn uncertainty_head_trains_evaluates_calibrates_and_benches() {
     assert!(t.contains_key("heads.scale.0.weight"));
     // Resuming without --uncertainty is refused with the setting named.
     let o = exe()
-        .args(["train", "--variant", "fusionloc", "--epochs", "3", "--quiet", "--data"])
+        .args([
+            "train",
+            "--variant",
+            "fusionloc",
+            "--epochs",
+            "3",
+            "--quiet",
+            "--data",
+        ])
         .arg(site_dir())
         .args(TINY)
         .arg("--resume")

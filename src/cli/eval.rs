@@ -3,10 +3,10 @@
 use anyhow::Context;
 use clap::Args;
 use fusionloc::data::Dataset;
+use fusionloc::model::io::with_calibration;
 use fusionloc::model::Predictor;
 use fusionloc::train::log::{metrics_csv_path, read_records};
 use fusionloc::train::metrics::{EvalReport, SampleError};
-use fusionloc::model::io::with_calibration;
 use fusionloc::train::uncertainty::UncertaintyReport;
 use fusionloc::train::{evaluate_split, plots};
 use std::path::PathBuf;
@@ -113,16 +113,20 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         );
         print!("{}", report.table());
         if let Some(u) = &uncertainty {
-            println!("\nkeeping the most certain predictions (combined score, all samples pooled):\n");
+            println!(
+                "\nkeeping the most certain predictions (combined score, all samples pooled):\n"
+            );
             print!("{}", u.table());
         }
     }
     if let (Some(u), false) = (&uncertainty, a.no_calibrate) {
         if a.split == "train" {
-            tracing::warn!("calibrating on the train split: percentiles and σ scales will be optimistic");
+            tracing::warn!(
+                "calibrating on the train split: percentiles and σ scales will be optimistic"
+            );
         }
-        let bytes = std::fs::read(&a.model)
-            .with_context(|| format!("reading {}", a.model.display()))?;
+        let bytes =
+            std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
         let bytes = with_calibration(&bytes, Some(u.calibration.clone()))?;
         fusionloc::model::io::write_atomic(&a.model, &bytes)?;
         eprintln!(

@@ -233,7 +233,11 @@ impl PoseNet {
 
     /// Eval mode, pose only: like [`PoseNet::forward`] with `train = false`
     /// but without the uncertainty head's branch (`log_scale` is `None`).
-    pub fn forward_pose(&self, images: Option<&Tensor>, points: Option<&Tensor>) -> Result<PoseOutput> {
+    pub fn forward_pose(
+        &self,
+        images: Option<&Tensor>,
+        points: Option<&Tensor>,
+    ) -> Result<PoseOutput> {
         let f = self.features(images, points, false)?;
         self.heads_of(&f, HiddenDrop::Off, false)
     }

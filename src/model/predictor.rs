@@ -4,8 +4,8 @@ use super::config::ModelConfig;
 use super::error::ModelError;
 use super::io::load_model_bytes;
 use super::net::{PoseNet, UncertainOutput};
-use super::uncertainty::{combined_score, scale_cov, PoseUncertainty};
 use super::preprocess::PreparedSample;
+use super::uncertainty::{combined_score, scale_cov, PoseUncertainty};
 use crate::sensor::{wrap_angle, Pose2};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
@@ -231,7 +231,11 @@ impl Predictor {
         let mut raw: Vec<RawUncertain> = Vec::with_capacity(batch.len());
         let host = |o: &UncertainOutput| -> Result<Vec<RawUncertain>, ModelError> {
             let p = o.output.position.to_dtype(DType::F32)?.to_vec2::<f32>()?;
-            let q = o.output.orientation.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+            let q = o
+                .output
+                .orientation
+                .to_dtype(DType::F32)?
+                .to_vec2::<f32>()?;
             let s = match &o.output.log_scale {
                 Some(s) => s.to_dtype(DType::F32)?.to_vec2::<f32>()?,
                 None => return Err(ModelError::Input("no log-scales".into())),
@@ -253,10 +257,16 @@ impl Predictor {
             for i in 0..batch.len() {
                 let img = images.as_ref().map(|t| t.narrow(0, i, 1)).transpose()?;
                 let pts = points.as_ref().map(|t| t.narrow(0, i, 1)).transpose()?;
-                raw.extend(host(&self.net.forward_uncertain(img.as_ref(), pts.as_ref())?)?);
+                raw.extend(host(
+                    &self.net.forward_uncertain(img.as_ref(), pts.as_ref())?,
+                )?);
             }
         } else {
-            raw = host(&self.net.forward_uncertain(images.as_ref(), points.as_ref())?)?;
+            raw = host(
+                &self
+                    .net
+                    .forward_uncertain(images.as_ref(), points.as_ref())?,
+            )?;
         }
         raw.iter()
             .enumerate()
@@ -265,14 +275,13 @@ impl Predictor {
     }
 
     fn uncertain_of(&self, i: usize, r: &RawUncertain) -> Result<Prediction, ModelError> {
-        let finite = r
-            .p
-            .iter()
-            .chain(&r.q)
-            .chain(&r.s)
-            .chain(r.mc_p.iter().flatten())
-            .chain(r.mc_q.iter().flatten())
-            .all(|v| v.is_finite());
+        let finite =
+            r.p.iter()
+                .chain(&r.q)
+                .chain(&r.s)
+                .chain(r.mc_p.iter().flatten())
+                .chain(r.mc_q.iter().flatten())
+                .all(|v| v.is_finite());
         if !finite {
             return Err(non_finite(i));
         }
@@ -318,7 +327,10 @@ impl Predictor {
         }
         let score = combined_score(&raw_cov, st.std);
         let (covariance, percentile) = match &self.cfg.calibration {
-            Some(c) => (scale_cov(&raw_cov, c.sigma_scale), Some(c.percentile_of(score))),
+            Some(c) => (
+                scale_cov(&raw_cov, c.sigma_scale),
+                Some(c.percentile_of(score)),
+            ),
             None => (raw_cov, None),
         };
         Ok(Prediction {

@@ -118,12 +118,19 @@ impl Calibration {
         if self.score_quantiles.len() != 101 {
             return bad("score_quantiles must hold 101 values (percentiles 0..=100)");
         }
-        if self.score_quantiles.iter().any(|v| !v.is_finite() || *v < 0.0)
+        if self
+            .score_quantiles
+            .iter()
+            .any(|v| !v.is_finite() || *v < 0.0)
             || self.score_quantiles.windows(2).any(|w| w[1] < w[0])
         {
             return bad("score_quantiles must be finite, non-negative and non-decreasing");
         }
-        if self.sigma_scale.iter().any(|k| !(k.is_finite() && *k > 0.0)) {
+        if self
+            .sigma_scale
+            .iter()
+            .any(|k| !(k.is_finite() && *k > 0.0))
+        {
             return bad("sigma_scale must be positive");
         }
         Ok(())
@@ -152,7 +159,11 @@ impl Calibration {
         // Last i with q[i] <= score (< q[100]), so i <= 99 and q[i+1] > score.
         let i = q.partition_point(|v| *v <= score) - 1;
         let (lo, hi) = (q[i], q[i + 1]);
-        let f = if hi > lo { (score - lo) / (hi - lo) } else { 0.0 };
+        let f = if hi > lo {
+            (score - lo) / (hi - lo)
+        } else {
+            0.0
+        };
         (i as f64 + f).min(100.0)
     }
 
@@ -250,7 +261,9 @@ mod tests {
 
     #[test]
     fn percentile_inverts_threshold() {
-        let scores: Vec<f64> = (0..200).map(|i| (i as f64 * 0.37).sin().abs() + 0.1).collect();
+        let scores: Vec<f64> = (0..200)
+            .map(|i| (i as f64 * 0.37).sin().abs() + 0.1)
+            .collect();
         let c = cal(Calibration::quantiles_of(&scores));
         c.validate().unwrap();
         for p in [0.5, 10.0, 50.0, 80.0, 95.0, 99.5] {

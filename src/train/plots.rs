@@ -400,9 +400,12 @@ pub fn sparsification(
     let mut cv = Canvas::new(w as u32, h as u32);
     cv.text_centered(w / 2, 10, title, 2, BLACK);
     let pw = w / 2;
-    for (i, (name, c)) in [("POSITION", &report.position), ("ORIENTATION", &report.orientation)]
-        .iter()
-        .enumerate()
+    for (i, (name, c)) in [
+        ("POSITION", &report.position),
+        ("ORIENTATION", &report.orientation),
+    ]
+    .iter()
+    .enumerate()
     {
         let pts = |v: &[f64]| -> Vec<(f64, f64)> {
             c.removed

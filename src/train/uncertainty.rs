@@ -122,14 +122,28 @@ pub fn keep_table(samples: &[SampleError], scores: &[f64]) -> Vec<KeepRow> {
     let ord = order_by(scores);
     let n = samples.len();
     let all_p = mean(&samples.iter().map(|s| s.position_m).collect::<Vec<_>>());
-    let all_o = mean(&samples.iter().map(|s| s.orientation_deg).collect::<Vec<_>>());
-    let red = |all: f64, v: f64| if all > 0.0 { 100.0 * (1.0 - v / all) } else { 0.0 };
+    let all_o = mean(
+        &samples
+            .iter()
+            .map(|s| s.orientation_deg)
+            .collect::<Vec<_>>(),
+    );
+    let red = |all: f64, v: f64| {
+        if all > 0.0 {
+            100.0 * (1.0 - v / all)
+        } else {
+            0.0
+        }
+    };
     KEEP_PERCENTS
         .iter()
         .map(|&pct| {
             let k = kept(n, pct as f64 / 100.0);
             let p: Vec<f64> = ord[..k].iter().map(|&i| samples[i].position_m).collect();
-            let o: Vec<f64> = ord[..k].iter().map(|&i| samples[i].orientation_deg).collect();
+            let o: Vec<f64> = ord[..k]
+                .iter()
+                .map(|&i| samples[i].orientation_deg)
+                .collect();
             let (mp, mo) = (mean(&p), mean(&o));
             KeepRow {
                 keep_percent: pct,
@@ -232,7 +246,11 @@ impl UncertaintyReport {
         let pos: Vec<f64> = samples.iter().map(|s| s.position_m).collect();
         let ori: Vec<f64> = samples.iter().map(|s| s.orientation_deg).collect();
         let mut ause_by_score = BTreeMap::new();
-        for (name, sc) in [("combined", &scores), ("aleatoric", &ale), ("epistemic", &epi)] {
+        for (name, sc) in [
+            ("combined", &scores),
+            ("aleatoric", &ale),
+            ("epistemic", &epi),
+        ] {
             ause_by_score.insert(
                 name.to_string(),
                 Ause {
@@ -323,11 +341,7 @@ impl UncertaintyReport {
         }
         let _ = writeln!(out, "\nAUSE (position / orientation; 0 = oracle ranking):");
         for (name, a) in &self.ause_by_score {
-            let _ = writeln!(
-                out,
-                "  {name:<10} {:.3} / {:.3}",
-                a.position, a.orientation
-            );
+            let _ = writeln!(out, "  {name:<10} {:.3} / {:.3}", a.position, a.orientation);
         }
         let c = &self.calibration;
         let pct = |v: [f64; 3]| {

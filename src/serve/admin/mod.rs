@@ -37,8 +37,11 @@ pub trait ModelHost: Send + Sync + 'static {
     /// A served site's uncertainty policy and what its active model offers.
     fn policy(&self, site: &str) -> Option<SitePolicy>;
     /// Sets a served site's `reject_above_percentile` (`None`: off).
-    fn set_policy(&self, site: &str, reject_above_percentile: Option<f64>)
-        -> Result<SitePolicy, String>;
+    fn set_policy(
+        &self,
+        site: &str,
+        reject_above_percentile: Option<f64>,
+    ) -> Result<SitePolicy, String>;
 }
 
 /// A site's serving policy on uncertainty (docs/API.md).
