@@ -113,6 +113,8 @@ pub struct PoseNet {
     fusion: Vec<FusionBlock>,
     heads: PoseHeads,
     mc: Option<McMasks>,
+    /// `(1, 3)` [`LOG_SCALE_OFFSETS`] on the network's device (with the head).
+    log_scale_offsets: Option<Tensor>,
 }
 
 impl PoseNet {
@@ -166,6 +168,10 @@ impl PoseNet {
             }
             None => None,
         };
+        let log_scale_offsets = match &heads.scale {
+            Some(_) => Some(Tensor::new(&LOG_SCALE_OFFSETS, vb.device())?.unsqueeze(0)?),
+            None => None,
+        };
         Ok(Self {
             cfg: cfg.clone(),
             image,
@@ -173,6 +179,7 @@ impl PoseNet {
             fusion,
             heads,
             mc,
+            log_scale_offsets,
         })
     }
 
@@ -333,12 +340,9 @@ impl PoseNet {
 
     /// `(B, 3)` log-scales from the scale branch plus [`LOG_SCALE_OFFSETS`].
     fn log_scale_of(&self, f: &Tensor) -> Result<Option<Tensor>> {
-        match &self.heads.scale {
-            Some(b) => {
-                let off = Tensor::new(&LOG_SCALE_OFFSETS, f.device())?.unsqueeze(0)?;
-                Ok(Some(b.forward(f)?.broadcast_add(&off)?))
-            }
-            None => Ok(None),
+        match (&self.heads.scale, &self.log_scale_offsets) {
+            (Some(b), Some(off)) => Ok(Some(b.forward(f)?.broadcast_add(off)?)),
+            _ => Ok(None),
         }
     }
 
