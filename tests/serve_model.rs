@@ -10,8 +10,10 @@ use fusionloc::model::preprocess::PreparedSample;
 use fusionloc::model::{build_model, model_to_bytes, ModelConfig, Predictor, Variant};
 use fusionloc::registry::Registry;
 use fusionloc::sensor::{decode_image, ImageFormat, LaserScan, Pose2};
-use fusionloc::serve::endpoint::server_zenoh_config;
-use fusionloc::serve::{BatchConfig, Limits, PredictorLoader, Server, Service, ZenohSettings};
+use fusionloc::serve::server_zenoh_config;
+use fusionloc::serve::{
+    BatchConfig, Limits, ModelManager, PredictorLoader, Server, Service, ZenohSettings,
+};
 use serve_common::*;
 use std::sync::Arc;
 use std::time::Duration;
@@ -62,9 +64,13 @@ async fn robots_get_predictor_poses_from_the_registry_model() {
             ..Default::default()
         };
         let service = Service::new(batching.clone(), Limits::default(), 2).unwrap();
-        let failures = service
-            .load_from_store(&reg, &PredictorLoader::cpu(), &|_: &str| batching.clone())
-            .unwrap();
+        let manager = ModelManager::new(
+            reg,
+            service.clone(),
+            Arc::new(PredictorLoader::cpu()),
+            Box::new(move |_: &str| batching.clone()),
+        );
+        let failures = manager.load_active();
         assert!(failures.is_empty(), "{failures:?}");
         let endpoint = free_endpoint();
         let settings = ZenohSettings {

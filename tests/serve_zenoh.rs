@@ -57,7 +57,7 @@ async fn robots_get_the_backend_pose_over_query_and_pubsub() {
         }
         let st = srv.service().site("cafe").unwrap().stats();
         assert_eq!((st.requests, st.ok), (6, 6));
-        assert_eq!(st.active_version.as_deref(), Some("v1"));
+        assert_eq!(st.active_version, Some("v1".into()));
         c.close().await.unwrap();
         assert!(srv.server.shutdown(T).await);
     })
@@ -467,7 +467,7 @@ async fn hot_swap_finishes_the_batch_in_flight_on_the_old_model() {
         }
         let site = srv.service().site("cafe").unwrap();
         let prev = site.activate(ActiveModel::new("v2", TestBackend::new(1000.0)));
-        assert_eq!(prev.unwrap().version, "v1");
+        assert_eq!(prev.unwrap().version.to_string(), "v1");
         // New requests run on v2 right away, while v1's batch is still held.
         let r2 = c.relocalize(&image, ImageFormat::Png, &s, T).await.unwrap();
         assert_eq!(r2.model_version, "v2");
@@ -476,7 +476,7 @@ async fn hot_swap_finishes_the_batch_in_flight_on_the_old_model() {
         let r1 = in_flight.await.unwrap().unwrap();
         assert_eq!(r1.model_version, "v1");
         assert_pose_eq(&r1.pose, &expected_pose(&image, &s, 0.0));
-        assert_eq!(site.stats().active_version.as_deref(), Some("v2"));
+        assert_eq!(site.stats().active_version, Some("v2".into()));
         assert!(srv.server.shutdown(T).await);
     })
     .await;
@@ -554,7 +554,7 @@ async fn graceful_shutdown_answers_what_it_accepted() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn two_servers_behind_a_router_split_the_sites() {
     bounded(async {
-        use fusionloc::serve::endpoint::server_zenoh_config;
+        use fusionloc::serve::server_zenoh_config;
         use fusionloc::serve::{Server, ServerOptions, Service, ZenohSettings};
         // An in-process Zenoh router, as `zenohd` would be in production.
         let router_ep = free_endpoint();

@@ -41,9 +41,9 @@ pub fn run(args: DataArgs) -> anyhow::Result<()> {
             };
             let report = check(&dir, &opts);
             if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
+                outln!("{}", serde_json::to_string_pretty(&report)?);
             } else {
-                print!("{report}");
+                out!("{report}");
             }
             if report.is_ok() {
                 Ok(())

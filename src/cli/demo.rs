@@ -399,7 +399,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
             "site_stats": site_stats, "total_seconds": report.total_s,
         }))?,
     )?;
-    println!("{md}");
+    outln!("{md}");
     eprintln!("report: {}", out.join("report.md").display());
     Ok(())
 }

@@ -51,7 +51,7 @@ fn file_stem(s: &str) -> String {
 }
 
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
-    let device = super::train::parse_device(&a.device)?;
+    let device = super::parse_device(&a.device)?;
     let predictor = Predictor::load(&a.model, &device)
         .with_context(|| format!("loading model {}", a.model.display()))?;
     let dataset =
@@ -78,9 +78,9 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
             .with_context(|| format!("writing {}", p.display()))?;
     }
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&json)?);
+        outln!("{}", serde_json::to_string_pretty(&json)?);
     } else {
-        println!(
+        outln!(
             "{} ({}{}) on {} split '{}':\n",
             a.model.display(),
             cfg.variant,
@@ -92,7 +92,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
             dataset.meta.name,
             a.split
         );
-        print!("{}", report.table());
+        out!("{}", report.table());
     }
     if let Some(dir) = &a.plots {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;

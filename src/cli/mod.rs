@@ -22,6 +22,8 @@ pub mod train;
 )]
 pub struct Cli {
     /// Log filter (tracing EnvFilter syntax), e.g. `info` or `fusionloc=debug`.
+    /// Zenoh's own logs stay at `warn` unless the filter names `zenoh`
+    /// (e.g. `info,zenoh=info`).
     #[arg(long, global = true, env = "FUSIONLOC_LOG", default_value = "info")]
     pub log: String,
     #[command(subcommand)]
@@ -53,6 +55,41 @@ pub enum Command {
     Eval(eval::EvalArgs),
 }
 
+/// `cpu` or `cuda:N` (`cuda` = `cuda:0`).
+pub fn parse_device(s: &str) -> anyhow::Result<candle_core::Device> {
+    let s = s.trim().to_ascii_lowercase();
+    if s == "cpu" {
+        return Ok(candle_core::Device::Cpu);
+    }
+    let ordinal = match s.strip_prefix("cuda") {
+        Some("") => 0,
+        Some(rest) => match rest.strip_prefix(':').map(str::parse::<usize>) {
+            Some(Ok(n)) => n,
+            _ => anyhow::bail!("bad device `{s}`: expected cpu or cuda:N"),
+        },
+        None => anyhow::bail!("bad device `{s}`: expected cpu or cuda:N"),
+    };
+    if !cfg!(feature = "cuda") {
+        anyhow::bail!(
+            "device `{s}` needs a build with CUDA: cargo build --release --features cuda"
+        );
+    }
+    use anyhow::Context as _;
+    candle_core::Device::new_cuda(ordinal).with_context(|| format!("opening CUDA device {ordinal}"))
+}
+
+/// The log filter for `--log`: Zenoh's INFO chatter (sessions, links,
+/// scouting) is kept at WARN unless the user's filter mentions zenoh.
+pub fn log_filter(user: &str) -> String {
+    if user.contains("zenoh") {
+        user.to_string()
+    } else if user.trim().is_empty() {
+        "zenoh=warn".to_string()
+    } else {
+        format!("{user},zenoh=warn")
+    }
+}
+
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Demo(a) => demo::run(a),
@@ -65,5 +102,15 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Data(a) => data::run(a),
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn zenoh_logs_at_warn_unless_asked_for() {
+        assert_eq!(super::log_filter("info"), "info,zenoh=warn");
+        assert_eq!(super::log_filter("debug,zenoh=debug"), "debug,zenoh=debug");
+        assert_eq!(super::log_filter(""), "zenoh=warn");
     }
 }

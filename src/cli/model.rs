@@ -76,11 +76,7 @@ pub struct BenchArgs {
 }
 
 pub fn device(cuda: bool) -> anyhow::Result<Device> {
-    if cuda {
-        Device::new_cuda(0).context("CUDA device 0 (was fusionloc built with --features cuda?)")
-    } else {
-        Ok(Device::Cpu)
-    }
+    super::parse_device(if cuda { "cuda:0" } else { "cpu" })
 }
 
 pub fn run(args: ModelArgs) -> anyhow::Result<()> {
@@ -94,7 +90,7 @@ pub fn run(args: ModelArgs) -> anyhow::Result<()> {
                 .with_context(|| format!("reading {}", torchvision.display()))?;
             let (bytes, report) = import_torchvision(&model, &tv)?;
             fusionloc::model::io::write_atomic(&into, &bytes)?;
-            println!(
+            outln!(
                 "imported {} tensors into {} (skipped {}: fc.* and num_batches_tracked)",
                 report.imported,
                 into.display(),
@@ -112,7 +108,7 @@ fn init(a: InitArgs) -> anyhow::Result<()> {
     cfg.validate()?;
     let (varmap, _net, _loss) = build_model(&cfg, a.seed, &Device::Cpu)?;
     save_model(&a.out, &varmap, &cfg)?;
-    println!(
+    outln!(
         "wrote {} ({}, {}, {} parameters)",
         a.out.display(),
         cfg.variant,
@@ -142,19 +138,22 @@ fn summary(path: &PathBuf, json: bool) -> anyhow::Result<()> {
             "gflops_per_sample": 2.0 * macs.total() as f64 / 1e9,
             "file_bytes": bytes.len(),
         });
-        println!("{}", serde_json::to_string_pretty(&v)?);
+        outln!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }
-    println!(
+    outln!(
         "model file   {} ({:.1} MB)",
         path.display(),
         bytes.len() as f64 / 1e6
     );
-    println!("variant      {}", cfg.variant);
+    outln!("variant      {}", cfg.variant);
     if cfg.uses_image() {
-        println!(
+        outln!(
             "image        {:?} backbone, {}x{} input, d_img = {}",
-            cfg.backbone, cfg.preprocess.image_size, cfg.preprocess.image_size, cfg.d_img
+            cfg.backbone,
+            cfg.preprocess.image_size,
+            cfg.preprocess.image_size,
+            cfg.d_img
         );
     }
     if cfg.uses_scan() {
@@ -163,7 +162,7 @@ fn summary(path: &PathBuf, json: bool) -> anyhow::Result<()> {
             .iter()
             .map(|s| format!("{}/{}/{}/{:?}", s.npoint, s.radius, s.nsample, s.mlp))
             .collect();
-        println!(
+        outln!(
             "scan         {} points, SA {}, group-all {:?} -> d_scan = {}",
             cfg.preprocess.num_points,
             sa.join(" "),
@@ -172,24 +171,26 @@ fn summary(path: &PathBuf, json: bool) -> anyhow::Result<()> {
         );
     }
     if cfg.variant == Variant::FusionLoc {
-        println!(
+        outln!(
             "fusion       {} MHSA blocks, {} heads, norm {:?}",
-            cfg.layers, cfg.heads, cfg.norm
+            cfg.layers,
+            cfg.heads,
+            cfg.norm
         );
     }
-    println!(
+    outln!(
         "heads        {:?} -> 2 (x2), dropout {}",
         cfg.head_hidden,
         cfg.effective_dropout()
     );
-    println!(
+    outln!(
         "pose stats   mean {:?} std {:?}; site {}",
         cfg.pose_stats.mean,
         cfg.pose_stats.std,
         cfg.site_id.as_deref().unwrap_or("-")
     );
-    println!("parameters   {params}");
-    println!(
+    outln!("parameters   {params}");
+    outln!(
         "FLOPs/sample {:.3} G (image {:.3}, scan {:.4}, fusion {:.4}, heads {:.5}; 2 x MACs)",
         2.0 * macs.total() as f64 / 1e9,
         2.0 * macs.image as f64 / 1e9,
@@ -198,7 +199,7 @@ fn summary(path: &PathBuf, json: bool) -> anyhow::Result<()> {
         2.0 * macs.heads as f64 / 1e9
     );
     if let Some(t) = &cfg.training {
-        println!("training     {}", serde_json::to_string(t)?);
+        outln!("training     {}", serde_json::to_string(t)?);
     }
     Ok(())
 }
@@ -216,7 +217,7 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
         None if cfg.uses_image() => "candle conv2d",
         None => "none (no image branch)",
     };
-    println!(
+    outln!(
         "{} ({}, {}x{}, {} points), device {:?}, {} threads, convs: {engine}",
         a.model.display(),
         cfg.variant,
@@ -249,7 +250,7 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
         times.sort_by(f64::total_cmp);
         let median = times[times.len() / 2];
         let per = median / b as f64;
-        println!(
+        outln!(
             "batch {b:>3}: {per:8.2} ms/sample  ({median:.1} ms/batch median of {}, min {:.1}, max {:.1}; \
              batch vs single max deviation {dev_max:.1e})",
             a.iters,
@@ -260,6 +261,6 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
             "batch": b, "ms_per_sample": per, "ms_per_batch": median, "batch_vs_single_max_dev": dev_max
         }));
     }
-    println!("{}", serde_json::json!({ "bench": results }));
+    outln!("{}", serde_json::json!({ "bench": results }));
     Ok(())
 }

@@ -135,6 +135,6 @@ async fn run_async(args: ModelsArgs) -> Result<()> {
             send(client.get(format!("{base}/v1/sites/{site}/stats"))).await?
         }
     };
-    println!("{}", serde_json::to_string_pretty(&out)?);
+    outln!("{}", serde_json::to_string_pretty(&out)?);
     Ok(())
 }

@@ -2,7 +2,6 @@
 
 use anyhow::{bail, Context};
 use clap::Args;
-use fusionloc::model::preprocess::PreparedSample;
 use fusionloc::model::Predictor;
 use fusionloc::sensor::{decode_image, ImageLimits, LaserScan};
 use std::path::PathBuf;
@@ -28,30 +27,30 @@ pub fn run(a: PredictArgs) -> anyhow::Result<()> {
     let p = Predictor::load(&a.model, &dev)
         .with_context(|| format!("loading {}", a.model.display()))?;
     let cfg = p.config();
-    let pp = &cfg.preprocess;
-    let image = match (&a.image, cfg.uses_image()) {
+    let inputs = cfg.inputs();
+    let image = match (&a.image, inputs.image) {
         (Some(path), true) => {
             let bytes =
                 std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-            let img = decode_image(&bytes, None, &ImageLimits::default())
-                .with_context(|| format!("decoding {}", path.display()))?;
-            pp.prepare_image(&img)?
+            Some(
+                decode_image(&bytes, None, &ImageLimits::default())
+                    .with_context(|| format!("decoding {}", path.display()))?,
+            )
         }
         (None, true) => bail!("this {} model needs --image", cfg.variant),
-        (_, false) => Vec::new(),
+        (_, false) => None,
     };
-    let points = match (&a.scan, cfg.uses_scan()) {
-        (Some(path), true) => {
-            let scan = LaserScan::read_file(path)
-                .with_context(|| format!("reading {}", path.display()))?;
-            pp.prepare_scan(&scan)?
-        }
+    let scan = match (&a.scan, inputs.scan) {
+        (Some(path), true) => Some(
+            LaserScan::read_file(path).with_context(|| format!("reading {}", path.display()))?,
+        ),
         (None, true) => bail!("this {} model needs --scan", cfg.variant),
-        (_, false) => Vec::new(),
+        (_, false) => None,
     };
-    let pose = p.predict(&[PreparedSample { image, points }])?;
+    let sample = inputs.prepare(image.as_ref(), scan.as_ref())?;
+    let pose = p.predict(&[sample])?;
     let pose = pose.first().context("no prediction")?;
-    println!(
+    outln!(
         "{}",
         serde_json::json!({ "x": pose.x, "y": pose.y, "theta": pose.theta })
     );

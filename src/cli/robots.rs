@@ -70,6 +70,28 @@ pub struct RobotsArgs {
     /// Print the report as one JSON object.
     #[arg(long)]
     pub json: bool,
+    /// Exit with an error when more than this fraction (0 to 1) of the
+    /// requests got no pose. Without it, the run fails only when no request
+    /// succeeded.
+    #[arg(long, value_name = "FRACTION")]
+    pub max_error_rate: Option<f64>,
+}
+
+/// Why a finished run counts as failed: no pose at all, or more errors than
+/// `max_error_rate` allows.
+fn run_verdict(requests: usize, ok: usize, max_error_rate: Option<f64>) -> Result<(), String> {
+    if ok == 0 {
+        return Err(format!("no request succeeded ({requests} sent)"));
+    }
+    let rate = 1.0 - ok as f64 / requests.max(1) as f64;
+    match max_error_rate {
+        Some(max) if rate > max => Err(format!(
+            "{:.1} % of {requests} requests failed, more than the {:.1} % allowed",
+            rate * 100.0,
+            max * 100.0
+        )),
+        _ => Ok(()),
+    }
 }
 
 fn image_format(bytes: &[u8]) -> anyhow::Result<ImageFormat> {
@@ -122,6 +144,11 @@ pub fn run(a: RobotsArgs) -> anyhow::Result<()> {
     if a.count == 0 || !positive(a.rate) || !positive(a.duration) {
         bail!("--count, --rate and --duration must be positive");
     }
+    if let Some(r) = a.max_error_rate {
+        if !(0.0..=1.0).contains(&r) {
+            bail!("--max-error-rate must be between 0 and 1");
+        }
+    }
     let ds = Dataset::open(&a.data).with_context(|| format!("opening {}", a.data.display()))?;
     let site = a.site.clone().unwrap_or_else(|| ds.meta.name.clone());
     let sequences = load_frames(&a, &ds)?;
@@ -158,9 +185,27 @@ pub fn run(a: RobotsArgs) -> anyhow::Result<()> {
         .build()?;
     let report = rt.block_on(run_fleet(&cfg, &sequences))?;
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        outln!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        print!("{}", report.to_text());
+        out!("{}", report.to_text());
+    }
+    if let Err(why) = run_verdict(report.requests, report.ok, a.max_error_rate) {
+        bail!("{why}");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::run_verdict;
+
+    #[test]
+    fn a_run_fails_without_poses_or_above_the_error_rate() {
+        assert!(run_verdict(10, 0, None).is_err());
+        assert!(run_verdict(0, 0, None).is_err());
+        assert!(run_verdict(10, 1, None).is_ok());
+        assert!(run_verdict(10, 8, Some(0.1)).is_err());
+        assert!(run_verdict(10, 9, Some(0.1)).is_ok());
+        assert!(run_verdict(10, 10, Some(0.0)).is_ok());
+    }
 }

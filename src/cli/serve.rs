@@ -4,10 +4,9 @@ use anyhow::{bail, Context};
 use clap::Args;
 use fusionloc::registry::Registry;
 use fusionloc::serve::admin;
-use fusionloc::serve::endpoint::server_zenoh_config;
-use fusionloc::serve::host::ServiceHost;
+use fusionloc::serve::server_zenoh_config;
 use fusionloc::serve::{
-    ActiveModel, ModelLoader, PredictorLoader, ServeConfig, Server, ServerOptions, Service,
+    ModelManager, PredictorLoader, ServeConfig, Server, ServerOptions, Service, Token,
 };
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -106,7 +105,7 @@ fn config_from(a: &ServeArgs) -> anyhow::Result<ServeConfig> {
         cfg.admin.listen.clear();
     }
     if let Some(t) = &a.admin_token {
-        cfg.admin.tokens.push(fusionloc::serve::admin::Token {
+        cfg.admin.tokens.push(Token {
             name: "env".into(),
             token: t.clone(),
         });
@@ -172,12 +171,13 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
         tracing::error!(site = %p.site, version = ?p.version, detail = %p.detail, "registry problem");
     }
     let batching = cfg.clone();
-    let host = Arc::new(ServiceHost::new(
+    let manager = Arc::new(ModelManager::new(
+        registry,
         service.clone(),
-        Arc::new(loader.clone()),
+        Arc::new(loader),
         Box::new(move |s: &str| batching.batching_for(s)),
     ));
-    for (site, e) in admin::load_active_models(&registry, host.as_ref()) {
+    for (site, e) in manager.load_active() {
         tracing::error!(site = %site, error = %e, "site served without a model");
     }
     for spec in &a.models {
@@ -185,13 +185,9 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
             .split_once('=')
             .with_context(|| format!("--model {spec:?}: expected SITE=PATH"))?;
         let bytes = std::fs::read(path).with_context(|| format!("reading model file {path}"))?;
-        let digest = fusionloc::registry::sha256_hex(&bytes);
-        let version = format!("file-{}", &digest[..12]);
-        let backend = loader
-            .load(site, &version, &bytes)
+        manager
+            .serve_file(site, &bytes)
             .with_context(|| format!("loading {path}"))?;
-        let s = service.add_site(site, Some(cfg.batching_for(site)))?;
-        s.activate(ActiveModel::new(version, backend));
     }
     let admin_enabled = !cfg.admin.listen.is_empty();
     if service.site_names().is_empty() && !admin_enabled {
@@ -203,12 +199,20 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
         only_own_sites: !cfg.zenoh.answer_unknown_sites,
     };
     let server = Arc::new(Server::start_with(service.clone(), zcfg, opts).await?);
-    host.attach_server(server.clone(), tokio::runtime::Handle::current());
+    // Sites the manager adds from now on get their key declarations.
+    let (srv, rt) = (server.clone(), tokio::runtime::Handle::current());
+    manager.on_new_site(move |site: &str| {
+        let (server, site) = (srv.clone(), site.to_string());
+        rt.spawn(async move {
+            if let Err(e) = server.serve_site(&site).await {
+                tracing::error!(site = %site, error = %e, "cannot declare the new site's keys");
+            }
+        });
+    });
     let (admin_stop, admin_task) = if admin_enabled {
-        let (stop, task) = start_admin(&cfg, registry, host.clone()).await?;
+        let (stop, task) = start_admin(&cfg, manager.clone()).await?;
         (Some(stop), Some(task))
     } else {
-        drop(registry);
         (None, None)
     };
     for s in service.site_names() {
@@ -216,7 +220,7 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
         let b = site.batch_config();
         tracing::info!(
             site = %s,
-            version = ?site.active_model().map(|m| m.version.clone()),
+            version = %site.active_model().map_or("none".to_string(), |m| m.version.to_string()),
             max_batch = b.max_batch_size,
             max_queue_delay_ms = b.max_queue_delay_ms,
             queue_capacity = b.queue_capacity,
@@ -272,8 +276,7 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
 /// serves it until the returned sender fires.
 async fn start_admin(
     cfg: &ServeConfig,
-    registry: Registry,
-    host: Arc<ServiceHost>,
+    manager: Arc<ModelManager>,
 ) -> anyhow::Result<(
     tokio::sync::oneshot::Sender<()>,
     tokio::task::JoinHandle<()>,
@@ -290,9 +293,7 @@ async fn start_admin(
         .with_context(|| format!("binding the admin API to {addr}"))?;
     let bound = listener.local_addr()?;
     let state = admin::AdminState::new(
-        registry,
-        host,
-        Arc::new(admin::ModelFileValidator),
+        manager,
         admin::AdminConfig {
             max_upload_bytes: cfg.admin.max_upload_bytes,
             tokens,
@@ -316,12 +317,12 @@ async fn start_admin(
 
 fn log_stats(service: &Arc<Service>) {
     for s in service.stats() {
-        if s.requests == 0 && s.site == fusionloc::serve::service::UNROUTED {
+        if s.requests == 0 && s.site == fusionloc::serve::UNROUTED {
             continue;
         }
         tracing::info!(
             site = %s.site,
-            version = ?s.active_version,
+            version = %s.active_version.as_ref().map_or("none".to_string(), |v| v.to_string()),
             requests = s.requests,
             ok = s.ok,
             errors = ?s.errors,

@@ -115,7 +115,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
             let summary = sim::generate_planned(&s, &opts, &planned, &out, &|n| pb.inc(n))?;
             pb.finish();
             let secs = start.elapsed().as_secs_f64();
-            println!(
+            outln!(
                 "wrote {} samples in {} sequences to {} in {:.1} s ({:.1} samples/s)",
                 summary.samples,
                 summary.sequences,
@@ -129,7 +129,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
             let s = Site::load(&site.site)?;
             let img = sim::preview::preview(&s, &site.options(), samples)?;
             img.save(&out)?;
-            println!("wrote {}", out.display());
+            outln!("wrote {}", out.display());
             Ok(())
         }
         SimCommand::Render {
@@ -151,7 +151,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
             img.save(&out)?;
             let csv = out.with_extension("csv");
             std::fs::write(&csv, scan.to_csv())?;
-            println!("wrote {} and {}", out.display(), csv.display());
+            outln!("wrote {} and {}", out.display(), csv.display());
             Ok(())
         }
     }

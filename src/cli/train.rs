@@ -1,7 +1,6 @@
 //! `fusionloc train`: fit a model on a dataset with the paper's recipe.
 
-use anyhow::{bail, Context};
-use candle_core::Device;
+use anyhow::Context;
 use clap::Args;
 use fusionloc::model::Variant;
 use fusionloc::train::optim::AdamConfig;
@@ -65,28 +64,8 @@ pub struct TrainArgs {
     pub out: PathBuf,
 }
 
-/// `cpu` or `cuda:N` (`cuda` = `cuda:0`).
-pub fn parse_device(s: &str) -> anyhow::Result<Device> {
-    let s = s.trim().to_ascii_lowercase();
-    if s == "cpu" {
-        return Ok(Device::Cpu);
-    }
-    let ordinal = match s.strip_prefix("cuda") {
-        Some("") => 0,
-        Some(rest) => match rest.strip_prefix(':').map(str::parse::<usize>) {
-            Some(Ok(n)) => n,
-            _ => bail!("bad device `{s}`: expected cpu or cuda:N"),
-        },
-        None => bail!("bad device `{s}`: expected cpu or cuda:N"),
-    };
-    if !cfg!(feature = "cuda") {
-        bail!("device `{s}` needs a build with CUDA: cargo build --release --features cuda");
-    }
-    Device::new_cuda(ordinal).with_context(|| format!("opening CUDA device {ordinal}"))
-}
-
 pub fn run(a: TrainArgs) -> anyhow::Result<()> {
-    let device = parse_device(&a.device)?;
+    let device = super::parse_device(&a.device)?;
     let model = a.arch.config(a.variant);
     model.validate()?;
     let stop = Arc::new(AtomicBool::new(false));
@@ -129,7 +108,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         command: std::env::args().collect::<Vec<_>>().join(" "),
     };
     let out = train_until(&run, &stop)?;
-    println!(
+    outln!(
         "{} after {} epochs: {} ({} train samples, {:.1} samples/s)",
         if out.stopped { "stopped" } else { "trained" },
         out.epochs_done,
@@ -137,10 +116,10 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         out.train_samples,
         out.samples_per_s
     );
-    println!("metrics: {}", out.csv_path.display());
-    println!("checkpoint: {}", out.checkpoint_path.display());
+    outln!("metrics: {}", out.csv_path.display());
+    outln!("checkpoint: {}", out.checkpoint_path.display());
     if let Some(r) = &out.final_eval {
-        println!("\n{}", r.table());
+        outln!("\n{}", r.table());
     }
     Ok(())
 }

@@ -15,9 +15,9 @@
 
 pub mod fleet;
 
+use crate::proto::keys::{self, RobotId, SiteId};
 use crate::proto::{self, RangeEncoding, RelocalizeRequest, RelocalizeResponse, Status};
 use crate::sensor::{ImageFormat, LaserScan, Pose2};
-use crate::serve::keys;
 use parking_lot::Mutex;
 use prost::Message;
 use std::collections::HashMap;
@@ -120,8 +120,8 @@ type Waiters = Arc<Mutex<HashMap<u64, oneshot::Sender<RelocalizeResponse>>>>;
 /// One robot's connection to the fleet server.
 pub struct RobotClient {
     session: zenoh::Session,
-    site: String,
-    robot: String,
+    site: SiteId,
+    robot: RobotId,
     next_id: AtomicU64,
     waiters: Waiters,
     _poses: Subscriber<()>,
@@ -162,13 +162,12 @@ impl RobotClient {
         site: &str,
         robot: &str,
     ) -> Result<Self, ClientError> {
-        keys::validate_id(site)?;
-        keys::validate_id(robot)?;
+        let (site, robot) = (SiteId::new(site)?, RobotId::new(robot)?);
         let session = zenoh::open(config).await.map_err(terr)?;
         let waiters: Waiters = Arc::default();
         let w = waiters.clone();
         let poses = session
-            .declare_subscriber(keys::pose_key(site, robot))
+            .declare_subscriber(keys::pose_key(site.as_str(), robot.as_str()))
             .callback(move |sample: Sample| {
                 match RelocalizeResponse::decode(&*sample.payload().to_bytes()) {
                     Ok(resp) => {
@@ -185,8 +184,8 @@ impl RobotClient {
         let start = rand::random::<u64>() >> 1 | 1;
         Ok(Self {
             session,
-            site: site.to_string(),
-            robot: robot.to_string(),
+            site,
+            robot,
             next_id: AtomicU64::new(start),
             waiters,
             _poses: poses,
@@ -194,11 +193,11 @@ impl RobotClient {
     }
 
     pub fn site(&self) -> &str {
-        &self.site
+        self.site.as_str()
     }
 
     pub fn robot(&self) -> &str {
-        &self.robot
+        self.robot.as_str()
     }
 
     pub fn session(&self) -> &zenoh::Session {
@@ -311,8 +310,8 @@ impl RobotClient {
         });
         RelocalizeRequest {
             request_id: self.next_request_id(),
-            site_id: self.site.clone(),
-            robot_id: self.robot.clone(),
+            site_id: self.site.to_string(),
+            robot_id: self.robot.to_string(),
             stamp_ns,
             image: Some(proto::Image {
                 format: proto::ImageFormat::from(format) as i32,
@@ -356,7 +355,7 @@ impl RobotClient {
     ) -> Result<RelocalizeResponse, ClientError> {
         let replies = self
             .session
-            .get(keys::query_key(&self.site, &self.robot))
+            .get(keys::query_key(self.site.as_str(), self.robot.as_str()))
             .payload(payload)
             .congestion_control(CongestionControl::Block)
             .timeout(timeout)
@@ -398,7 +397,10 @@ impl RobotClient {
         self.waiters.lock().insert(id, tx);
         let sent = self
             .session
-            .put(keys::request_key(&self.site, &self.robot), payload)
+            .put(
+                keys::request_key(self.site.as_str(), self.robot.as_str()),
+                payload,
+            )
             .congestion_control(CongestionControl::Block)
             .await;
         if let Err(e) = sent {

@@ -278,6 +278,15 @@ impl ModelConfig {
         }
     }
 
+    /// Which inputs this model reads and how it prepares them.
+    pub fn inputs(&self) -> super::preprocess::InputSpec {
+        super::preprocess::InputSpec {
+            preprocess: self.preprocess.clone(),
+            image: self.uses_image(),
+            scan: self.uses_scan(),
+        }
+    }
+
     pub fn uses_image(&self) -> bool {
         !matches!(self.variant, Variant::PointLoc)
     }

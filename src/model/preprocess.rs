@@ -177,6 +177,126 @@ impl PreprocessConfig {
     }
 }
 
+/// One input of a model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Input {
+    Image,
+    Scan,
+}
+
+impl std::fmt::Display for Input {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Input::Image => "image",
+            Input::Scan => "scan",
+        })
+    }
+}
+
+/// Why a sample could not be prepared for a model.
+#[derive(Debug, thiserror::Error)]
+pub enum PrepareError {
+    /// The model reads this input and the sample has none.
+    #[error("the model needs a {0} and the sample has none")]
+    Missing(Input),
+    #[error(transparent)]
+    Scan(PreprocessError),
+    #[error(transparent)]
+    Image(PreprocessError),
+}
+
+impl PrepareError {
+    /// The input the error is about.
+    pub fn input(&self) -> Input {
+        match self {
+            PrepareError::Missing(i) => *i,
+            PrepareError::Scan(_) => Input::Scan,
+            PrepareError::Image(_) => Input::Image,
+        }
+    }
+}
+
+/// Which inputs a model reads and how it prepares them: the one answer to
+/// "does this model use the image / the scan", owned by the model config
+/// ([`crate::model::ModelConfig::inputs`]) and used by the trainer, the
+/// server and `fusionloc predict` alike. Inputs the model does not read are
+/// left empty in the [`PreparedSample`] and never looked at.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InputSpec {
+    pub preprocess: PreprocessConfig,
+    pub image: bool,
+    pub scan: bool,
+}
+
+impl InputSpec {
+    /// A model that reads both inputs with `preprocess`.
+    pub fn both(preprocess: PreprocessConfig) -> Self {
+        Self {
+            preprocess,
+            image: true,
+            scan: true,
+        }
+    }
+
+    /// Whether the model reads `input`.
+    pub fn uses(&self, input: Input) -> bool {
+        match input {
+            Input::Image => self.image,
+            Input::Scan => self.scan,
+        }
+    }
+
+    /// Checks that every input the model reads is present, before any
+    /// decoding work.
+    pub fn check_present(&self, has_image: bool, has_scan: bool) -> Result<(), PrepareError> {
+        if self.image && !has_image {
+            return Err(PrepareError::Missing(Input::Image));
+        }
+        if self.scan && !has_scan {
+            return Err(PrepareError::Missing(Input::Scan));
+        }
+        Ok(())
+    }
+
+    /// The scan's points (empty when the model reads no scan).
+    pub fn scan_points(&self, scan: Option<&LaserScan>) -> Result<Vec<f32>, PrepareError> {
+        if !self.scan {
+            return Ok(Vec::new());
+        }
+        let scan = scan.ok_or(PrepareError::Missing(Input::Scan))?;
+        self.preprocess
+            .prepare_scan(scan)
+            .map_err(PrepareError::Scan)
+    }
+
+    /// The image's normalised pixels (empty when the model reads no image).
+    pub fn image_pixels(
+        &self,
+        image: Option<&RgbImage>,
+        crop: Crop,
+    ) -> Result<Vec<f32>, PrepareError> {
+        if !self.image {
+            return Ok(Vec::new());
+        }
+        let image = image.ok_or(PrepareError::Missing(Input::Image))?;
+        self.preprocess
+            .prepare_image_with(image, crop)
+            .map_err(PrepareError::Image)
+    }
+
+    /// One inference sample (centre crop): scan first, then image.
+    pub fn prepare(
+        &self,
+        image: Option<&RgbImage>,
+        scan: Option<&LaserScan>,
+    ) -> Result<PreparedSample, PrepareError> {
+        Ok(PreparedSample {
+            points: self.scan_points(scan)?,
+            image: self.image_pixels(image, Crop::Center)?,
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -194,6 +314,45 @@ mod tests {
         assert!((v[0] - r).abs() < 1e-4);
         let g = (0.0 - IMAGENET_MEAN[1]) / IMAGENET_STD[1];
         assert!((v[32 * 32] - g).abs() < 1e-4);
+    }
+
+    #[test]
+    fn input_spec_prepares_only_what_the_model_reads() {
+        let pre = PreprocessConfig {
+            image_size: 16,
+            num_points: 8,
+            min_valid_points: 4,
+            ..Default::default()
+        };
+        let scan = LaserScan {
+            angle_min: 0.0,
+            angle_increment: 1f32.to_radians(),
+            range_min: 0.1,
+            range_max: 12.0,
+            ranges: vec![2.0; 90],
+        };
+        let img = RgbImage::from_pixel(20, 20, image::Rgb([10, 20, 30]));
+        let both = InputSpec::both(pre.clone());
+        let s = both.prepare(Some(&img), Some(&scan)).unwrap();
+        assert_eq!((s.image.len(), s.points.len()), (3 * 16 * 16, 16));
+        assert!(matches!(
+            both.prepare(None, Some(&scan)),
+            Err(PrepareError::Missing(Input::Image))
+        ));
+        assert!(matches!(
+            both.check_present(true, false),
+            Err(PrepareError::Missing(Input::Scan))
+        ));
+        let scan_only = InputSpec {
+            image: false,
+            ..both.clone()
+        };
+        scan_only.check_present(false, true).unwrap();
+        let s = scan_only.prepare(None, Some(&scan)).unwrap();
+        assert!(s.image.is_empty());
+        let tiny = RgbImage::new(4, 4);
+        let e = both.prepare(Some(&tiny), Some(&scan)).unwrap_err();
+        assert_eq!(e.input(), Input::Image);
     }
 
     #[test]

@@ -26,7 +26,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 /// Longest site id accepted.
-pub const MAX_SITE_ID_LEN: usize = 64;
+pub const MAX_SITE_ID_LEN: usize = crate::proto::keys::MAX_ID_LEN;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RegistryError {
@@ -62,16 +62,8 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RegistryError + '_ {
 
 /// Checks that a site id is safe as a folder name and a Zenoh key chunk.
 pub fn validate_site_id(site: &str) -> Result<(), RegistryError> {
-    let ok = !site.is_empty()
-        && site.len() <= MAX_SITE_ID_LEN
-        && site
-            .bytes()
-            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
-    if ok {
-        Ok(())
-    } else {
-        Err(RegistryError::InvalidSiteId(site.to_string()))
-    }
+    crate::proto::keys::validate_id(site)
+        .map_err(|_| RegistryError::InvalidSiteId(site.to_string()))
 }
 
 /// What the registry records about one stored model version.

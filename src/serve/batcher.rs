@@ -3,14 +3,14 @@
 //! request's arrival in the queue) for up to `max_batch_size - 1` more, then
 //! runs one forward pass on the model read from the slot at batch start.
 
-use super::backend::{ActiveModel, BackendError};
+use super::backend::{ActiveModel, BackendError, ModelVersion};
 use super::config::BatchConfig;
-use super::site::SiteShared;
+use super::slot::ModelSlot;
+use super::stats::SiteStats;
 use crate::model::preprocess::PreparedSample;
-use crate::proto::Status;
 use crate::sensor::Pose2;
 use crossbeam_channel::{Receiver, RecvTimeoutError};
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::oneshot;
@@ -25,11 +25,34 @@ pub(crate) struct Job {
     pub(crate) reply: oneshot::Sender<Outcome>,
 }
 
+/// State shared by a site's handle and its inference threads.
+pub(crate) struct SiteShared {
+    pub(crate) name: String,
+    pub(crate) slot: ModelSlot,
+    pub(crate) stats: SiteStats,
+    /// Requests admitted and not yet answered.
+    pub(crate) pending: AtomicUsize,
+    pub(crate) batch_ids: Arc<AtomicU64>,
+}
+
+/// Why a job got no pose; the service maps it to a wire status.
+#[derive(Debug, Clone, thiserror::Error)]
+pub(crate) enum BatchError {
+    #[error("site {site} has no active model")]
+    NoActiveModel { site: String },
+    #[error("deadline passed after {} ms in the queue", .waited.as_millis())]
+    DeadlineExceeded { waited: Duration },
+    /// The forward pass failed (shared by every job of the batch).
+    #[error("{0}")]
+    Backend(Arc<BackendError>),
+}
+
 /// What the batcher answers for one job.
 #[derive(Debug)]
 pub(crate) struct Outcome {
-    pub(crate) result: Result<Pose2, (Status, String)>,
-    pub(crate) model_version: String,
+    pub(crate) result: Result<Pose2, BatchError>,
+    /// The model that ran the job, `None` when none did.
+    pub(crate) model_version: Option<ModelVersion>,
     pub(crate) queue: Duration,
     pub(crate) inference: Duration,
     pub(crate) batch_size: usize,
@@ -81,10 +104,10 @@ pub(crate) fn run_worker(shared: &SiteShared, cfg: &BatchConfig, rx: &Receiver<J
     tracing::debug!(site = %shared.name, "inference thread exits");
 }
 
-fn fail(job: Job, status: Status, msg: String, now: Instant) {
+fn fail(job: Job, error: BatchError, now: Instant) {
     let _ = job.reply.send(Outcome {
-        result: Err((status, msg)),
-        model_version: String::new(),
+        result: Err(error),
+        model_version: None,
         queue: now.saturating_duration_since(job.enqueued),
         inference: Duration::ZERO,
         batch_size: 0,
@@ -99,8 +122,9 @@ fn run_batch(shared: &SiteShared, batch: Vec<Job>) {
         for j in batch {
             fail(
                 j,
-                Status::NoActiveModel,
-                format!("site {} has no active model", shared.name),
+                BatchError::NoActiveModel {
+                    site: shared.name.clone(),
+                },
                 start,
             );
         }
@@ -113,21 +137,10 @@ fn run_batch(shared: &SiteShared, batch: Vec<Job>) {
     for j in batch {
         if j.deadline.is_some_and(|d| d <= start) {
             let waited = start.saturating_duration_since(j.enqueued);
-            fail(
-                j,
-                Status::DeadlineExceeded,
-                format!(
-                    "deadline passed after {} ms in the queue",
-                    waited.as_millis()
-                ),
-                start,
-            );
+            fail(j, BatchError::DeadlineExceeded { waited }, start);
             continue;
         }
-        let (p, c) = (&j.prepared_for.backend, &current.backend);
-        let compatible = p.preprocess() == c.preprocess()
-            && p.uses_image() == c.uses_image()
-            && p.uses_scan() == c.uses_scan();
+        let compatible = j.prepared_for.backend.inputs() == current.backend.inputs();
         let model = if Arc::ptr_eq(&j.prepared_for, &current) || compatible {
             current.clone()
         } else {
@@ -180,7 +193,7 @@ fn run_group(shared: &SiteShared, model: &ActiveModel, jobs: Vec<Job>, start: In
             for ((enqueued, reply), pose) in rest.into_iter().zip(poses) {
                 let _ = reply.send(Outcome {
                     result: Ok(pose),
-                    model_version: model.version.clone(),
+                    model_version: Some(model.version.clone()),
                     queue: start.saturating_duration_since(enqueued),
                     inference,
                     batch_size: n,
@@ -190,10 +203,11 @@ fn run_group(shared: &SiteShared, model: &ActiveModel, jobs: Vec<Job>, start: In
         }
         Err(e) => {
             tracing::error!(site = %shared.name, version = %model.version, error = %e, "batch failed");
+            let e = Arc::new(e);
             for (enqueued, reply) in rest {
                 let _ = reply.send(Outcome {
-                    result: Err((Status::Internal, e.to_string())),
-                    model_version: model.version.clone(),
+                    result: Err(BatchError::Backend(e.clone())),
+                    model_version: Some(model.version.clone()),
                     queue: start.saturating_duration_since(enqueued),
                     inference,
                     batch_size: n,
@@ -207,13 +221,23 @@ fn run_group(shared: &SiteShared, model: &ActiveModel, jobs: Vec<Job>, start: In
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::preprocess::PreprocessConfig;
+    use crate::model::preprocess::{InputSpec, PreprocessConfig};
     use crate::serve::backend::PoseBackend;
 
-    struct Null(PreprocessConfig);
+    struct Null(InputSpec);
+
+    impl Null {
+        fn new(pre: PreprocessConfig) -> Arc<Self> {
+            Arc::new(Null(InputSpec::both(pre)))
+        }
+    }
+
+    fn v(name: &str) -> ModelVersion {
+        ModelVersion::from(name)
+    }
 
     impl PoseBackend for Null {
-        fn preprocess(&self) -> &PreprocessConfig {
+        fn inputs(&self) -> &InputSpec {
             &self.0
         }
         fn infer(&self, b: &[PreparedSample]) -> Result<Vec<Pose2>, BackendError> {
@@ -238,7 +262,7 @@ mod tests {
 
     #[test]
     fn takes_what_is_queued_up_to_the_max_and_stops_at_the_delay() {
-        let m = ActiveModel::new("v", Arc::new(Null(PreprocessConfig::default())));
+        let m = ActiveModel::new(v("v"), Null::new(PreprocessConfig::default()));
         let (tx, rx) = crossbeam_channel::unbounded();
         let cfg = BatchConfig {
             max_batch_size: 3,
@@ -279,16 +303,13 @@ mod tests {
 
     #[test]
     fn queued_jobs_prepared_for_a_swapped_out_model_run_on_it() {
-        use crate::serve::site::{ModelSlot, SiteShared};
-        use crate::serve::stats::SiteStats;
-        use std::sync::atomic::{AtomicU64, AtomicUsize};
-        let old = ActiveModel::new("old", Arc::new(Null(PreprocessConfig::default())));
-        let same = ActiveModel::new("same-prep", Arc::new(Null(PreprocessConfig::default())));
+        let old = ActiveModel::new(v("old"), Null::new(PreprocessConfig::default()));
+        let same = ActiveModel::new(v("same-prep"), Null::new(PreprocessConfig::default()));
         let other = PreprocessConfig {
             image_size: 128,
             ..Default::default()
         };
-        let new = ActiveModel::new("new", Arc::new(Null(other)));
+        let new = ActiveModel::new(v("new"), Null::new(other));
         let shared = SiteShared {
             name: "s".into(),
             slot: ModelSlot::default(),
@@ -301,7 +322,10 @@ mod tests {
         shared.slot.replace(Some(same.clone()));
         let (j, r) = job(&old, now);
         run_batch(&shared, vec![j]);
-        assert_eq!(r.blocking_recv().unwrap().model_version, "same-prep");
+        assert_eq!(
+            r.blocking_recv().unwrap().model_version,
+            Some(v("same-prep"))
+        );
         // Different preprocessing: it runs on the model it was prepared for,
         // while a job prepared for the new model runs on the new one, in
         // separate forward passes.
@@ -310,24 +334,24 @@ mod tests {
         let (b, rb) = job(&new, now);
         run_batch(&shared, vec![a, b]);
         let (oa, ob) = (ra.blocking_recv().unwrap(), rb.blocking_recv().unwrap());
-        assert_eq!((oa.model_version.as_str(), oa.batch_size), ("old", 1));
-        assert_eq!((ob.model_version.as_str(), ob.batch_size), ("new", 1));
+        assert_eq!((oa.model_version, oa.batch_size), (Some(v("old")), 1));
+        assert_eq!((ob.model_version, ob.batch_size), (Some(v("new")), 1));
         assert_ne!(oa.batch_id, ob.batch_id);
         // No model at all: NO_ACTIVE_MODEL, and an expired job DEADLINE_EXCEEDED.
         shared.slot.replace(None);
         let (c, rc) = job(&new, now);
         run_batch(&shared, vec![c]);
-        assert_eq!(
-            rc.blocking_recv().unwrap().result.unwrap_err().0,
-            Status::NoActiveModel
-        );
+        assert!(matches!(
+            rc.blocking_recv().unwrap().result,
+            Err(BatchError::NoActiveModel { .. })
+        ));
         shared.slot.replace(Some(new.clone()));
         let (mut d, rd) = job(&new, now);
         d.deadline = Some(now);
         run_batch(&shared, vec![d]);
-        assert_eq!(
-            rd.blocking_recv().unwrap().result.unwrap_err().0,
-            Status::DeadlineExceeded
-        );
+        assert!(matches!(
+            rd.blocking_recv().unwrap().result,
+            Err(BatchError::DeadlineExceeded { .. })
+        ));
     }
 }

@@ -132,6 +132,22 @@ pub struct SiteSettings {
     pub batching: Option<BatchConfig>,
 }
 
+/// A named bearer token from the config file or the environment.
+#[derive(Clone, Deserialize)]
+pub struct Token {
+    pub name: String,
+    pub token: String,
+}
+
+impl std::fmt::Debug for Token {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Token")
+            .field("name", &self.name)
+            .field("token", &"<redacted>")
+            .finish()
+    }
+}
+
 /// The operator REST admin API (docs/API.md).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -142,7 +158,7 @@ pub struct AdminSettings {
     pub max_upload_bytes: usize,
     /// Bearer tokens for the mutating endpoints (`[[admin.tokens]]` with
     /// `name` and `token`); `FUSIONLOC_ADMIN_TOKEN` adds one named `env`.
-    pub tokens: Vec<super::admin::Token>,
+    pub tokens: Vec<Token>,
 }
 
 impl Default for AdminSettings {
@@ -241,12 +257,12 @@ impl ServeConfig {
             }
         }
         for s in self.sites.keys() {
-            if let Err(e) = super::keys::validate_id(s) {
+            if let Err(e) = crate::proto::keys::validate_id(s) {
                 return bad(format!("site {s:?}: {e}"));
             }
         }
         if let Some(id) = &self.server_id {
-            if let Err(e) = super::keys::validate_id(id) {
+            if let Err(e) = crate::proto::keys::validate_id(id) {
                 return bad(format!("server_id {id:?}: {e}"));
             }
         }

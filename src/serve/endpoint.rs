@@ -2,8 +2,8 @@
 //! queryable, the pose publications and the server's liveliness token.
 
 use super::config::{Limits, ZenohSettings};
-use super::keys;
 use super::service::Service;
+use crate::proto::keys;
 use crate::proto::{RelocalizeResponse, Status};
 use prost::Message;
 use std::collections::BTreeMap;

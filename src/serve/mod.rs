@@ -3,28 +3,41 @@
 //! active model on dedicated inference threads, and every request gets
 //! exactly one reply (a pose or a typed error). See docs/PROTOCOL.md.
 //!
-//! Data path: [`endpoint`] (Zenoh) -> [`Service::relocalize`] (limits,
-//! decoding, preprocessing on a thread pool) -> [`site::Site`] queue ->
-//! [`batcher`] -> [`backend::PoseBackend::infer`].
+//! Data path: [`Server`] (Zenoh endpoint) -> [`Service::relocalize`] (limits,
+//! decoding, preprocessing on a thread pool) -> [`Site`] queue ->
+//! batcher -> [`PoseBackend::infer`].
+//!
+//! Model path: [`admin`] (HTTP) -> [`ModelManager`] (validate once, store,
+//! activate with roll-back) -> registry + [`Site`] slot. The FusionLoc model
+//! enters only through the adapter [`PredictorLoader`] / [`FusionLocBackend`].
 
 pub mod admin;
-pub mod backend;
-pub(crate) mod batcher;
-pub mod config;
-pub mod endpoint;
-pub mod host;
-pub mod keys;
-pub mod predictor;
-pub mod service;
-pub mod site;
-pub mod stats;
-pub mod store;
+mod backend;
+mod batcher;
+mod config;
+mod endpoint;
+mod fusionloc;
+mod metrics;
+mod models;
+mod service;
+mod site;
+mod slot;
+mod stats;
 
-pub use backend::{ActiveModel, BackendError, ModelLoader, PoseBackend};
-pub use config::{BatchConfig, Limits, ServeConfig, ZenohSettings};
-pub use endpoint::{Server, ServerError, ServerOptions};
-pub use predictor::PredictorLoader;
-pub use service::{Reply, Service, ServiceError};
-pub use site::{ModelSlot, Site};
-pub use stats::{SiteStats, SiteStatsSnapshot};
-pub use store::{ModelStore, StoreError, StoredModel};
+pub use backend::{
+    ActiveModel, BackendError, LoadedModel, ModelCodeError, ModelLoader, ModelSummary,
+    ModelVersion, PoseBackend,
+};
+pub use config::{
+    AdminSettings, BatchConfig, ConfigError, Limits, ServeConfig, SiteSettings, Token,
+    ZenohSettings,
+};
+pub use endpoint::{server_zenoh_config, Server, ServerError, ServerOptions};
+pub use fusionloc::{FusionLocBackend, PredictorLoader};
+pub use models::{
+    Activation, ModelManager, Models, ModelsError, Readiness, SiteModels, UploadOptions, Uploaded,
+};
+pub use service::{Reply, Service, ServiceError, UNROUTED};
+pub use site::{Site, SiteError};
+pub use slot::ModelSlot;
+pub use stats::{SiteStats, SiteStatsSnapshot, LATENCY_BUCKETS_MS};

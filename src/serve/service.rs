@@ -2,14 +2,13 @@
 //! hand-off to a site's batcher. The Zenoh endpoint (and tests) feed it raw
 //! request bytes and publish the response it returns.
 
-use super::backend::{ActiveModel, ModelLoader};
-use super::batcher::Job;
+use super::backend::ActiveModel;
+use super::batcher::{BatchError, Job};
 use super::config::{BatchConfig, Limits};
-use super::keys;
 use super::site::{Site, SiteError};
 use super::stats::{SiteStats, SiteStatsSnapshot};
-use super::store::{ModelStore, StoreError};
-use crate::model::preprocess::PreparedSample;
+use crate::model::preprocess::{Crop, Input, PrepareError, PreparedSample};
+use crate::proto::keys;
 use crate::proto::{self, RelocalizeRequest, RelocalizeResponse, Status, Timings};
 use crate::sensor::{decode_image, ImageLimits};
 use parking_lot::RwLock;
@@ -27,8 +26,6 @@ pub const UNROUTED: &str = "_unrouted";
 pub enum ServiceError {
     #[error(transparent)]
     Site(#[from] SiteError),
-    #[error(transparent)]
-    Store(#[from] StoreError),
     #[error("invalid site id {site:?}: {source}")]
     SiteId {
         site: String,
@@ -149,38 +146,6 @@ impl Service {
         let mut v: Vec<_> = self.sites.read().values().map(|s| s.stats()).collect();
         v.push(self.unrouted.snapshot(UNROUTED, None, 0));
         v
-    }
-
-    /// Adds every site of `store` and activates its active model through
-    /// `loader`. A site whose model fails to load is served without a model
-    /// (NO_ACTIVE_MODEL) and reported in the returned list; others still load.
-    pub fn load_from_store(
-        &self,
-        store: &dyn ModelStore,
-        loader: &dyn ModelLoader,
-        batching_for: &dyn Fn(&str) -> BatchConfig,
-    ) -> Result<Vec<(String, String)>, ServiceError> {
-        let mut failures = Vec::new();
-        for name in store.sites()? {
-            let site = self.add_site(&name, Some(batching_for(&name)))?;
-            match store.active(&name) {
-                Ok(Some(m)) => match loader.load(&name, &m.version, &m.bytes) {
-                    Ok(backend) => {
-                        site.activate(ActiveModel::new(m.version, backend));
-                    }
-                    Err(e) => {
-                        tracing::error!(site = %name, version = %m.version, error = %e, "model not loaded");
-                        failures.push((name.clone(), e.to_string()));
-                    }
-                },
-                Ok(None) => tracing::warn!(site = %name, "site has no active model"),
-                Err(e) => {
-                    tracing::error!(site = %name, error = %e, "registry entry not loaded");
-                    failures.push((name.clone(), e.to_string()));
-                }
-            }
-        }
-        Ok(failures)
     }
 
     /// Handles one request received on the key of `(key_site, key_robot)`
@@ -307,21 +272,12 @@ impl Service {
                 ),
             ));
         };
-        let (uses_image, uses_scan) = (model.backend.uses_image(), model.backend.uses_scan());
-        let image = match req.image {
-            Some(i) => Some(i),
-            None if uses_image => {
-                return Err(reject(Status::MalformedMessage, "request has no image"))
-            }
-            None => None,
-        };
-        let scan = match req.scan {
-            Some(s) => Some(s),
-            None if uses_scan => {
-                return Err(reject(Status::MalformedMessage, "request has no scan"))
-            }
-            None => None,
-        };
+        model
+            .backend
+            .inputs()
+            .check_present(req.image.is_some(), req.scan.is_some())
+            .map_err(|e| prepare_rejection(&e))?;
+        let (image, scan) = (req.image, req.scan);
         let budget_ms = match req.deadline_ms {
             Some(ms) if ms > 0 => ms,
             _ => self.limits.default_deadline_ms,
@@ -373,10 +329,8 @@ impl Service {
         timings.inference_us = out.inference.as_micros() as u64;
         timings.batch_size = out.batch_size as u32;
         timings.batch_id = out.batch_id;
-        response.model_version = out.model_version;
-        let pose = out
-            .result
-            .map_err(|(status, message)| reject(status, message))?;
+        response.model_version = out.model_version.map(|v| v.to_string()).unwrap_or_default();
+        let pose = out.result.map_err(|e| batch_rejection(&e))?;
         response.pose = Some(pose.into());
         Ok(())
     }
@@ -405,40 +359,62 @@ impl Service {
     }
 }
 
-/// Scan first (cheap), then the image; only the inputs the model uses (the
-/// caller has checked those are present). Errors map to their wire status.
+/// The wire status of a batcher error.
+fn batch_rejection(e: &BatchError) -> Rejection {
+    let status = match e {
+        BatchError::NoActiveModel { .. } => Status::NoActiveModel,
+        BatchError::DeadlineExceeded { .. } => Status::DeadlineExceeded,
+        BatchError::Backend(_) => Status::Internal,
+    };
+    reject(status, e.to_string())
+}
+
+/// The wire status of a preparation error.
+fn prepare_rejection(e: &PrepareError) -> Rejection {
+    match e {
+        PrepareError::Missing(i) => reject(Status::MalformedMessage, format!("request has no {i}")),
+        PrepareError::Scan(e) => reject(Status::InvalidScan, e.to_string()),
+        PrepareError::Image(e) => reject(Status::UndecodableImage, e.to_string()),
+    }
+}
+
+/// Scan first (cheap), then the image, through the model's input spec; only
+/// the inputs the model reads are decoded (the caller has checked those are
+/// present). Errors map to their wire status.
 fn prepare(
     model: &ActiveModel,
     image: Option<&proto::Image>,
     scan: Option<&proto::LaserScan>,
     limits: &ImageLimits,
 ) -> Result<PreparedSample, Rejection> {
-    let backend = &model.backend;
-    let cfg = backend.preprocess();
-    let points = match scan {
-        Some(scan) if backend.uses_scan() => {
-            let scan = scan
-                .to_sensor()
-                .map_err(|e| reject(Status::InvalidScan, e.to_string()))?;
-            cfg.prepare_scan(&scan)
-                .map_err(|e| reject(Status::InvalidScan, e.to_string()))?
-        }
-        _ => Vec::new(),
+    let inputs = model.backend.inputs();
+    let scan = match scan {
+        Some(scan) if inputs.uses(Input::Scan) => Some(
+            scan.to_sensor()
+                .map_err(|e| reject(Status::InvalidScan, e.to_string()))?,
+        ),
+        _ => None,
     };
+    let points = inputs
+        .scan_points(scan.as_ref())
+        .map_err(|e| prepare_rejection(&e))?;
     let image = match image {
-        Some(image) if backend.uses_image() => {
+        Some(image) if inputs.uses(Input::Image) => {
             let format = proto::ImageFormat::try_from(image.format).map_err(|_| {
                 reject(
                     Status::MalformedMessage,
                     format!("unknown image format {}", image.format),
                 )
             })?;
-            let img = decode_image(&image.data, format.to_sensor(), limits)
-                .map_err(|e| reject(Status::UndecodableImage, e.to_string()))?;
-            cfg.prepare_image(&img)
-                .map_err(|e| reject(Status::UndecodableImage, e.to_string()))?
+            Some(
+                decode_image(&image.data, format.to_sensor(), limits)
+                    .map_err(|e| reject(Status::UndecodableImage, e.to_string()))?,
+            )
         }
-        _ => Vec::new(),
+        _ => None,
     };
+    let image = inputs
+        .image_pixels(image.as_ref(), Crop::Center)
+        .map_err(|e| prepare_rejection(&e))?;
     Ok(PreparedSample { image, points })
 }

@@ -2,42 +2,15 @@
 //! threads, and its statistics.
 
 use super::backend::ActiveModel;
-use super::batcher::{self, Job};
+use super::batcher::{self, Job, SiteShared};
 use super::config::BatchConfig;
+use super::slot::ModelSlot;
 use super::stats::{SiteStats, SiteStatsSnapshot};
 use crate::proto::Status;
-use parking_lot::{Mutex, RwLock};
+use parking_lot::Mutex;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
-
-/// The model a site serves now. Readers take an `Arc` at batch start, so a
-/// swap never disturbs a batch in flight: it finishes on the model it began
-/// with, and the next batch uses the new one.
-#[derive(Debug, Default)]
-pub struct ModelSlot {
-    inner: RwLock<Option<Arc<ActiveModel>>>,
-}
-
-impl ModelSlot {
-    pub fn current(&self) -> Option<Arc<ActiveModel>> {
-        self.inner.read().clone()
-    }
-
-    /// Installs `model` (or clears the slot with `None`), returning the previous one.
-    pub fn replace(&self, model: Option<Arc<ActiveModel>>) -> Option<Arc<ActiveModel>> {
-        std::mem::replace(&mut *self.inner.write(), model)
-    }
-}
-
-/// State shared by a site's handle and its inference threads.
-pub(crate) struct SiteShared {
-    pub(crate) name: String,
-    pub(crate) slot: ModelSlot,
-    pub(crate) stats: SiteStats,
-    pub(crate) pending: AtomicUsize,
-    pub(crate) batch_ids: Arc<AtomicU64>,
-}
 
 /// A served site. Created by [`super::Service::add_site`].
 pub struct Site {
@@ -124,6 +97,12 @@ impl Site {
         let old = self.shared.slot.replace(Some(model.clone()));
         tracing::info!(site = %self.name(), version = %model.version, "model activated");
         old
+    }
+
+    /// Puts `model` back as it was (`None`: no model), e.g. to roll back a
+    /// failed activation; returns what was there.
+    pub fn restore(&self, model: Option<Arc<ActiveModel>>) -> Option<Arc<ActiveModel>> {
+        self.shared.slot.replace(model)
     }
 
     /// Clears the slot: new requests get NO_ACTIVE_MODEL.

@@ -1,5 +1,6 @@
 //! Per-site counters and histograms, kept where the admin API can read them.
 
+use super::backend::ModelVersion;
 use crate::proto::Status;
 use parking_lot::Mutex;
 use serde::Serialize;
@@ -36,7 +37,7 @@ pub struct SiteStats {
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct SiteStatsSnapshot {
     pub site: String,
-    pub active_version: Option<String>,
+    pub active_version: Option<ModelVersion>,
     /// Requests answered (every reply counts once, success or error).
     pub requests: u64,
     pub ok: u64,
@@ -87,7 +88,7 @@ impl SiteStats {
     pub fn snapshot(
         &self,
         site: &str,
-        active_version: Option<String>,
+        active_version: Option<ModelVersion>,
         pending: usize,
     ) -> SiteStatsSnapshot {
         let g = self.inner.lock();
@@ -135,7 +136,7 @@ mod tests {
         s.record_reply(Status::Overloaded, Duration::from_secs(100));
         s.record_batch(3, Duration::from_millis(4));
         s.record_batch(3, Duration::from_millis(6));
-        let snap = s.snapshot("a", Some("1".into()), 0);
+        let snap = s.snapshot("a", Some(ModelVersion::Stored(1)), 0);
         assert_eq!(snap.requests, 2);
         assert_eq!(snap.ok, 1);
         assert_eq!(snap.errors.get("overloaded"), Some(&1));

@@ -5,6 +5,7 @@
 
 use super::site::*;
 use super::world::{Material, Texture};
+use super::SimError;
 
 fn wall(from: [f64; 2], to: [f64; 2]) -> WallSpec {
     WallSpec {
@@ -119,6 +120,18 @@ const GREY_BLUE: Material = Material::new(Texture::Plaster, [0.58, 0.64, 0.72]);
 
 /// The testbed room: 14 m x 10 m, twelve tables, a service counter, two
 /// pillars, doors, posters and signs. Sequences as in the paper's Table I.
+impl Site {
+    /// A built-in site: `set01` or `set02`.
+    pub fn builtin(name: &str) -> Result<Self, SimError> {
+        let spec = match name {
+            "set01" => set01(),
+            "set02" => set02(),
+            other => return Err(SimError::UnknownSite(other.to_string())),
+        };
+        Self::from_spec(spec)
+    }
+}
+
 pub fn set01() -> SiteSpec {
     let (w, d) = (14.0, 10.0);
     let t = 0.075;

@@ -301,16 +301,6 @@ const POT: Material = Material::new(Texture::Plain, [0.66, 0.33, 0.2]);
 const LEAVES: Material = Material::new(Texture::Foliage, [0.2, 0.5, 0.22]);
 
 impl Site {
-    /// A built-in site: `set01` or `set02`.
-    pub fn builtin(name: &str) -> Result<Self, SimError> {
-        let spec = match name {
-            "set01" => super::builtin::set01(),
-            "set02" => super::builtin::set02(),
-            other => return Err(SimError::UnknownSite(other.to_string())),
-        };
-        Self::from_spec(spec)
-    }
-
     /// Reads a site description from a TOML file.
     pub fn from_toml(path: &Path) -> Result<Self, SimError> {
         let text = std::fs::read_to_string(path).map_err(|e| SimError::Io {

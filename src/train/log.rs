@@ -166,7 +166,7 @@ pub fn truncate_after(path: &Path, keep_through: usize) -> Result<(), TrainError
         text.push_str(&r.to_csv_line());
         text.push('\n');
     }
-    super::checkpoint::write_atomic(path, text.as_bytes())
+    super::tensorfile::write_atomic(path, text.as_bytes())
 }
 
 #[cfg(test)]

@@ -11,6 +11,7 @@ pub mod log;
 pub mod metrics;
 pub mod optim;
 pub mod plots;
+mod tensorfile;
 pub mod trainer;
 
 pub use trainer::{

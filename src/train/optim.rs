@@ -12,7 +12,7 @@
 //! count per parameter) is keyed by parameter name so it survives a save / load
 //! round trip exactly, whatever the order the parameters are given in.
 
-use super::checkpoint::{read_safetensors, write_safetensors};
+use super::tensorfile::{read_safetensors, write_safetensors};
 use super::TrainError;
 use candle_core::{backprop::GradStore, Tensor, Var};
 use serde::{Deserialize, Serialize};

@@ -27,7 +27,7 @@ use super::optim::{Adam, AdamConfig};
 use super::TrainError;
 use crate::data::{ColorJitter, Dataset, Loader, LoaderConfig, Sample};
 use crate::model::io::varmap_tensors;
-use crate::model::preprocess::PreparedSample;
+use crate::model::preprocess::{Crop, PreparedSample};
 use crate::model::{
     build_model, fill_varmap, import_torchvision, load_model_bytes, model_to_bytes,
     named_trainable_vars, save_model, ModelConfig, PoseLoss, PoseNet, PoseStats, Predictor,
@@ -147,22 +147,25 @@ pub fn pose_stats(poses: &[Pose2]) -> PoseStats {
     }
 }
 
-/// Reads, decodes and preprocesses one sample the way the server does.
+/// Reads, decodes and preprocesses one sample the way the server does (the
+/// model config's [`crate::model::preprocess::InputSpec`]).
 pub fn prepare_sample(cfg: &ModelConfig, s: &Sample) -> Result<PreparedSample, TrainError> {
-    let pre = &cfg.preprocess;
-    let image = if cfg.uses_image() {
+    let inputs = cfg.inputs();
+    let image = if inputs.image {
         let bytes = std::fs::read(&s.image).map_err(|e| TrainError::io(&s.image, e))?;
         let img = decode_image(&bytes, None, &ImageLimits::default())
             .map_err(|e| TrainError::format(&s.image, e.to_string()))?;
-        pre.prepare_image(&img)
+        inputs
+            .image_pixels(Some(&img), Crop::Center)
             .map_err(|e| TrainError::format(&s.image, e.to_string()))?
     } else {
         Vec::new()
     };
-    let points = if cfg.uses_scan() {
+    let points = if inputs.scan {
         let scan = LaserScan::read_file(&s.scan)
             .map_err(|e| TrainError::format(&s.scan, e.to_string()))?;
-        pre.prepare_scan(&scan)
+        inputs
+            .scan_points(Some(&scan))
             .map_err(|e| TrainError::format(&s.scan, e.to_string()))?
     } else {
         Vec::new()
@@ -646,10 +649,10 @@ pub fn train(
             let rep = EvalReport::from_samples(&errs)?;
             tracing::info!(
                 epoch,
-                median_m = rep.average.median_position_m,
-                mean_m = rep.average.mean_position_m,
-                median_deg = rep.average.median_orientation_deg,
-                mean_deg = rep.average.mean_orientation_deg,
+                median_m = %format_args!("{:.3}", rep.average.median_position_m),
+                mean_m = %format_args!("{:.3}", rep.average.mean_position_m),
+                median_deg = %format_args!("{:.2}", rep.average.median_orientation_deg),
+                mean_deg = %format_args!("{:.2}", rep.average.mean_orientation_deg),
                 "eval"
             );
             Some(rep)
@@ -671,10 +674,10 @@ pub fn train(
         append_record(&csv, &rec)?;
         tracing::info!(
             epoch,
-            loss = rec.loss,
-            beta = rec.beta,
-            gamma = rec.gamma,
-            samples_per_s = rec.samples_per_s,
+            loss = %format_args!("{:.4}", rec.loss),
+            beta = %format_args!("{:.3}", rec.beta),
+            gamma = %format_args!("{:.3}", rec.gamma),
+            samples_per_s = %format_args!("{:.1}", rec.samples_per_s),
             "epoch done"
         );
         if eval.is_some() {

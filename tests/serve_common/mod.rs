@@ -2,7 +2,7 @@
 //! backend, inputs, and a real server on an ephemeral loopback port.
 #![allow(dead_code)]
 
-use fusionloc::model::preprocess::{PreparedSample, PreprocessConfig};
+use fusionloc::model::preprocess::{InputSpec, PreparedSample, PreprocessConfig};
 use fusionloc::sensor::{LaserScan, Pose2};
 use fusionloc::serve::{
     ActiveModel, BackendError, BatchConfig, Limits, PoseBackend, Server, Service, ZenohSettings,
@@ -42,7 +42,7 @@ pub fn reference_pose(s: &PreparedSample, offset: f64) -> Pose2 {
 /// A deterministic backend. With a gate, each `infer` call first waits for
 /// one `()` on the gate (the test releases batches one at a time).
 pub struct TestBackend {
-    pub cfg: PreprocessConfig,
+    pub inputs: InputSpec,
     pub offset: f64,
     pub gate: Mutex<Option<std::sync::mpsc::Receiver<()>>>,
     pub calls: AtomicUsize,
@@ -54,7 +54,7 @@ pub struct TestBackend {
 impl TestBackend {
     pub fn new(offset: f64) -> Arc<Self> {
         Arc::new(Self {
-            cfg: small_preprocess(),
+            inputs: InputSpec::both(small_preprocess()),
             offset,
             gate: Mutex::new(None),
             calls: AtomicUsize::new(0),
@@ -73,8 +73,8 @@ impl TestBackend {
 }
 
 impl PoseBackend for TestBackend {
-    fn preprocess(&self) -> &PreprocessConfig {
-        &self.cfg
+    fn inputs(&self) -> &InputSpec {
+        &self.inputs
     }
 
     fn infer(&self, batch: &[PreparedSample]) -> Result<Vec<Pose2>, BackendError> {
@@ -176,7 +176,7 @@ pub async fn start_server(
             listen: vec![endpoint.clone()],
             ..Default::default()
         };
-        let cfg = fusionloc::serve::endpoint::server_zenoh_config(&settings, &limits).unwrap();
+        let cfg = fusionloc::serve::server_zenoh_config(&settings, &limits).unwrap();
         match Server::start(service.clone(), cfg, Some("test-server".into())).await {
             Ok(server) => return TestServer { server, endpoint },
             Err(e) => eprintln!("server start failed, retrying: {e}"),

@@ -5,28 +5,12 @@
 //! recorded, e.g. as `uploaded_by`.
 
 use axum::http::HeaderMap;
-use serde::Deserialize;
 use sha2::{Digest, Sha256};
 use std::net::SocketAddr;
 use subtle::ConstantTimeEq;
 
 use super::error::ApiError;
-
-/// A named bearer token from the config file or the environment.
-#[derive(Clone, Deserialize)]
-pub struct Token {
-    pub name: String,
-    pub token: String,
-}
-
-impl std::fmt::Debug for Token {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Token")
-            .field("name", &self.name)
-            .field("token", &"<redacted>")
-            .finish()
-    }
-}
+use crate::serve::config::Token;
 
 /// The set of accepted tokens.
 #[derive(Debug, Clone, Default)]

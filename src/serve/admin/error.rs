@@ -6,6 +6,7 @@ use serde::Serialize;
 use utoipa::ToSchema;
 
 use crate::registry::RegistryError;
+use crate::serve::models::ModelsError;
 
 /// A problem document: what went wrong, for a person and for a program.
 #[derive(Debug, Serialize, ToSchema)]
@@ -84,6 +85,22 @@ impl From<RegistryError> for ApiError {
             RegistryError::Corrupt { .. }
             | RegistryError::Io { .. }
             | RegistryError::BadMetadata { .. } => ApiError::Internal(e.to_string()),
+        }
+    }
+}
+
+impl From<ModelsError> for ApiError {
+    fn from(e: ModelsError) -> Self {
+        match e {
+            ModelsError::Registry(e) => e.into(),
+            ModelsError::EmptyUpload | ModelsError::InvalidModel(_) => {
+                ApiError::InvalidModel(e.to_string())
+            }
+            ModelsError::WrongSite { .. } => {
+                ApiError::InvalidModel(format!("{e} (add ?force=true to store it anyway)"))
+            }
+            ModelsError::UnknownSite(_) => ApiError::NotFound(e.to_string()),
+            ModelsError::Load { .. } | ModelsError::Service(_) => ApiError::Internal(e.to_string()),
         }
     }
 }

@@ -28,21 +28,8 @@ pub async fn healthz() -> &'static str {
 #[utoipa::path(get, path = "/readyz", tag = "health",
     responses((status = 200, body = Readiness), (status = 503, body = Readiness)))]
 pub async fn readyz(State(state): State<AdminState>) -> impl IntoResponse {
-    let reg = state.registry.lock();
-    let not_ready: Vec<String> = reg
-        .sites()
-        .into_iter()
-        .filter(|s| {
-            reg.active(s)
-                .is_some_and(|m| state.host.loaded_version(s) != Some(m.version))
-        })
-        .collect();
-    let problems = reg
-        .problems()
-        .iter()
-        .map(|p| format!("{} {:?}: {}", p.site, p.version, p.detail))
-        .collect();
-    let ready = not_ready.is_empty();
+    let r = state.models.readiness();
+    let ready = r.not_ready.is_empty();
     let code = if ready {
         StatusCode::OK
     } else {
@@ -52,44 +39,20 @@ pub async fn readyz(State(state): State<AdminState>) -> impl IntoResponse {
         code,
         Json(Readiness {
             ready,
-            not_ready,
-            problems,
+            not_ready: r.not_ready,
+            problems: r.problems,
         }),
     )
 }
 
-/// Metrics in the Prometheus text format.
-#[utoipa::path(get, path = "/metrics", tag = "health", responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
+/// Metrics in the OpenMetrics text format (which Prometheus scrapes);
+/// latencies in seconds.
+#[utoipa::path(get, path = "/metrics", tag = "health", responses((status = 200, description = "OpenMetrics text format", content_type = "application/openmetrics-text")))]
 pub async fn metrics(State(state): State<AdminState>) -> impl IntoResponse {
-    let mut out = state.host.metrics();
-    {
-        let reg = state.registry.lock();
-        out.push_str("# HELP fusionloc_registry_versions Model versions stored per site.\n");
-        out.push_str("# TYPE fusionloc_registry_versions gauge\n");
-        for s in reg.sites() {
-            let n = reg.versions(&s).map(|v| v.len()).unwrap_or(0);
-            out.push_str(&format!(
-                "fusionloc_registry_versions{{site=\"{s}\"}} {n}\n"
-            ));
-        }
-        out.push_str("# HELP fusionloc_active_version Active model version per site.\n");
-        out.push_str("# TYPE fusionloc_active_version gauge\n");
-        for s in reg.sites() {
-            if let Some(m) = reg.active(&s) {
-                out.push_str(&format!(
-                    "fusionloc_active_version{{site=\"{s}\"}} {}\n",
-                    m.version
-                ));
-            }
-        }
-        out.push_str("# HELP fusionloc_registry_problems Registry problems found at start-up.\n");
-        out.push_str("# TYPE fusionloc_registry_problems gauge\n");
-        out.push_str(&format!(
-            "fusionloc_registry_problems {}\n",
-            reg.problems().len()
-        ));
-    }
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out)
+    (
+        [(header::CONTENT_TYPE, crate::serve::metrics::CONTENT_TYPE)],
+        state.models.metrics(),
+    )
 }
 
 /// This API's OpenAPI 3 document.

@@ -1,56 +1,31 @@
-//! The operator REST admin API (axum), versioned under `/v1`.
+//! The operator REST admin API (axum), versioned under `/v1`: HTTP only.
 //!
-//! It owns the durable [`Registry`] and talks to the running service only
-//! through [`ModelHost`] (load a version, read stats), and to the model code
-//! only through [`ModelValidator`] (is this file a model we can serve?).
+//! Every handler parses the request, calls the model lifecycle through
+//! [`Models`] (the server's [`crate::serve::ModelManager`]; tests plug in a
+//! fake) and renders the answer; no handler touches the registry, a site's
+//! slot or the model code.
 
 mod auth;
 mod error;
 mod health;
 mod models;
+#[cfg(test)]
+mod tests;
 
-pub use auth::{BindError, Token, Tokens};
+pub use auth::{BindError, Tokens};
 pub use error::{ApiError, Problem};
 
 use axum::extract::DefaultBodyLimit;
 use axum::routing::{get, post};
 use axum::Router;
-use parking_lot::Mutex;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use utoipa::{OpenApi, ToSchema};
 
-use crate::registry::Registry;
-
-/// What the admin API needs from the running service.
-pub trait ModelHost: Send + Sync + 'static {
-    /// Loads a model file (already validated, checksum verified) and makes it
-    /// the site's serving model. Batches in flight finish on the old model.
-    fn install(&self, site: &str, version: u64, bytes: &[u8]) -> Result<(), String>;
-    /// The version a site is serving now, if any.
-    fn loaded_version(&self, site: &str) -> Option<u64>;
-    /// Serving statistics of a site, if the service knows it.
-    fn site_stats(&self, site: &str) -> Option<SiteStats>;
-    /// The service's metrics in the Prometheus text format.
-    fn metrics(&self) -> String;
-}
-
-/// What the admin API needs from the model code: full validation of a file.
-pub trait ModelValidator: Send + Sync + 'static {
-    /// Parses the file, checks its config and every tensor, runs a dummy
-    /// forward pass and checks the output is finite.
-    fn validate(&self, bytes: &[u8]) -> Result<ModelSummary, String>;
-}
-
-/// What validation learnt about a model file.
-#[derive(Debug, Clone)]
-pub struct ModelSummary {
-    pub config: serde_json::Value,
-    pub training: Option<serde_json::Value>,
-    /// The site the model was trained for, from its metadata.
-    pub site_id: Option<String>,
-}
+use super::metrics::status_label;
+use super::models::Models;
+use super::stats::SiteStatsSnapshot;
 
 /// One bucket of a cumulative histogram.
 #[derive(Debug, Clone, Serialize, ToSchema, PartialEq)]
@@ -71,7 +46,40 @@ pub struct SiteStats {
     pub latency_ms: Vec<Bucket>,
     /// How many batches of each size ran.
     pub batch_sizes: BTreeMap<usize, u64>,
-    pub loaded_version: Option<u64>,
+    /// The version being served: a registry version number, or the
+    /// `file-…` name of a model file given on the command line.
+    #[schema(value_type = Option<Object>)]
+    pub loaded_version: Option<super::backend::ModelVersion>,
+}
+
+impl SiteStats {
+    /// The admin API's view of a site snapshot: cumulative latency buckets.
+    pub fn from_snapshot(s: &SiteStatsSnapshot) -> Self {
+        let mut acc = 0;
+        let latency_ms = s
+            .latency_ms
+            .iter()
+            .map(|&(ub, c)| {
+                acc += c;
+                Bucket {
+                    le: ub.is_finite().then_some(ub),
+                    count: acc,
+                }
+            })
+            .collect();
+        SiteStats {
+            requests: s.requests,
+            ok: s.ok,
+            errors: s
+                .errors
+                .iter()
+                .map(|(k, v)| (status_label(k), *v))
+                .collect(),
+            latency_ms,
+            batch_sizes: s.batch_sizes.clone(),
+            loaded_version: s.active_version.clone(),
+        }
+    }
 }
 
 /// Admin API settings.
@@ -93,50 +101,17 @@ impl Default for AdminConfig {
 /// Shared state of the admin handlers.
 #[derive(Clone)]
 pub struct AdminState {
-    pub registry: Arc<Mutex<Registry>>,
-    pub host: Arc<dyn ModelHost>,
-    pub validator: Arc<dyn ModelValidator>,
+    pub models: Arc<dyn Models>,
     pub config: Arc<AdminConfig>,
 }
 
 impl AdminState {
-    pub fn new(
-        registry: Registry,
-        host: Arc<dyn ModelHost>,
-        validator: Arc<dyn ModelValidator>,
-        config: AdminConfig,
-    ) -> Self {
+    pub fn new(models: Arc<dyn Models>, config: AdminConfig) -> Self {
         Self {
-            registry: Arc::new(Mutex::new(registry)),
-            host,
-            validator,
+            models,
             config: Arc::new(config),
         }
     }
-}
-
-/// Loads every site's active version into the host at start-up. A site whose
-/// model cannot be read or loaded is reported and skipped; the others serve.
-/// Returns the sites that failed, with why.
-pub fn load_active_models(registry: &Registry, host: &dyn ModelHost) -> Vec<(String, String)> {
-    let mut failed = Vec::new();
-    for site in registry.sites() {
-        let Some(meta) = registry.active(&site) else {
-            continue;
-        };
-        let res = registry
-            .read_model(&site, meta.version)
-            .map_err(|e| e.to_string())
-            .and_then(|bytes| host.install(&site, meta.version, &bytes));
-        match res {
-            Ok(()) => tracing::info!(site = %site, version = meta.version, "serving active model"),
-            Err(e) => {
-                tracing::error!(site = %site, version = meta.version, error = %e, "cannot load active model");
-                failed.push((site, e));
-            }
-        }
-    }
-    failed
 }
 
 #[derive(OpenApi)]
@@ -192,21 +167,4 @@ pub fn router(state: AdminState) -> Router {
         .route("/openapi.json", get(health::openapi_json))
         .layer(DefaultBodyLimit::max(limit))
         .with_state(state)
-}
-
-/// The validator the server uses: the model code's full check on the CPU.
-#[derive(Debug, Clone, Default)]
-pub struct ModelFileValidator;
-
-impl ModelValidator for ModelFileValidator {
-    fn validate(&self, bytes: &[u8]) -> Result<ModelSummary, String> {
-        let predictor = crate::model::validate_model_bytes(bytes, &candle_core::Device::Cpu)
-            .map_err(|e| e.to_string())?;
-        let cfg = predictor.config();
-        Ok(ModelSummary {
-            config: serde_json::to_value(cfg).map_err(|e| e.to_string())?,
-            training: cfg.training.clone(),
-            site_id: cfg.site_id.clone(),
-        })
-    }
 }

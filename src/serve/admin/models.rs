@@ -9,7 +9,9 @@ use utoipa::{IntoParams, ToSchema};
 
 use super::error::{ApiError, Problem};
 use super::{AdminState, SiteStats};
-use crate::registry::{validate_site_id, VersionMeta};
+use crate::registry::VersionMeta;
+use crate::serve::backend::ModelVersion;
+use crate::serve::models::{Activation, SiteModels, UploadOptions};
 
 /// A site as the registry and the service see it.
 #[derive(Debug, Serialize, ToSchema)]
@@ -17,8 +19,21 @@ pub struct SiteSummary {
     pub site: String,
     pub versions: usize,
     pub active_version: Option<u64>,
-    /// The version the service is serving right now.
-    pub loaded_version: Option<u64>,
+    /// The version the service is serving right now: a registry version
+    /// number, or the `file-…` name of a model file given on the command line.
+    #[schema(value_type = Option<Object>)]
+    pub loaded_version: Option<ModelVersion>,
+}
+
+impl From<SiteModels> for SiteSummary {
+    fn from(s: SiteModels) -> Self {
+        Self {
+            site: s.site,
+            versions: s.versions,
+            active_version: s.active_version,
+            loaded_version: s.loaded_version,
+        }
+    }
 }
 
 /// One stored model version.
@@ -64,6 +79,16 @@ pub struct ActivateReply {
     pub previous_version: Option<u64>,
 }
 
+impl From<Activation> for ActivateReply {
+    fn from(a: Activation) -> Self {
+        Self {
+            site: a.site,
+            active_version: a.active_version,
+            previous_version: a.previous_version,
+        }
+    }
+}
+
 #[derive(Debug, Deserialize, IntoParams)]
 pub struct UploadParams {
     /// Activate the new version once stored.
@@ -80,10 +105,6 @@ async fn blocking<T: Send + 'static>(
     tokio::task::spawn_blocking(f)
         .await
         .map_err(|e| ApiError::Internal(format!("admin worker failed: {e}")))?
-}
-
-fn check_site(site: &str) -> Result<(), ApiError> {
-    validate_site_id(site).map_err(ApiError::from)
 }
 
 async fn read_upload(req: Request, state: &AdminState) -> Result<Bytes, ApiError> {
@@ -150,89 +171,25 @@ pub async fn upload(
     req: Request,
 ) -> Result<(StatusCode, Json<VersionView>), ApiError> {
     let who = state.config.tokens.authorize(req.headers())?;
-    check_site(&site)?;
+    crate::registry::validate_site_id(&site)?;
     let bytes = read_upload(req, &state).await?;
-    if bytes.is_empty() {
-        return Err(ApiError::InvalidModel("the upload is empty".into()));
-    }
-    let validator = state.validator.clone();
-    let b = bytes.clone();
-    let summary = blocking(move || validator.validate(&b).map_err(ApiError::InvalidModel)).await?;
-    if let Some(model_site) = &summary.site_id {
-        if model_site != &site && !params.force {
-            return Err(ApiError::InvalidModel(format!(
-                "the model was trained for site '{model_site}', not '{site}' (add ?force=true to store it anyway)"
-            )));
-        }
-    }
-    let st = state.clone();
-    let s = site.clone();
-    let meta = blocking(move || {
-        let mut reg = st.registry.lock();
-        Ok(reg.put(&s, &bytes, &who, summary.config, summary.training)?)
-    })
-    .await?;
-    let version = meta.version;
-    if params.activate {
-        activate_version(&state, &site, version).await?;
-    }
-    let active = state.registry.lock().active(&site).map(|m| m.version);
-    Ok((StatusCode::CREATED, Json(VersionView::new(meta, active))))
-}
-
-/// Activates `version` in the service, then records it as the site's active
-/// version. If recording fails, the previous version is put back.
-async fn activate_version(
-    state: &AdminState,
-    site: &str,
-    version: u64,
-) -> Result<ActivateReply, ApiError> {
-    let st = state.clone();
-    let site = site.to_string();
-    blocking(move || {
-        // One activation at a time; the lock also keeps the registry and the
-        // service in step.
-        let mut reg = st.registry.lock();
-        let bytes = reg.read_model(&site, version)?;
-        let previous = reg.active(&site).map(|m| m.version);
-        st.host
-            .install(&site, version, &bytes)
-            .map_err(|e| ApiError::Internal(format!("cannot load version {version}: {e}")))?;
-        if let Err(e) = reg.activate(&site, version) {
-            if let Some(p) = previous {
-                if let Ok(b) = reg.read_model(&site, p) {
-                    if let Err(e2) = st.host.install(&site, p, &b) {
-                        tracing::error!(site = %site, version = p, error = %e2, "could not restore previous model");
-                    }
-                }
-            }
-            return Err(e.into());
-        }
-        Ok(ActivateReply {
-            site,
-            active_version: version,
-            previous_version: previous,
-        })
-    })
-    .await
+    let options = UploadOptions {
+        activate: params.activate,
+        force: params.force,
+    };
+    let models = state.models.clone();
+    let up = blocking(move || Ok(models.upload(&site, &bytes, &who, options)?)).await?;
+    Ok((
+        StatusCode::CREATED,
+        Json(VersionView::new(up.meta, up.active_version)),
+    ))
 }
 
 /// List sites.
 #[utoipa::path(get, path = "/v1/sites", tag = "sites",
     responses((status = 200, body = Vec<SiteSummary>)))]
 pub async fn list_sites(State(state): State<AdminState>) -> Json<Vec<SiteSummary>> {
-    let reg = state.registry.lock();
-    let sites = reg
-        .sites()
-        .into_iter()
-        .map(|site| SiteSummary {
-            versions: reg.versions(&site).map(|v| v.len()).unwrap_or(0),
-            active_version: reg.active(&site).map(|m| m.version),
-            loaded_version: state.host.loaded_version(&site),
-            site,
-        })
-        .collect();
-    Json(sites)
+    Json(state.models.sites().into_iter().map(Into::into).collect())
 }
 
 /// List a site's stored versions, oldest first.
@@ -244,10 +201,11 @@ pub async fn list_versions(
     State(state): State<AdminState>,
     Path(site): Path<String>,
 ) -> Result<Json<Vec<VersionView>>, ApiError> {
-    let reg = state.registry.lock();
-    let active = reg.active(&site).map(|m| m.version);
+    let active = state.models.active_version(&site);
     Ok(Json(
-        reg.versions(&site)?
+        state
+            .models
+            .versions(&site)?
             .into_iter()
             .map(|m| VersionView::new(m, active))
             .collect(),
@@ -263,9 +221,11 @@ pub async fn describe(
     State(state): State<AdminState>,
     Path((site, version)): Path<(String, u64)>,
 ) -> Result<Json<VersionView>, ApiError> {
-    let reg = state.registry.lock();
-    let active = reg.active(&site).map(|m| m.version);
-    Ok(Json(VersionView::new(reg.version(&site, version)?, active)))
+    let active = state.models.active_version(&site);
+    Ok(Json(VersionView::new(
+        state.models.version(&site, version)?,
+        active,
+    )))
 }
 
 /// Activate a version (also how to roll back). Requests in flight finish on
@@ -282,7 +242,9 @@ pub async fn activate(
     headers: HeaderMap,
 ) -> Result<Json<ActivateReply>, ApiError> {
     state.config.tokens.authorize(&headers)?;
-    Ok(Json(activate_version(&state, &site, version).await?))
+    let models = state.models.clone();
+    let a = blocking(move || Ok(models.activate(&site, version)?)).await?;
+    Ok(Json(a.into()))
 }
 
 /// Delete a version; refused (409) for the active one.
@@ -299,8 +261,8 @@ pub async fn delete(
     headers: HeaderMap,
 ) -> Result<StatusCode, ApiError> {
     state.config.tokens.authorize(&headers)?;
-    let st = state.clone();
-    blocking(move || Ok(st.registry.lock().delete(&site, version)?)).await?;
+    let models = state.models.clone();
+    blocking(move || Ok(models.delete(&site, version)?)).await?;
     Ok(StatusCode::NO_CONTENT)
 }
 
@@ -314,13 +276,6 @@ pub async fn site_stats(
     State(state): State<AdminState>,
     Path(site): Path<String>,
 ) -> Result<Json<SiteStats>, ApiError> {
-    let known = state.registry.lock().sites().contains(&site);
-    match state.host.site_stats(&site) {
-        Some(s) => Ok(Json(s)),
-        None if known => Ok(Json(SiteStats {
-            loaded_version: state.host.loaded_version(&site),
-            ..Default::default()
-        })),
-        None => Err(ApiError::NotFound(format!("unknown site '{site}'"))),
-    }
+    let snap = state.models.site_stats(&site)?;
+    Ok(Json(SiteStats::from_snapshot(&snap)))
 }

@@ -1,4 +1,6 @@
-//! The Zenoh key space (docs/PROTOCOL.md) and validation of the ids robots put in it.
+//! The Zenoh key space (docs/PROTOCOL.md) and the ids robots put in it: one
+//! validator ([`validate_id`]) and the [`SiteId`] / [`RobotId`] newtypes that
+//! the registry, the service and the client all use.
 
 /// First chunk of every FusionLoc key.
 pub const PREFIX: &str = "fusionloc";
@@ -37,6 +39,61 @@ pub fn validate_id(id: &str) -> Result<(), KeyError> {
     }
     Ok(())
 }
+
+macro_rules! id_type {
+    ($(#[$doc:meta])* $name:ident) => {
+        $(#[$doc])*
+        #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
+        pub struct $name(String);
+
+        impl $name {
+            /// Validates `id` ([`validate_id`]).
+            pub fn new(id: impl Into<String>) -> Result<Self, KeyError> {
+                let id = id.into();
+                validate_id(&id)?;
+                Ok(Self(id))
+            }
+
+            pub fn as_str(&self) -> &str {
+                &self.0
+            }
+        }
+
+        impl std::fmt::Display for $name {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(&self.0)
+            }
+        }
+
+        impl AsRef<str> for $name {
+            fn as_ref(&self) -> &str {
+                &self.0
+            }
+        }
+
+        impl std::borrow::Borrow<str> for $name {
+            fn borrow(&self) -> &str {
+                &self.0
+            }
+        }
+
+        impl std::str::FromStr for $name {
+            type Err = KeyError;
+            fn from_str(s: &str) -> Result<Self, KeyError> {
+                Self::new(s)
+            }
+        }
+    };
+}
+
+id_type!(
+    /// A site id, valid as a key chunk (see [`validate_id`]).
+    SiteId
+);
+id_type!(
+    /// A robot id, valid as a key chunk (see [`validate_id`]).
+    RobotId
+);
 
 /// `fusionloc/<site>/<robot>/request`: where a robot publishes requests.
 pub fn request_key(site: &str, robot: &str) -> String {
@@ -96,5 +153,8 @@ mod tests {
         assert!(parse_robot_key("fusionloc/s$1/r2/request", "request").is_err());
         assert!(parse_robot_key("other/s1/r2/request", "request").is_err());
         assert_eq!(request_key("a", "b"), "fusionloc/a/b/request");
+        assert_eq!(SiteId::new("cafe").unwrap().as_str(), "cafe");
+        assert_eq!(RobotId::new(""), Err(KeyError::Empty));
+        assert!("a b".parse::<SiteId>().is_err());
     }
 }

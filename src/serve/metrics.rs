@@ -1,0 +1,213 @@
+//! The service's Prometheus metrics, encoded by `prometheus-client` in the
+//! OpenMetrics text format from the per-site statistics at scrape time.
+//! Latencies are in seconds, as Prometheus expects.
+//!
+//! | metric | type | labels |
+//! |---|---|---|
+//! | `fusionloc_requests_total` | counter | `site`, `status` (`OK`, `OVERLOADED`, ...) |
+//! | `fusionloc_request_latency_seconds` | histogram | `site` |
+//! | `fusionloc_batches_total` | counter | `site`, `size` |
+//! | `fusionloc_pending_requests` | gauge | `site` |
+//! | `fusionloc_registry_versions` | gauge | `site` |
+//! | `fusionloc_active_version` | gauge | `site` |
+//! | `fusionloc_registry_problems` | gauge | — |
+
+use super::service::UNROUTED;
+use super::stats::SiteStatsSnapshot;
+use prometheus_client::collector::Collector;
+use prometheus_client::encoding::{DescriptorEncoder, NoLabelSet};
+use prometheus_client::metrics::MetricType;
+
+/// The content type of [`render`]'s output.
+pub const CONTENT_TYPE: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
+
+/// What the registry holds for one site.
+#[derive(Debug, Clone)]
+pub struct RegistrySite {
+    pub site: String,
+    pub versions: usize,
+    pub active_version: Option<u64>,
+}
+
+#[derive(Debug)]
+struct Scrape {
+    stats: Vec<SiteStatsSnapshot>,
+    registry: Vec<RegistrySite>,
+    problems: usize,
+}
+
+/// Upper-case status name as the metrics and the admin API report it.
+pub fn status_label(code: &str) -> String {
+    code.to_ascii_uppercase()
+}
+
+impl Collector for Scrape {
+    fn encode(&self, mut enc: DescriptorEncoder) -> Result<(), std::fmt::Error> {
+        let served = || self.stats.iter().filter(|s| s.site != UNROUTED);
+        {
+            let mut m = enc.encode_descriptor(
+                "fusionloc_requests",
+                "Replies sent, by site and status.",
+                None,
+                MetricType::Counter,
+            )?;
+            for s in &self.stats {
+                let ok = [("site", s.site.clone()), ("status", "OK".to_string())];
+                m.encode_family(&ok)?
+                    .encode_counter::<NoLabelSet, _, u64>(&s.ok, None)?;
+                for (code, n) in &s.errors {
+                    let l = [("site", s.site.clone()), ("status", status_label(code))];
+                    m.encode_family(&l)?
+                        .encode_counter::<NoLabelSet, _, u64>(n, None)?;
+                }
+            }
+        }
+        {
+            let mut m = enc.encode_descriptor(
+                "fusionloc_request_latency_seconds",
+                "Server-side receipt-to-reply latency.",
+                None,
+                MetricType::Histogram,
+            )?;
+            for s in served() {
+                // Per-bucket counts (the encoder accumulates them); the
+                // encoder's +Inf bucket is the one bounded by f64::MAX.
+                let buckets: Vec<(f64, u64)> = s
+                    .latency_ms
+                    .iter()
+                    .map(|&(ub_ms, c)| {
+                        let ub = if ub_ms.is_finite() {
+                            ub_ms / 1e3
+                        } else {
+                            f64::MAX
+                        };
+                        (ub, c)
+                    })
+                    .collect();
+                let sum = s.latency_mean_ms * s.requests as f64 / 1e3;
+                let l = [("site", s.site.clone())];
+                m.encode_family(&l)?
+                    .encode_histogram::<NoLabelSet>(sum, s.requests, &buckets, None)?;
+            }
+        }
+        {
+            let mut m = enc.encode_descriptor(
+                "fusionloc_batches",
+                "Forward passes, by site and batch size.",
+                None,
+                MetricType::Counter,
+            )?;
+            for s in &self.stats {
+                for (size, n) in &s.batch_sizes {
+                    let l = [("site", s.site.clone()), ("size", size.to_string())];
+                    m.encode_family(&l)?
+                        .encode_counter::<NoLabelSet, _, u64>(n, None)?;
+                }
+            }
+        }
+        {
+            let mut m = enc.encode_descriptor(
+                "fusionloc_pending_requests",
+                "Requests admitted and not yet answered.",
+                None,
+                MetricType::Gauge,
+            )?;
+            for s in served() {
+                let l = [("site", s.site.clone())];
+                m.encode_family(&l)?.encode_gauge(&(s.pending as i64))?;
+            }
+        }
+        {
+            let mut m = enc.encode_descriptor(
+                "fusionloc_registry_versions",
+                "Model versions stored per site.",
+                None,
+                MetricType::Gauge,
+            )?;
+            for r in &self.registry {
+                let l = [("site", r.site.clone())];
+                m.encode_family(&l)?.encode_gauge(&(r.versions as i64))?;
+            }
+        }
+        {
+            let mut m = enc.encode_descriptor(
+                "fusionloc_active_version",
+                "Active model version per site.",
+                None,
+                MetricType::Gauge,
+            )?;
+            for r in &self.registry {
+                if let Some(v) = r.active_version {
+                    let l = [("site", r.site.clone())];
+                    m.encode_family(&l)?
+                        .encode_gauge(&(i64::try_from(v).unwrap_or(i64::MAX)))?;
+                }
+            }
+        }
+        let mut m = enc.encode_descriptor(
+            "fusionloc_registry_problems",
+            "Registry problems found at start-up.",
+            None,
+            MetricType::Gauge,
+        )?;
+        m.encode_gauge(&(self.problems as i64))?;
+        Ok(())
+    }
+}
+
+/// Every metric of the service and its registry, OpenMetrics text.
+pub fn render(stats: &[SiteStatsSnapshot], registry: &[RegistrySite], problems: usize) -> String {
+    let mut reg = prometheus_client::registry::Registry::default();
+    reg.register_collector(Box::new(Scrape {
+        stats: stats.to_vec(),
+        registry: registry.to_vec(),
+        problems,
+    }));
+    let mut out = String::new();
+    if let Err(e) = prometheus_client::encoding::text::encode(&mut out, &reg) {
+        tracing::error!(error = %e, "cannot encode metrics");
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::proto::Status;
+    use crate::serve::backend::ModelVersion;
+    use crate::serve::stats::SiteStats;
+    use std::time::Duration;
+
+    #[test]
+    fn renders_counters_histograms_in_seconds_and_gauges() {
+        let live = SiteStats::default();
+        live.record_reply(Status::Ok, Duration::from_millis(3));
+        live.record_reply(Status::Overloaded, Duration::from_millis(1));
+        live.record_batch(2, Duration::from_millis(5));
+        let snap = live.snapshot("cafe", Some(ModelVersion::Stored(7)), 1);
+        let reg = [RegistrySite {
+            site: "cafe".into(),
+            versions: 2,
+            active_version: Some(7),
+        }];
+        let m = render(&[snap], &reg, 0);
+        for line in [
+            "# TYPE fusionloc_requests counter",
+            "fusionloc_requests_total{site=\"cafe\",status=\"OK\"} 1",
+            "fusionloc_requests_total{site=\"cafe\",status=\"OVERLOADED\"} 1",
+            "# TYPE fusionloc_request_latency_seconds histogram",
+            "fusionloc_request_latency_seconds_bucket{le=\"0.001\",site=\"cafe\"} 1",
+            "fusionloc_request_latency_seconds_bucket{le=\"0.005\",site=\"cafe\"} 2",
+            "fusionloc_request_latency_seconds_bucket{le=\"+Inf\",site=\"cafe\"} 2",
+            "fusionloc_request_latency_seconds_count{site=\"cafe\"} 2",
+            "fusionloc_batches_total{site=\"cafe\",size=\"2\"} 1",
+            "fusionloc_pending_requests{site=\"cafe\"} 1",
+            "fusionloc_registry_versions{site=\"cafe\"} 2",
+            "fusionloc_active_version{site=\"cafe\"} 7",
+            "fusionloc_registry_problems 0",
+            "# EOF",
+        ] {
+            assert!(m.lines().any(|l| l == line), "{line:?} missing from\n{m}");
+        }
+    }
+}

@@ -1,0 +1,24 @@
+//! The hot-swappable model slot of a site.
+
+use super::backend::ActiveModel;
+use parking_lot::RwLock;
+use std::sync::Arc;
+
+/// The model a site serves now. Readers take an `Arc` at batch start, so a
+/// swap never disturbs a batch in flight: it finishes on the model it began
+/// with, and the next batch uses the new one.
+#[derive(Debug, Default)]
+pub struct ModelSlot {
+    inner: RwLock<Option<Arc<ActiveModel>>>,
+}
+
+impl ModelSlot {
+    pub fn current(&self) -> Option<Arc<ActiveModel>> {
+        self.inner.read().clone()
+    }
+
+    /// Installs `model` (or clears the slot with `None`), returning the previous one.
+    pub fn replace(&self, model: Option<Arc<ActiveModel>>) -> Option<Arc<ActiveModel>> {
+        std::mem::replace(&mut *self.inner.write(), model)
+    }
+}
