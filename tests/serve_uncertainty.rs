@@ -15,9 +15,11 @@ use fusionloc::model::{
 };
 use fusionloc::proto::{self, RelocalizeRequest, RelocalizeResponse, Status};
 use fusionloc::sensor::{decode_image, ImageFormat, LaserScan};
-use fusionloc::serve::admin::{self, AdminConfig, AdminState, ModelFileValidator};
-use fusionloc::serve::host::ServiceHost;
-use fusionloc::serve::{ActiveModel, BatchConfig, Limits, ModelLoader, PredictorLoader, Service};
+use fusionloc::serve::admin::{self, AdminConfig, AdminState};
+use fusionloc::serve::{
+    ActiveModel, BatchConfig, Limits, ModelLoader, ModelManager, Models, PredictorLoader, Service,
+    UploadOptions,
+};
 use prost::Message;
 use serve_common::*;
 use std::collections::BTreeMap;
@@ -98,7 +100,7 @@ fn assert_psd(c: &[f64]) {
 
 async fn serve(bytes: &[u8]) -> Arc<Service> {
     let service = Service::new(BatchConfig::default(), Limits::default(), 1).unwrap();
-    let backend = PredictorLoader::cpu().load("cafe", "1", bytes).unwrap();
+    let backend = PredictorLoader::cpu().load(bytes).unwrap().backend;
     service
         .add_site("cafe", None)
         .unwrap()
@@ -288,20 +290,19 @@ async fn policy_is_settable_over_the_admin_api_and_counted() {
         let raw = model_bytes(true);
         let bytes = with_calibration(&raw, Some(calibration_of(&[0.0, 0.1, 0.2, 0.3]))).unwrap();
         let service = Service::new(BatchConfig::default(), Limits::default(), 1).unwrap();
-        let host = Arc::new(ServiceHost::new(
+        let reg = fusionloc::registry::Registry::open(dir.path()).unwrap();
+        let manager = Arc::new(ModelManager::new(
+            reg,
             service.clone(),
             Arc::new(PredictorLoader::cpu()),
             Box::new(|_: &str| BatchConfig::default()),
         ));
-        let reg = fusionloc::registry::Registry::open(dir.path()).unwrap();
-        let state = AdminState::new(
-            reg,
-            host.clone(),
-            Arc::new(ModelFileValidator),
-            AdminConfig::default(),
-        );
-        use fusionloc::serve::admin::ModelHost;
-        host.install("cafe", 1, &bytes).unwrap();
+        let opts = UploadOptions {
+            activate: true,
+            force: true,
+        };
+        manager.upload("cafe", &bytes, "test", opts).unwrap();
+        let state = AdminState::new(manager, AdminConfig::default());
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
         tokio::spawn(async move {

@@ -57,7 +57,7 @@ fn file_stem(s: &str) -> String {
 }
 
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
-    let device = super::train::parse_device(&a.device)?;
+    let device = super::parse_device(&a.device)?;
     let predictor = Predictor::load(&a.model, &device)
         .with_context(|| format!("loading model {}", a.model.display()))?;
     let dataset =
@@ -97,9 +97,9 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
             .with_context(|| format!("writing {}", p.display()))?;
     }
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&json)?);
+        outln!("{}", serde_json::to_string_pretty(&json)?);
     } else {
-        println!(
+        outln!(
             "{} ({}{}) on {} split '{}':\n",
             a.model.display(),
             cfg.variant,
@@ -111,12 +111,12 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
             dataset.meta.name,
             a.split
         );
-        print!("{}", report.table());
+        out!("{}", report.table());
         if let Some(u) = &uncertainty {
-            println!(
+            outln!(
                 "\nkeeping the most certain predictions (combined score, all samples pooled):\n"
             );
-            print!("{}", u.table());
+            out!("{}", u.table());
         }
     }
     if let (Some(u), false) = (&uncertainty, a.no_calibrate) {

@@ -137,6 +137,35 @@ pub struct SiteSettings {
     pub reject_above_percentile: Option<f64>,
 }
 
+/// Why a serving policy was refused.
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[error("reject_above_percentile = {0} must be in 0..=100")]
+pub struct PolicyError(pub f64);
+
+/// Checks a `reject_above_percentile` value.
+pub fn validate_reject_above_percentile(p: Option<f64>) -> Result<(), PolicyError> {
+    match p {
+        Some(v) if !(0.0..=100.0).contains(&v) => Err(PolicyError(v)),
+        _ => Ok(()),
+    }
+}
+
+/// A named bearer token from the config file or the environment.
+#[derive(Clone, Deserialize)]
+pub struct Token {
+    pub name: String,
+    pub token: String,
+}
+
+impl std::fmt::Debug for Token {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Token")
+            .field("name", &self.name)
+            .field("token", &"<redacted>")
+            .finish()
+    }
+}
+
 /// The operator REST admin API (docs/API.md).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -147,7 +176,7 @@ pub struct AdminSettings {
     pub max_upload_bytes: usize,
     /// Bearer tokens for the mutating endpoints (`[[admin.tokens]]` with
     /// `name` and `token`); `FUSIONLOC_ADMIN_TOKEN` adds one named `env`.
-    pub tokens: Vec<super::admin::Token>,
+    pub tokens: Vec<Token>,
 }
 
 impl Default for AdminSettings {
@@ -246,16 +275,15 @@ impl ServeConfig {
             }
         }
         for (s, v) in &self.sites {
-            if let Err(e) = super::keys::validate_id(s) {
+            if let Err(e) = crate::proto::keys::validate_id(s) {
                 return bad(format!("site {s:?}: {e}"));
             }
-            if let Err(e) = super::site::validate_reject_above_percentile(v.reject_above_percentile)
-            {
+            if let Err(e) = validate_reject_above_percentile(v.reject_above_percentile) {
                 return bad(format!("[sites.{s}]: {e}"));
             }
         }
         if let Some(id) = &self.server_id {
-            if let Err(e) = super::keys::validate_id(id) {
+            if let Err(e) = crate::proto::keys::validate_id(id) {
                 return bad(format!("server_id {id:?}: {e}"));
             }
         }

@@ -1,0 +1,105 @@
+//! The one adapter between the FusionLoc model code and the service: the
+//! [`PoseBackend`] over a [`Predictor`] and the [`ModelLoader`] that parses,
+//! validates and loads model files. Nothing else in `serve` imports `model`
+//! beyond its preprocessing types.
+
+use super::backend::{
+    BackendError, Inferred, LoadedModel, ModelLoader, ModelSummary, PoseBackend, PoseSpread,
+};
+use crate::model::preprocess::{InputSpec, PreparedSample};
+use crate::model::{validate_model_bytes, Predictor};
+use crate::sensor::Pose2;
+use candle_core::Device;
+use std::sync::Arc;
+
+/// A FusionLoc [`Predictor`] serving a site.
+pub struct FusionLocBackend {
+    predictor: Predictor,
+    inputs: InputSpec,
+}
+
+impl FusionLocBackend {
+    pub fn new(predictor: Predictor) -> Self {
+        let inputs = predictor.config().inputs();
+        Self { predictor, inputs }
+    }
+}
+
+impl PoseBackend for FusionLocBackend {
+    fn inputs(&self) -> &InputSpec {
+        &self.inputs
+    }
+
+    fn infer(&self, batch: &[PreparedSample]) -> Result<Vec<Pose2>, BackendError> {
+        self.predictor
+            .predict(batch)
+            .map_err(|e| BackendError::Inference(Box::new(e)))
+    }
+
+    fn infer_with_uncertainty(
+        &self,
+        batch: &[PreparedSample],
+    ) -> Result<Vec<Inferred>, BackendError> {
+        Ok(self
+            .predictor
+            .predict_with_uncertainty(batch)
+            .map_err(|e| BackendError::Inference(Box::new(e)))?
+            .into_iter()
+            .map(|p| Inferred {
+                pose: p.pose,
+                uncertainty: p.uncertainty.map(|u| PoseSpread {
+                    covariance: u.covariance,
+                    score: u.score,
+                    percentile: u.percentile,
+                }),
+            })
+            .collect())
+    }
+
+    fn score_threshold(&self, percentile: f64) -> Option<f64> {
+        self.predictor
+            .config()
+            .calibration
+            .as_ref()
+            .map(|c| c.threshold(percentile))
+    }
+
+    fn has_uncertainty(&self) -> bool {
+        self.predictor.has_uncertainty()
+    }
+}
+
+/// Loads model files (the model issue's safetensors format) as FusionLoc
+/// backends on one device, after the model code's full validation (parse,
+/// config, every tensor, a dummy forward pass with finite output). The file
+/// is parsed once: the validated predictor is the one that serves.
+#[derive(Debug, Clone)]
+pub struct PredictorLoader {
+    pub device: Device,
+}
+
+impl PredictorLoader {
+    pub fn cpu() -> Self {
+        Self {
+            device: Device::Cpu,
+        }
+    }
+}
+
+impl ModelLoader for PredictorLoader {
+    fn load(&self, bytes: &[u8]) -> Result<LoadedModel, BackendError> {
+        let p = validate_model_bytes(bytes, &self.device)
+            .map_err(|e| BackendError::Invalid(Box::new(e)))?;
+        let cfg = p.config();
+        let summary = ModelSummary {
+            config: serde_json::to_value(cfg).map_err(|e| BackendError::Invalid(Box::new(e)))?,
+            training: cfg.training.clone(),
+            site_id: cfg.site_id.clone(),
+        };
+        tracing::debug!(variant = %cfg.variant, "model file loaded");
+        Ok(LoadedModel {
+            backend: Arc::new(FusionLocBackend::new(p)),
+            summary,
+        })
+    }
+}
