@@ -305,7 +305,7 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
             let overhead_min = 100.0 * (times_u[0] / times[0] - 1.0);
             outln!(
                 "           with uncertainty {:8.2} ms/sample ({median_u:.1} ms/batch median, min {:.1}): \
-                 +{overhead:.1} % (median), +{overhead_min:.1} % (min) over the pose-only forward",
+                 {overhead:+.1} % (median), {overhead_min:+.1} % (min) over the pose-only forward",
                 median_u / b as f64,
                 times_u[0]
             );
