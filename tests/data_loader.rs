@@ -1,8 +1,9 @@
 //! The batch loader: shapes, augmentation ranges, reproducibility, eval mode.
 
-use fusionloc::data::loader::{hsv_to_rgb, rgb_to_hsv};
-use fusionloc::data::{color_jitter, ColorJitter, Dataset, Loader, LoaderConfig};
-use fusionloc::model::preprocess::PreprocessConfig;
+use fusionloc::data::{
+    color_jitter, hsv_to_rgb, rgb_to_hsv, ColorJitter, Dataset, Loader, LoaderConfig,
+};
+use fusionloc::model::preprocess::{InputSpec, PreprocessConfig};
 use fusionloc::sensor::{decode_image, LaserScan};
 use fusionloc::sim::{self, CameraSpec, GenerateOptions, Site, SiteSpec};
 use rand::SeedableRng;
@@ -30,6 +31,10 @@ fn pre() -> PreprocessConfig {
     }
 }
 
+fn both(p: &PreprocessConfig) -> InputSpec {
+    InputSpec::both(p.clone())
+}
+
 fn collect(l: &Loader, epoch: u64) -> Vec<fusionloc::data::Batch> {
     l.epoch(epoch).map(|b| b.unwrap()).collect()
 }
@@ -40,7 +45,7 @@ fn train_batches_have_the_right_shapes_and_stay_in_range() {
     let p = pre();
     let mut cfg = LoaderConfig::train(4, 11);
     cfg.workers = 2;
-    let l = Loader::new(ds.split("train").unwrap(), &p, cfg.clone()).unwrap();
+    let l = Loader::new(ds.split("train").unwrap(), &both(&p), cfg.clone()).unwrap();
     assert_eq!(l.num_batches(), 1, "6 samples, batch 4, drop_last");
     let b = collect(&l, 0);
     assert_eq!(b.len(), 1);
@@ -80,10 +85,10 @@ fn shuffling_and_augmentation_are_reproducible_per_epoch() {
         .collect();
     let mut cfg = LoaderConfig::train(3, 5);
     cfg.workers = 1;
-    let one = Loader::new(samples.clone(), &p, cfg.clone()).unwrap();
+    let one = Loader::new(samples.clone(), &both(&p), cfg.clone()).unwrap();
     cfg.workers = 3;
     cfg.prefetch = 1;
-    let three = Loader::new(samples.clone(), &p, cfg.clone()).unwrap();
+    let three = Loader::new(samples.clone(), &both(&p), cfg.clone()).unwrap();
     let e0 = collect(&one, 0);
     assert_eq!(e0.len(), 4);
     assert_eq!(
@@ -114,7 +119,7 @@ fn eval_is_centre_crop_without_jitter_in_dataset_order() {
     let (_d, ds) = dataset();
     let p = pre();
     let eval = ds.split("eval").unwrap();
-    let l = Loader::new(eval.clone(), &p, LoaderConfig::eval(4)).unwrap();
+    let l = Loader::new(eval.clone(), &both(&p), LoaderConfig::eval(4)).unwrap();
     let a = collect(&l, 0);
     assert_eq!(a.iter().map(|b| b.len()).collect::<Vec<_>>(), [4, 2]);
     assert_eq!(a, collect(&l, 7), "eval batches do not depend on the epoch");
@@ -128,9 +133,29 @@ fn eval_is_centre_crop_without_jitter_in_dataset_order() {
         assert_eq!(got, &want[..], "sample {i}: eval = serving preprocessing");
     }
     // Training augmentation changes the same sample's image.
-    let t = Loader::new(eval, &p, LoaderConfig::train(2, 1)).unwrap();
-    let (img_t, _) = t.prepare(0, 0).unwrap();
+    let t = Loader::new(eval, &both(&p), LoaderConfig::train(2, 1)).unwrap();
+    let img_t = t.prepare(0, 0).unwrap().image;
     assert_ne!(&img_t[..], &a[0].images[..3072]);
+}
+
+#[test]
+fn a_scan_only_model_gets_no_images_and_the_same_points() {
+    let (_d, ds) = dataset();
+    let p = pre();
+    let eval = ds.split("eval").unwrap();
+    let full = Loader::new(eval.clone(), &both(&p), LoaderConfig::eval(4)).unwrap();
+    let scan_only = InputSpec {
+        image: false,
+        ..both(&p)
+    };
+    let l = Loader::new(eval, &scan_only, LoaderConfig::train(3, 2)).unwrap();
+    for b in collect(&l, 0) {
+        assert!(b.images.is_empty(), "images are neither decoded nor sent");
+        for (j, &i) in b.indices.iter().enumerate() {
+            let want = full.prepare(i, 0).unwrap().points;
+            assert_eq!(&b.points[j * 128..(j + 1) * 128], &want[..]);
+        }
+    }
 }
 
 #[test]

@@ -75,8 +75,8 @@ fn every_variant_gives_b_by_2_in_eval_and_train() {
     for cfg in all_variants() {
         let (_vm, net, _loss) = build_model(&cfg, 1, &Device::Cpu).unwrap();
         let (img, pts) = inputs(&cfg, 3, 7);
-        let img = cfg.uses_image().then_some(&img);
-        let pts = cfg.uses_scan().then_some(&pts);
+        let img = cfg.inputs().image.then_some(&img);
+        let pts = cfg.inputs().scan.then_some(&pts);
         for train in [false, true] {
             let out = net.forward(img, pts, train).unwrap();
             assert_eq!(
@@ -90,7 +90,7 @@ fn every_variant_gives_b_by_2_in_eval_and_train() {
             assert!(v.iter().all(|x| x.is_finite()));
         }
         // missing a needed input is an error, not a panic
-        if cfg.uses_image() && cfg.uses_scan() {
+        if cfg.inputs().image && cfg.inputs().scan {
             assert!(net.forward(img, None, false).is_err());
             assert!(net.forward(None, pts, false).is_err());
         }
@@ -105,8 +105,8 @@ fn every_variant_at_d_256_and_2048() {
             cfg.d_scan = d;
             let (_vm, net, _l) = build_model(&cfg, 2, &Device::Cpu).unwrap();
             let (img, pts) = inputs(&cfg, 2, 3);
-            let img = cfg.uses_image().then_some(&img);
-            let pts = cfg.uses_scan().then_some(&pts);
+            let img = cfg.inputs().image.then_some(&img);
+            let pts = cfg.inputs().scan.then_some(&pts);
             let f = net.features(img, pts, false).unwrap();
             assert_eq!(f.dims(), &[2, cfg.feature_dim()], "{:?} d={d}", cfg.variant);
             let out = net.forward(img, pts, false).unwrap();
@@ -220,8 +220,8 @@ fn save_then_load_gives_identical_outputs() {
         let (vm, net, _loss) = build_model(&cfg, 3, &Device::Cpu).unwrap();
         // train-mode steps move the running stats away from (0, 1)
         let (img, pts) = inputs(&cfg, 4, 2);
-        let img = cfg.uses_image().then_some(&img);
-        let pts = cfg.uses_scan().then_some(&pts);
+        let img = cfg.inputs().image.then_some(&img);
+        let pts = cfg.inputs().scan.then_some(&pts);
         net.forward(img, pts, true).unwrap();
         let before = net.forward(img, pts, false).unwrap();
         let path = dir
@@ -276,8 +276,8 @@ fn one_adam_step_lowers_loss_and_moves_every_trainable_tensor() {
         let norm = (cfg.variant, cfg.norm);
         let (vm, net, loss) = build_model(&cfg, 4, &Device::Cpu).unwrap();
         let (img, pts) = inputs(&cfg, 4, 8);
-        let img = cfg.uses_image().then_some(&img);
-        let pts = cfg.uses_scan().then_some(&pts);
+        let img = cfg.inputs().image.then_some(&img);
+        let pts = cfg.inputs().scan.then_some(&pts);
         let tp = Tensor::new(
             &[[0.5f32, -0.2], [1.0, 0.3], [-0.7, 0.1], [0.0, 0.9]],
             &Device::Cpu,

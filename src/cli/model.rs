@@ -112,7 +112,7 @@ fn init(a: InitArgs) -> anyhow::Result<()> {
         "wrote {} ({}, {}, {} parameters)",
         a.out.display(),
         cfg.variant,
-        if cfg.uses_image() {
+        if cfg.inputs().image {
             format!("{:?}", cfg.backbone).to_lowercase()
         } else {
             "no image branch".into()
@@ -147,7 +147,7 @@ fn summary(path: &PathBuf, json: bool) -> anyhow::Result<()> {
         bytes.len() as f64 / 1e6
     );
     outln!("variant      {}", cfg.variant);
-    if cfg.uses_image() {
+    if cfg.inputs().image {
         outln!(
             "image        {:?} backbone, {}x{} input, d_img = {}",
             cfg.backbone,
@@ -156,7 +156,7 @@ fn summary(path: &PathBuf, json: bool) -> anyhow::Result<()> {
             cfg.d_img
         );
     }
-    if cfg.uses_scan() {
+    if cfg.inputs().scan {
         let sa: Vec<String> = cfg
             .sa
             .iter()
@@ -214,7 +214,7 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
     let engine = match p.net().conv_engine() {
         Some(ConvEngine::Packed) => "packed AVX-512 GEMM",
         Some(ConvEngine::Candle) => "im2col + candle matmul",
-        None if cfg.uses_image() => "candle conv2d",
+        None if cfg.inputs().image => "candle conv2d",
         None => "none (no image branch)",
     };
     outln!(

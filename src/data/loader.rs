@@ -5,8 +5,11 @@
 //! side to S, a random S x S crop, colour jitter (brightness, contrast and
 //! saturation 0.7, hue 0.5, torchvision `ColorJitter` semantics, random
 //! order) on the 8-bit image, then ImageNet normalisation. Evaluation takes
-//! the centre crop without jitter. Scans always go through
-//! [`PreprocessConfig::prepare_scan`], exactly as at serving time.
+//! the centre crop without jitter. Decoding and preparing is the model's one
+//! path ([`read_sample`] over [`InputSpec`], as at serving time); the loader
+//! only picks the crop and the jitter, applied to the 8-bit crop through
+//! [`InputSpec::image_pixels_augmented`]. Inputs the model does not read are
+//! neither read nor decoded.
 //!
 //! Reproducibility: the epoch's order is a ChaCha8 shuffle of
 //! `(seed, epoch)`, and each sample's augmentation draws from its own
@@ -15,7 +18,7 @@
 
 use super::dataset::Sample;
 use super::DataError;
-use crate::model::preprocess::{crop_square, resize_short_side, Crop, PreprocessConfig};
+use crate::model::preprocess::{Crop, InputSpec, PreparedSample};
 use crate::sensor::{decode_image, ImageLimits, LaserScan, Pose2};
 use crossbeam_channel::{bounded, unbounded, Receiver, Sender};
 use image::RgbImage;
@@ -100,9 +103,11 @@ fn default_workers() -> usize {
 /// One batch, laid out for the trainer to wrap in tensors.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Batch {
-    /// `B * 3 * S * S` normalised floats, CHW per sample.
+    /// `B * 3 * S * S` normalised floats, CHW per sample (empty when the
+    /// model reads no image).
     pub images: Vec<f32>,
-    /// `B * N * 2` robot-frame points, metres, `(x, y)` interleaved.
+    /// `B * N * 2` robot-frame points, metres, `(x, y)` interleaved (empty
+    /// when the model reads no scan).
     pub points: Vec<f32>,
     /// Ground-truth poses, map frame.
     pub poses: Vec<Pose2>,
@@ -129,16 +134,19 @@ impl Batch {
 #[derive(Debug, Clone)]
 pub struct Loader {
     samples: Arc<Vec<Sample>>,
-    pre: Arc<PreprocessConfig>,
+    inputs: Arc<InputSpec>,
     cfg: LoaderConfig,
 }
 
 impl Loader {
+    /// Batches of `samples` prepared for a model reading `inputs` (a
+    /// `ModelConfig::inputs()`).
     pub fn new(
         samples: Vec<Sample>,
-        pre: &PreprocessConfig,
+        inputs: &InputSpec,
         cfg: LoaderConfig,
     ) -> Result<Self, DataError> {
+        let pre = &inputs.preprocess;
         if cfg.batch_size == 0 {
             return Err(DataError::Loader("batch_size must be at least 1".into()));
         }
@@ -149,7 +157,7 @@ impl Loader {
         }
         Ok(Self {
             samples: Arc::new(samples),
-            pre: Arc::new(pre.clone()),
+            inputs: Arc::new(inputs.clone()),
             cfg,
         })
     }
@@ -182,9 +190,9 @@ impl Loader {
         idx
     }
 
-    /// Prepares one sample (image CHW floats, points) as the epoch would.
-    pub fn prepare(&self, index: usize, epoch: u64) -> Result<(Vec<f32>, Vec<f32>), DataError> {
-        prepare_sample(&self.samples, &self.pre, &self.cfg, index, epoch)
+    /// Prepares one sample as the epoch would.
+    pub fn prepare(&self, index: usize, epoch: u64) -> Result<PreparedSample, DataError> {
+        prepare_sample(&self.samples, &self.inputs, &self.cfg, index, epoch)
     }
 
     /// Starts the workers for `epoch` and returns the batches in order.
@@ -206,11 +214,11 @@ impl Loader {
             let rx: Receiver<(usize, Vec<usize>)> = work_rx.clone();
             let tx: Sender<(usize, Result<Batch, DataError>)> = res_tx.clone();
             let samples = self.samples.clone();
-            let pre = self.pre.clone();
+            let inputs = self.inputs.clone();
             let cfg = self.cfg.clone();
             handles.push(std::thread::spawn(move || {
                 while let Ok((bi, idx)) = rx.recv() {
-                    let b = build_batch(&samples, &pre, &cfg, &idx, epoch);
+                    let b = build_batch(&samples, &inputs, &cfg, &idx, epoch);
                     if tx.send((bi, b)).is_err() {
                         break;
                     }
@@ -302,15 +310,24 @@ impl Drop for EpochIter {
 
 fn build_batch(
     samples: &[Sample],
-    pre: &PreprocessConfig,
+    inputs: &InputSpec,
     cfg: &LoaderConfig,
     idx: &[usize],
     epoch: u64,
 ) -> Result<Batch, DataError> {
+    let pre = &inputs.preprocess;
     let s = pre.image_size;
     let mut b = Batch {
-        images: Vec::with_capacity(idx.len() * 3 * s * s),
-        points: Vec::with_capacity(idx.len() * pre.num_points * 2),
+        images: Vec::with_capacity(if inputs.image {
+            idx.len() * 3 * s * s
+        } else {
+            0
+        }),
+        points: Vec::with_capacity(if inputs.scan {
+            idx.len() * pre.num_points * 2
+        } else {
+            0
+        }),
         poses: Vec::with_capacity(idx.len()),
         seqs: Vec::with_capacity(idx.len()),
         stamps: Vec::with_capacity(idx.len()),
@@ -319,10 +336,10 @@ fn build_batch(
         num_points: pre.num_points,
     };
     for &i in idx {
-        let (img, pts) = prepare_sample(samples, pre, cfg, i, epoch)?;
+        let prepared = prepare_sample(samples, inputs, cfg, i, epoch)?;
         let smp = &samples[i];
-        b.images.extend_from_slice(&img);
-        b.points.extend_from_slice(&pts);
+        b.images.extend_from_slice(&prepared.image);
+        b.points.extend_from_slice(&prepared.points);
         b.poses.push(smp.pose);
         b.seqs.push(smp.seq.clone());
         b.stamps.push(smp.stamp_ns);
@@ -332,29 +349,16 @@ fn build_batch(
 
 fn prepare_sample(
     samples: &[Sample],
-    pre: &PreprocessConfig,
+    inputs: &InputSpec,
     cfg: &LoaderConfig,
     index: usize,
     epoch: u64,
-) -> Result<(Vec<f32>, Vec<f32>), DataError> {
+) -> Result<PreparedSample, DataError> {
     let smp = samples
         .get(index)
         .ok_or_else(|| DataError::Loader(format!("sample index {index} out of range")))?;
-    let err = |p: &std::path::Path, m: String| DataError::Sample {
-        path: p.to_path_buf(),
-        message: m,
-    };
-    let bytes = std::fs::read(&smp.image).map_err(|e| err(&smp.image, e.to_string()))?;
-    let img = decode_image(&bytes, None, &ImageLimits::default())
-        .map_err(|e| err(&smp.image, e.to_string()))?;
-    let scan = LaserScan::read_file(&smp.scan).map_err(|e| err(&smp.scan, e.to_string()))?;
-    let points = pre
-        .prepare_scan(&scan)
-        .map_err(|e| err(&smp.scan, e.to_string()))?;
-    let image = match cfg.jitter {
-        None => pre
-            .prepare_image_with(&img, Crop::Center)
-            .map_err(|e| err(&smp.image, e.to_string()))?,
+    match cfg.jitter {
+        None => read_sample(smp, inputs, Crop::Center, |_| {}),
         Some(j) => {
             let mut rng =
                 ChaCha8Rng::seed_from_u64(mix_seed(cfg.seed ^ 0xa076_1d64, epoch, index as u64));
@@ -362,17 +366,49 @@ fn prepare_sample(
                 fx: rng.random::<f32>(),
                 fy: rng.random::<f32>(),
             };
-            let (w, h) = img.dimensions();
-            if w < 8 || h < 8 {
-                return Err(err(&smp.image, format!("image {w}x{h} is too small")));
-            }
-            let resized = resize_short_side(&img, pre.image_size);
-            let mut cropped = crop_square(&resized, pre.image_size, crop);
-            color_jitter(&mut cropped, &j, &mut rng);
-            pre.normalize(&cropped)
+            read_sample(smp, inputs, crop, |img| color_jitter(img, &j, &mut rng))
         }
+    }
+}
+
+/// Reads one dataset sample from disk and prepares it for a model reading
+/// `inputs`: the one decode + prepare of dataset samples (the loader and
+/// evaluation's `train::prepare_sample` use it). Only the inputs the model
+/// reads are read and decoded; `crop` and `augment` (applied to the 8-bit
+/// crop) as in [`InputSpec::image_pixels_augmented`].
+pub fn read_sample(
+    smp: &Sample,
+    inputs: &InputSpec,
+    crop: Crop,
+    augment: impl FnOnce(&mut RgbImage),
+) -> Result<PreparedSample, DataError> {
+    let err = |p: &std::path::Path, m: String| DataError::Sample {
+        path: p.to_path_buf(),
+        message: m,
     };
-    Ok((image, points))
+    let image = if inputs.image {
+        let bytes = std::fs::read(&smp.image).map_err(|e| DataError::Io {
+            path: smp.image.clone(),
+            source: e,
+        })?;
+        let img = decode_image(&bytes, None, &ImageLimits::default())
+            .map_err(|e| err(&smp.image, e.to_string()))?;
+        Some(img)
+    } else {
+        None
+    };
+    let scan = if inputs.scan {
+        Some(LaserScan::read_file(&smp.scan).map_err(|e| err(&smp.scan, e.to_string()))?)
+    } else {
+        None
+    };
+    let points = inputs
+        .scan_points(scan.as_ref())
+        .map_err(|e| err(&smp.scan, e.to_string()))?;
+    let image = inputs
+        .image_pixels_augmented(image.as_ref(), crop, augment)
+        .map_err(|e| err(&smp.image, e.to_string()))?;
+    Ok(PreparedSample { image, points })
 }
 
 /// splitmix64 of a seed and two stream indices.

@@ -16,7 +16,10 @@ pub use self::dataset::{
 pub use self::format::{
     parse_stamp, CameraInfo, LidarInfo, PoseRow, SequencePaths, SiteMeta, Splits,
 };
-pub use self::loader::{color_jitter, Batch, ColorJitter, EpochIter, Loader, LoaderConfig};
+pub use self::loader::{
+    color_jitter, hsv_to_rgb, read_sample, rgb_to_hsv, Batch, ColorJitter, EpochIter, Loader,
+    LoaderConfig,
+};
 
 use std::path::PathBuf;
 

@@ -278,7 +278,9 @@ impl ModelConfig {
         }
     }
 
-    /// Which inputs this model reads and how it prepares them.
+    /// Which inputs this model reads and how it prepares them: the one
+    /// answer to "does this model use the image / the scan" (everything
+    /// outside this file asks it; `uses_image` / `uses_scan` are private).
     pub fn inputs(&self) -> super::preprocess::InputSpec {
         super::preprocess::InputSpec {
             preprocess: self.preprocess.clone(),
@@ -287,11 +289,11 @@ impl ModelConfig {
         }
     }
 
-    pub fn uses_image(&self) -> bool {
+    fn uses_image(&self) -> bool {
         !matches!(self.variant, Variant::PointLoc)
     }
 
-    pub fn uses_scan(&self) -> bool {
+    fn uses_scan(&self) -> bool {
         !matches!(self.variant, Variant::AtLoc)
     }
 

@@ -200,7 +200,7 @@ pub fn import_torchvision(
     tv_bytes: &[u8],
 ) -> Result<(Vec<u8>, ImportReport), ModelError> {
     let (cfg, tensors) = load_model_bytes(model_bytes, &Device::Cpu)?;
-    if !cfg.uses_image() {
+    if !cfg.inputs().image {
         return Err(ModelError::Config(format!(
             "variant {} has no image backbone",
             cfg.variant

@@ -76,12 +76,13 @@ impl PoseNet {
         if let Err(e) = cfg.validate() {
             candle_core::bail!("{e}");
         }
-        let image = if cfg.uses_image() {
+        let inputs = cfg.inputs();
+        let image = if inputs.image {
             Some(ImageBranch::new(cfg, vb.pp("image"))?)
         } else {
             None
         };
-        let scan = if cfg.uses_scan() {
+        let scan = if inputs.scan {
             Some(ScanBranch::new(
                 &cfg.sa,
                 &cfg.group_all,
@@ -283,13 +284,14 @@ impl MacCount {
 /// are not counted.
 pub fn count_macs(cfg: &ModelConfig) -> MacCount {
     let mut m = MacCount::default();
-    if cfg.uses_image() {
+    let inputs = cfg.inputs();
+    if inputs.image {
         let c = cfg.backbone.out_channels() as u64;
         m.image = backbone_macs(cfg.backbone, cfg.preprocess.image_size)
             + c * cfg.d_img as u64
             + SelfAttention::macs(cfg.d_img, 1);
     }
-    if cfg.uses_scan() {
+    if inputs.scan {
         m.scan = ScanBranch::macs(&cfg.sa, &cfg.group_all, cfg.d_scan);
     }
     let d = cfg.feature_dim();

@@ -106,7 +106,8 @@ impl Predictor {
         let b = batch.len();
         let s = self.cfg.preprocess.image_size;
         let n = self.cfg.preprocess.num_points;
-        let images = if self.cfg.uses_image() {
+        let inputs = self.cfg.inputs();
+        let images = if inputs.image {
             let mut v = Vec::with_capacity(b * 3 * s * s);
             for (i, x) in batch.iter().enumerate() {
                 if x.image.len() != 3 * s * s {
@@ -126,7 +127,7 @@ impl Predictor {
         } else {
             None
         };
-        let points = if self.cfg.uses_scan() {
+        let points = if inputs.scan {
             let mut v = Vec::with_capacity(b * n * 2);
             for (i, x) in batch.iter().enumerate() {
                 if x.points.len() != 2 * n {
@@ -204,7 +205,8 @@ impl Predictor {
 /// Inputs the variant does not use are left empty.
 pub fn synthetic_sample(cfg: &ModelConfig, k: usize) -> PreparedSample {
     let s = cfg.preprocess.image_size;
-    let image = if cfg.uses_image() {
+    let inputs = cfg.inputs();
+    let image = if inputs.image {
         (0..3 * s * s)
             .map(|i| ((i * 31 + k * 17) % 97) as f32 / 48.0 - 1.0)
             .collect()
@@ -212,7 +214,7 @@ pub fn synthetic_sample(cfg: &ModelConfig, k: usize) -> PreparedSample {
         Vec::new()
     };
     let n = cfg.preprocess.num_points;
-    let points = if cfg.uses_scan() {
+    let points = if inputs.scan {
         (0..n)
             .flat_map(|i| {
                 let a = i as f32 / n as f32 * std::f32::consts::TAU + k as f32 * 0.01;

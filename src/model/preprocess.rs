@@ -128,12 +128,26 @@ impl PreprocessConfig {
         img: &RgbImage,
         crop: Crop,
     ) -> Result<Vec<f32>, PreprocessError> {
+        self.prepare_image_augmented(img, crop, |_| {})
+    }
+
+    /// Resize, crop, `augment` the 8-bit `S x S` crop in place (training's
+    /// colour jitter), normalise: the one image path, with the identity as
+    /// `augment` everywhere but in training.
+    pub fn prepare_image_augmented(
+        &self,
+        img: &RgbImage,
+        crop: Crop,
+        augment: impl FnOnce(&mut RgbImage),
+    ) -> Result<Vec<f32>, PreprocessError> {
         let (width, height) = img.dimensions();
         if width < 8 || height < 8 {
             return Err(PreprocessError::ImageTooSmall { width, height });
         }
         let resized = resize_short_side(img, self.image_size);
-        Ok(self.normalize(&crop_square(&resized, self.image_size, crop)))
+        let mut cropped = crop_square(&resized, self.image_size, crop);
+        augment(&mut cropped);
+        Ok(self.normalize(&cropped))
     }
 
     /// The inference image path: resize, centre crop, normalise.
@@ -275,12 +289,23 @@ impl InputSpec {
         image: Option<&RgbImage>,
         crop: Crop,
     ) -> Result<Vec<f32>, PrepareError> {
+        self.image_pixels_augmented(image, crop, |_| {})
+    }
+
+    /// [`Self::image_pixels`] with `augment` applied to the 8-bit crop
+    /// before normalisation (see [`PreprocessConfig::prepare_image_augmented`]).
+    pub fn image_pixels_augmented(
+        &self,
+        image: Option<&RgbImage>,
+        crop: Crop,
+        augment: impl FnOnce(&mut RgbImage),
+    ) -> Result<Vec<f32>, PrepareError> {
         if !self.image {
             return Ok(Vec::new());
         }
         let image = image.ok_or(PrepareError::Missing(Input::Image))?;
         self.preprocess
-            .prepare_image_with(image, crop)
+            .prepare_image_augmented(image, crop, augment)
             .map_err(PrepareError::Image)
     }
 

@@ -25,14 +25,14 @@ use super::log::{append_record, checkpoint_path, metrics_csv_path, truncate_afte
 use super::metrics::{EvalReport, SampleError};
 use super::optim::{Adam, AdamConfig};
 use super::TrainError;
-use crate::data::{ColorJitter, Dataset, Loader, LoaderConfig, Sample};
+use crate::data::{read_sample, ColorJitter, Dataset, Loader, LoaderConfig, Sample};
 use crate::model::io::varmap_tensors;
 use crate::model::preprocess::{Crop, PreparedSample};
 use crate::model::{
     build_model, fill_varmap, import_torchvision, load_model_bytes, model_to_bytes,
     named_trainable_vars, save_model, ModelConfig, PoseLoss, PoseNet, PoseStats, Predictor,
 };
-use crate::sensor::{decode_image, ImageLimits, LaserScan, Pose2};
+use crate::sensor::Pose2;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use rand::{RngCore, SeedableRng};
@@ -148,29 +148,10 @@ pub fn pose_stats(poses: &[Pose2]) -> PoseStats {
 }
 
 /// Reads, decodes and preprocesses one sample the way the server does (the
-/// model config's [`crate::model::preprocess::InputSpec`]).
+/// model config's [`crate::model::preprocess::InputSpec`], centre crop; see
+/// [`crate::data::read_sample`]).
 pub fn prepare_sample(cfg: &ModelConfig, s: &Sample) -> Result<PreparedSample, TrainError> {
-    let inputs = cfg.inputs();
-    let image = if inputs.image {
-        let bytes = std::fs::read(&s.image).map_err(|e| TrainError::io(&s.image, e))?;
-        let img = decode_image(&bytes, None, &ImageLimits::default())
-            .map_err(|e| TrainError::format(&s.image, e.to_string()))?;
-        inputs
-            .image_pixels(Some(&img), Crop::Center)
-            .map_err(|e| TrainError::format(&s.image, e.to_string()))?
-    } else {
-        Vec::new()
-    };
-    let points = if inputs.scan {
-        let scan = LaserScan::read_file(&s.scan)
-            .map_err(|e| TrainError::format(&s.scan, e.to_string()))?;
-        inputs
-            .scan_points(Some(&scan))
-            .map_err(|e| TrainError::format(&s.scan, e.to_string()))?
-    } else {
-        Vec::new()
-    };
-    Ok(PreparedSample { image, points })
+    Ok(read_sample(s, &cfg.inputs(), Crop::Center, |_| {})?)
 }
 
 /// Predicts every sample through `predictor` in batches of `batch`
@@ -278,7 +259,8 @@ fn batch_inputs(
     let n = b.poses.len();
     let s = cfg.preprocess.image_size;
     let np = cfg.preprocess.num_points;
-    let images = if cfg.uses_image() {
+    let inputs = cfg.inputs();
+    let images = if inputs.image {
         if b.images.len() != n * 3 * s * s {
             return Err(TrainError::Invalid(format!(
                 "loader batch has {} image values, expected {n}*3*{s}*{s}",
@@ -289,7 +271,7 @@ fn batch_inputs(
     } else {
         None
     };
-    let points = if cfg.uses_scan() {
+    let points = if inputs.scan {
         if b.points.len() != n * np * 2 {
             return Err(TrainError::Invalid(format!(
                 "loader batch has {} point values, expected {n}*{np}*2",
@@ -784,7 +766,7 @@ impl TrainLoader {
                 hue: 0.0,
             });
         }
-        let loader = Loader::new(samples.to_vec(), &cfg.preprocess, lc)?;
+        let loader = Loader::new(samples.to_vec(), &cfg.inputs(), lc)?;
         if loader.num_batches() == 0 {
             return Err(TrainError::Invalid(format!(
                 "the train split has {} samples, fewer than one batch of {}",
