@@ -15,11 +15,11 @@
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Module, VarBuilder, VarMap};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use fusionloc::model::backbone::{conv_layers, ConvLayerShape, ResNet};
 use fusionloc::model::fast::{gemm, ConvEngine, FusedConv, Nhwc};
-use fusionloc::model::fusion::FusionBlock;
-use fusionloc::model::heads::PoseHeads;
-use fusionloc::model::layers::BatchNorm;
+use fusionloc::model::BatchNorm;
+use fusionloc::model::FusionBlock;
+use fusionloc::model::PoseHeads;
+use fusionloc::model::{conv_layers, ConvLayerShape, ResNet};
 use fusionloc::model::{Backbone, ModelConfig, Norm, Variant};
 use std::time::Duration;
 
@@ -132,7 +132,7 @@ fn backbone(c: &mut Criterion) {
         VarBuilder::from_varmap(&vm, DType::F32, &dev),
     )
     .expect("resnet");
-    let flops = 2 * fusionloc::model::backbone::backbone_macs(Backbone::Resnet34, 256);
+    let flops = 2 * fusionloc::model::backbone_macs(Backbone::Resnet34, 256);
     let mut g = c.benchmark_group("backbone_resnet34_256");
     g.sample_size(10)
         .warm_up_time(Duration::from_secs(1))

@@ -4,8 +4,8 @@
 
 use candle_core::{Device, Tensor};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use fusionloc::model::predictor::synthetic_sample;
 use fusionloc::model::preprocess::PreparedSample;
+use fusionloc::model::synthetic_sample;
 use fusionloc::model::{build_model, model_to_bytes, ModelConfig, Predictor, Variant};
 use std::time::Duration;
 

@@ -1,7 +1,7 @@
 //! `fusionloc train` as a user runs it: Ctrl-C, devices, a pretrained backbone.
 
 use candle_core::{DType, Device, Tensor};
-use fusionloc::model::net::BACKBONE_PREFIX;
+use fusionloc::model::BACKBONE_PREFIX;
 use fusionloc::model::{expected_tensors, ModelConfig, Variant};
 use fusionloc::sim::{self, CameraSpec, GenerateOptions, Site};
 use fusionloc::train::log::{checkpoint_path, metrics_csv_path, read_records};

@@ -4,8 +4,8 @@ use anyhow::{bail, Context};
 use candle_core::Device;
 use clap::{Args, Subcommand};
 use fusionloc::model::fast::ConvEngine;
-use fusionloc::model::predictor::synthetic_sample;
 use fusionloc::model::preprocess::PreparedSample;
+use fusionloc::model::synthetic_sample;
 use fusionloc::model::{
     build_model, count_macs, import_torchvision, parameter_count, read_config, save_model,
     Predictor, Variant,
@@ -89,7 +89,7 @@ pub fn run(args: ModelArgs) -> anyhow::Result<()> {
             let tv = std::fs::read(&torchvision)
                 .with_context(|| format!("reading {}", torchvision.display()))?;
             let (bytes, report) = import_torchvision(&model, &tv)?;
-            fusionloc::model::io::write_atomic(&into, &bytes)?;
+            fusionloc::model::write_atomic(&into, &bytes)?;
             outln!(
                 "imported {} tensors into {} (skipped {}: fc.* and num_batches_tracked)",
                 report.imported,

@@ -4,12 +4,12 @@
 //! This module does not depend on candle: batches are plain `Vec<f32>`s that
 //! the trainer turns into tensors.
 
-pub mod check;
+mod check;
 mod dataset;
 pub mod format;
-pub mod loader;
+mod loader;
 
-pub use self::check::{check, CheckOptions, CheckReport};
+pub use self::check::{check, CheckOptions, CheckReport, Counts, SequenceReport};
 pub use self::dataset::{
     index_sequence, list_sequences, Dataset, MatchIssue, Sample, Sequence, SequenceIndex,
 };

@@ -1,35 +1,45 @@
 //! The FusionLoc model family (AtLoc, PointLoc, Concat, FusionLoc) on candle.
 //! One definition serves training and inference; see docs/MODEL.md.
 
-pub mod attention;
-pub mod backbone;
-pub mod config;
-pub mod error;
+// The building blocks are private: their items have one path, the
+// re-exports below. `preprocess` (what a sample becomes before the network)
+// and `fast` (the eval-only CPU path, its engines and kernels) are public
+// namespaces whose items are not re-exported here.
+mod attention;
+mod backbone;
+mod config;
+mod error;
 pub mod fast;
-pub mod fusion;
-pub mod heads;
-pub mod io;
-pub mod layers;
-pub mod loss;
-pub mod net;
-pub mod predictor;
+mod fusion;
+mod heads;
+mod io;
+mod layers;
+mod loss;
+mod net;
+mod predictor;
 pub mod preprocess;
-pub mod scan;
-pub mod set_abstraction;
-pub mod spec;
-pub mod validate;
+mod scan;
+mod set_abstraction;
+mod spec;
+mod validate;
 
 pub use config::{Backbone, ModelConfig, Norm, PoseStats, SaConfig, Variant};
 pub use error::ModelError;
 pub use io::{
     fill_varmap, import_torchvision, load_model_bytes, load_model_file, model_to_bytes,
-    read_config, save_model,
+    read_config, save_model, varmap_tensors, write_atomic, ImportReport,
 };
 pub use loss::{LossParts, PoseLoss};
-pub use net::{count_macs, MacCount, PoseNet, PoseOutput};
-pub use predictor::Predictor;
+pub use net::{count_macs, MacCount, PoseNet, PoseOutput, BACKBONE_PREFIX};
+pub use predictor::{synthetic_sample, Predictor};
 pub use spec::{
     build_model, expected_tensors, init_varmap, named_trainable_vars, parameter_count,
     trainable_vars,
 };
 pub use validate::validate_model_bytes;
+
+/// Building blocks of the networks, for benchmarks and tests of single layers.
+pub use backbone::{backbone_macs, conv_layers, ConvLayerShape, ResNet};
+pub use fusion::FusionBlock;
+pub use heads::PoseHeads;
+pub use layers::BatchNorm;

@@ -11,14 +11,14 @@
 //! seed gives identical bytes however many threads render.
 
 mod builtin;
-pub mod camera;
+mod camera;
 mod generate;
-pub mod lidar;
-pub mod motion;
+mod lidar;
+mod motion;
 pub mod nav;
-pub mod people;
+mod people;
 pub mod preview;
-pub mod site;
+mod site;
 pub mod texture;
 pub mod world;
 

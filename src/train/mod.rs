@@ -12,7 +12,7 @@ pub mod metrics;
 pub mod optim;
 pub mod plots;
 mod tensorfile;
-pub mod trainer;
+mod trainer;
 
 pub use trainer::{
     evaluate_samples, evaluate_split, pose_stats, prepare_sample, train, train_until, TrainConfig,

@@ -26,8 +26,8 @@ use super::metrics::{EvalReport, SampleError};
 use super::optim::{Adam, AdamConfig};
 use super::TrainError;
 use crate::data::{read_sample, ColorJitter, Dataset, Loader, LoaderConfig, Sample};
-use crate::model::io::varmap_tensors;
 use crate::model::preprocess::{Crop, PreparedSample};
+use crate::model::varmap_tensors;
 use crate::model::{
     build_model, fill_varmap, import_torchvision, load_model_bytes, model_to_bytes,
     named_trainable_vars, save_model, ModelConfig, PoseLoss, PoseNet, PoseStats, Predictor,
