@@ -236,3 +236,98 @@ fn the_named_module_cycles_stay_broken() {
         &["site::"],
     );
 }
+
+#[test]
+fn which_inputs_a_model_reads_is_asked_of_its_config() {
+    for dir in ["model", "serve", "train", "data", "cli", "sim", "client"] {
+        forbid(
+            "which inputs a model reads is answered by ModelConfig::inputs() alone",
+            dir,
+            &["model/config.rs"],
+            &["uses_image(", "uses_scan("],
+        );
+    }
+    forbid(
+        "uses_image / uses_scan stay private to the config",
+        "model/config.rs",
+        &[],
+        &["pub fn uses_image", "pub fn uses_scan"],
+    );
+}
+
+#[test]
+fn samples_are_prepared_only_through_the_input_spec() {
+    for dir in ["serve", "train", "data", "cli", "sim", "client"] {
+        forbid(
+            "preparing a sample is InputSpec's (model::preprocess); nobody resizes, crops or normalises itself",
+            dir,
+            &[],
+            &[
+                "prepare_image",
+                "prepare_scan",
+                "crop_square",
+                "resize_short_side",
+                ".normalize(&",
+            ],
+        );
+    }
+    forbid(
+        "a dataset sample is read and decoded once, by data::read_sample",
+        "train",
+        &[],
+        &["decode_image", "LaserScan::read_file"],
+    );
+}
+
+/// Names of the `pub mod x;` lines of a module file.
+fn pub_mods(path: &Path) -> Vec<String> {
+    code_lines(path)
+        .into_iter()
+        .filter_map(|(_, l)| {
+            let l = l.trim();
+            let name = l.strip_prefix("pub mod ")?.strip_suffix(';')?;
+            Some(name.to_string())
+        })
+        .collect()
+}
+
+#[test]
+fn every_public_item_has_one_path() {
+    // `proto` re-exports its ids and generated types at `proto::` on purpose
+    // (the wire types are the crate's vocabulary); everywhere else a public
+    // submodule is a namespace whose items the parent does not re-export.
+    // Known exception: `data::format` (the on-disk constants) also has its
+    // row and metadata types re-exported at `data::`; the MCAP importer in
+    // flight uses both paths, so it is closed after that lands.
+    let known = [("data/mod.rs", "format")];
+    for m in [
+        "model/mod.rs",
+        "data/mod.rs",
+        "train/mod.rs",
+        "sim/mod.rs",
+        "client/mod.rs",
+        "serve/mod.rs",
+        "sensor/mod.rs",
+    ] {
+        let path = src().join(m);
+        let mut hits = Vec::new();
+        for name in pub_mods(&path) {
+            if known.contains(&(m, name.as_str())) {
+                continue;
+            }
+            for (n, line) in code_lines(&path) {
+                let l = line.trim();
+                if l.starts_with(&format!("pub use {name}::"))
+                    || l.starts_with(&format!("pub use self::{name}::"))
+                {
+                    hits.push(format!("src/{m}:{n}: {l}"));
+                }
+            }
+        }
+        assert!(
+            hits.is_empty(),
+            "rule broken: a public submodule's items are re-exported too (two paths)\n{}",
+            hits.join("\n")
+        );
+    }
+}

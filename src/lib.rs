@@ -14,11 +14,26 @@
 //!   admin API [`serve::admin::router`], and the [`serve::PoseBackend`] /
 //!   [`serve::ModelLoader`] traits to plug in other models
 //!   ([`serve::PredictorLoader`] is FusionLoc's);
-//! - models: [`model::ModelConfig`], [`model::build_model`],
-//!   [`model::Predictor`], [`model::preprocess::InputSpec`] and the model file
-//!   functions re-exported at [`model`];
-//! - data and training: [`sim`], [`data::Dataset`] / [`data::Loader`],
-//!   [`train`]; measurements: [`sensor`].
+//! - models: [`model::ModelConfig`] (whose [`model::ModelConfig::inputs`]
+//!   is the one [`model::preprocess::InputSpec`]), [`model::build_model`],
+//!   [`model::Predictor`], the model file functions
+//!   ([`model::load_model_file`], [`model::save_model`],
+//!   [`model::validate_model_bytes`], ...) and, for benchmarks of single
+//!   layers, the building blocks ([`model::ResNet`], [`model::FusionBlock`],
+//!   [`model::PoseHeads`], [`model::BatchNorm`]), all at [`model`];
+//!   [`model::preprocess`] (what a sample becomes before the network) and
+//!   [`model::fast`] (the eval-only CPU path) are namespaces of their own;
+//! - data and training: [`sim`], [`data::Dataset`] / [`data::Loader`] /
+//!   [`data::read_sample`], [`train`] (with the namespaces
+//!   [`train::metrics`], [`train::optim`], [`train::checkpoint`],
+//!   [`train::log`], [`train::plots`]); measurements: [`sensor`].
+//!
+//! Every item has one path: a module's building blocks are private and
+//! their public items re-exported once at the module (`model::Predictor`,
+//! not `model::predictor::Predictor`); a public submodule is a namespace
+//! whose items are not re-exported. Exceptions: [`proto`] re-exports its ids
+//! and wire types, and `data::format`'s types are also at [`data`] (see
+//! docs/ARCHITECTURE.md; `src/architecture_rules.rs` checks the rest).
 
 pub mod client;
 pub mod data;
