@@ -4,12 +4,12 @@
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
-use fusionloc::model::io::{read_config, with_calibration};
-use fusionloc::model::predictor::synthetic_sample;
+use fusionloc::model::synthetic_sample;
 use fusionloc::model::{
     build_model, expected_tensors, model_to_bytes, ModelConfig, PoseNet, Predictor,
     UncertaintyConfig, Variant,
 };
+use fusionloc::model::{read_config, with_calibration};
 use fusionloc::sensor::Pose2;
 use fusionloc::train::metrics::SampleError;
 use fusionloc::train::uncertainty::UncertaintyReport;

@@ -7,12 +7,12 @@
 mod serve_common;
 
 use candle_core::Device;
-use fusionloc::model::io::with_calibration;
 use fusionloc::model::preprocess::PreparedSample;
-use fusionloc::model::uncertainty::{Calibration, CalibrationCheck, Coverage};
+use fusionloc::model::with_calibration;
 use fusionloc::model::{
     build_model, model_to_bytes, ModelConfig, Predictor, UncertaintyConfig, Variant,
 };
+use fusionloc::model::{Calibration, CalibrationCheck, Coverage};
 use fusionloc::proto::{self, RelocalizeRequest, RelocalizeResponse, Status};
 use fusionloc::sensor::{decode_image, ImageFormat, LaserScan};
 use fusionloc::serve::admin::{self, AdminConfig, AdminState};

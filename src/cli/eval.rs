@@ -3,7 +3,7 @@
 use anyhow::Context;
 use clap::Args;
 use fusionloc::data::Dataset;
-use fusionloc::model::io::with_calibration;
+use fusionloc::model::with_calibration;
 use fusionloc::model::Predictor;
 use fusionloc::train::log::{metrics_csv_path, read_records};
 use fusionloc::train::metrics::{EvalReport, SampleError};
@@ -128,7 +128,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         let bytes =
             std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
         let bytes = with_calibration(&bytes, Some(u.calibration.clone()))?;
-        fusionloc::model::io::write_atomic(&a.model, &bytes)?;
+        fusionloc::model::write_atomic(&a.model, &bytes)?;
         eprintln!(
             "stored the calibration ({} samples of split '{}') in {}",
             u.calibration.samples,

@@ -4,8 +4,8 @@ use anyhow::{bail, Context};
 use candle_core::Device;
 use clap::{Args, Subcommand};
 use fusionloc::model::fast::ConvEngine;
-use fusionloc::model::predictor::synthetic_sample;
 use fusionloc::model::preprocess::PreparedSample;
+use fusionloc::model::synthetic_sample;
 use fusionloc::model::{
     build_model, count_macs, import_torchvision, parameter_count, read_config, save_model,
     Predictor, Variant,
@@ -89,7 +89,7 @@ pub fn run(args: ModelArgs) -> anyhow::Result<()> {
             let tv = std::fs::read(&torchvision)
                 .with_context(|| format!("reading {}", torchvision.display()))?;
             let (bytes, report) = import_torchvision(&model, &tv)?;
-            fusionloc::model::io::write_atomic(&into, &bytes)?;
+            fusionloc::model::write_atomic(&into, &bytes)?;
             outln!(
                 "imported {} tensors into {} (skipped {}: fc.* and num_batches_tracked)",
                 report.imported,
@@ -112,7 +112,7 @@ fn init(a: InitArgs) -> anyhow::Result<()> {
         "wrote {} ({}, {}, {} parameters)",
         a.out.display(),
         cfg.variant,
-        if cfg.uses_image() {
+        if cfg.inputs().image {
             format!("{:?}", cfg.backbone).to_lowercase()
         } else {
             "no image branch".into()
@@ -147,7 +147,7 @@ fn summary(path: &PathBuf, json: bool) -> anyhow::Result<()> {
         bytes.len() as f64 / 1e6
     );
     outln!("variant      {}", cfg.variant);
-    if cfg.uses_image() {
+    if cfg.inputs().image {
         outln!(
             "image        {:?} backbone, {}x{} input, d_img = {}",
             cfg.backbone,
@@ -156,7 +156,7 @@ fn summary(path: &PathBuf, json: bool) -> anyhow::Result<()> {
             cfg.d_img
         );
     }
-    if cfg.uses_scan() {
+    if cfg.inputs().scan {
         let sa: Vec<String> = cfg
             .sa
             .iter()
@@ -239,7 +239,7 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
     let engine = match p.net().conv_engine() {
         Some(ConvEngine::Packed) => "packed AVX-512 GEMM",
         Some(ConvEngine::Candle) => "im2col + candle matmul",
-        None if cfg.uses_image() => "candle conv2d",
+        None if cfg.inputs().image => "candle conv2d",
         None => "none (no image branch)",
     };
     outln!(

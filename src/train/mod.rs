@@ -12,7 +12,7 @@ pub mod metrics;
 pub mod optim;
 pub mod plots;
 mod tensorfile;
-pub mod trainer;
+mod trainer;
 pub mod uncertainty;
 
 pub use trainer::{

@@ -10,10 +10,10 @@
 
 use super::metrics::{median, SampleError};
 use super::TrainError;
-use crate::model::uncertainty::{
+use crate::model::PoseStats;
+use crate::model::{
     combined_score, quantile_sorted, Calibration, CalibrationCheck, Coverage, NAMED_PERCENTILES,
 };
-use crate::model::PoseStats;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
