@@ -310,3 +310,67 @@ fn resnet34_tensor_names_follow_torchvision() {
         vec![128, 64, 1, 1]
     );
 }
+
+/// A small PointLoc file whose config asks for set abstractions far larger
+/// than the weights (the SA sizes do not change any tensor's shape).
+fn crafted(edit: impl FnOnce(&mut serde_json::Value)) -> Vec<u8> {
+    let cfg = ModelConfig::tiny(Variant::PointLoc, 32, 64);
+    rewrite(&model_bytes(&cfg), |_, md| {
+        let mut j: serde_json::Value = serde_json::from_str(&md["fusionloc.config"]).unwrap();
+        edit(&mut j);
+        md.insert("fusionloc.config".into(), j.to_string());
+    })
+}
+
+#[test]
+fn crafted_huge_set_abstraction_is_refused_before_any_forward_pass() {
+    // The attack: 16,384 centroids x 1,024 neighbours over 65,536 points.
+    let attack = crafted(|j| {
+        j["preprocess"]["num_points"] = 65_536.into();
+        j["sa"][0]["npoint"] = 16_384.into();
+        j["sa"][0]["nsample"] = 1024.into();
+    });
+    let e = fusionloc::model::validate_model_bytes(&attack, &Device::Cpu)
+        .err()
+        .expect("accepted")
+        .to_string();
+    assert!(e.contains("num_points"), "{e}");
+    // Each value within its own bound, together about 1 GiB per sample.
+    let within = crafted(|j| {
+        j["preprocess"]["num_points"] = 8192.into();
+        j["sa"][0]["npoint"] = 8192.into();
+        j["sa"][0]["nsample"] = 256.into();
+    });
+    let e = fusionloc::model::validate_model_bytes(&within, &Device::Cpu)
+        .err()
+        .expect("accepted")
+        .to_string();
+    assert!(e.contains("MiB"), "{e}");
+}
+
+#[test]
+fn a_single_nan_weight_is_refused_and_named() {
+    let cfg = tiny();
+    let good = model_bytes(&cfg);
+    fusionloc::model::validate_model_bytes(&good, &Device::Cpu).unwrap();
+    // loss.beta never reaches a forward pass, so only a scan of every tensor sees it.
+    let head = expected_tensors(&cfg)
+        .unwrap()
+        .into_keys()
+        .find(|k| k.starts_with("heads.") && k.ends_with("weight"))
+        .unwrap();
+    for name in ["loss.beta", head.as_str()] {
+        let bad = rewrite(&good, |t, _| {
+            let v = &t[name];
+            let mut data: Vec<f32> = v.flatten_all().unwrap().to_vec1().unwrap();
+            data[0] = f32::NAN;
+            let nt = Tensor::from_vec(data, v.dims(), &Device::Cpu).unwrap();
+            t.insert(name.to_string(), nt);
+        });
+        let e = fusionloc::model::validate_model_bytes(&bad, &Device::Cpu)
+            .err()
+            .expect("accepted a NaN weight")
+            .to_string();
+        assert!(e.contains(name) && e.contains("non-finite"), "{e}");
+    }
+}

@@ -8,6 +8,17 @@ use serde::{Deserialize, Serialize};
 /// Largest feature / layer width a config may ask for.
 pub const MAX_WIDTH: usize = 16_384;
 
+/// Most activation memory one sample's forward pass may need, bytes, by
+/// [`ModelConfig::forward_bytes_per_sample`] (the paper's ResNet-34 config
+/// needs about 40 MiB). A model file is untrusted input: its config alone
+/// decides how much a forward pass allocates.
+pub const MAX_FORWARD_BYTES_PER_SAMPLE: u64 = 1 << 30;
+
+/// Largest `preprocess.image_size` (the paper uses 256).
+pub const MAX_IMAGE_SIZE: usize = 1024;
+/// Largest set-abstraction `nsample` (the paper uses at most 32).
+pub const MAX_NSAMPLE: usize = 256;
+
 /// Which network of the family.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -318,8 +329,22 @@ impl ModelConfig {
             ("d_scan", self.d_scan, MAX_WIDTH),
             ("heads", self.heads, 64),
             ("layers", self.layers, 64),
-            ("preprocess.image_size", self.preprocess.image_size, 2048),
-            ("preprocess.num_points", self.preprocess.num_points, 65_536),
+            (
+                "preprocess.image_size",
+                self.preprocess.image_size,
+                MAX_IMAGE_SIZE,
+            ),
+            // A scan has at most MAX_BEAMS returns; more points only repeat them.
+            (
+                "preprocess.num_points",
+                self.preprocess.num_points,
+                crate::sensor::MAX_BEAMS,
+            ),
+            (
+                "preprocess.min_valid_points",
+                self.preprocess.min_valid_points,
+                crate::sensor::MAX_BEAMS,
+            ),
         ];
         for (name, v, max) in limits {
             if v > max {
@@ -342,7 +367,7 @@ impl ModelConfig {
         if let Some(sa) = self
             .sa
             .iter()
-            .find(|s| s.nsample > 1024 || s.mlp.len() > 16)
+            .find(|s| s.nsample > MAX_NSAMPLE || s.mlp.len() > 16)
         {
             return err(format!(
                 "set abstraction with nsample {} / {} MLP layers is too large",
@@ -427,7 +452,68 @@ impl ModelConfig {
                 return err("group_all widths must be positive".into());
             }
         }
+        let need = self.forward_bytes_per_sample();
+        if need > MAX_FORWARD_BYTES_PER_SAMPLE {
+            return err(format!(
+                "one sample's forward pass would need about {} MiB of activations, more than the {} MiB allowed (image_size, sa npoint x nsample x mlp widths, group_all)",
+                need >> 20,
+                MAX_FORWARD_BYTES_PER_SAMPLE >> 20
+            ));
+        }
         Ok(())
+    }
+
+    /// An upper estimate of the activation memory of one sample's forward
+    /// pass, bytes (f32): every conv output of the backbone plus its largest
+    /// im2col buffer; per set-abstraction layer the grouped `(M, K, C)`
+    /// input and every shared-MLP output, twice (the group max); the
+    /// group-all MLP; the fusion blocks. Weights are not counted (they are
+    /// in the file, which the upload limit bounds). Saturates instead of
+    /// overflowing, so absurd configs give `u64::MAX`-ish values.
+    pub fn forward_bytes_per_sample(&self) -> u64 {
+        let mul = |a: usize, b: usize| (a as u64).saturating_mul(b as u64);
+        let mut floats: u64 = 0;
+        if self.uses_image() {
+            // (At least the smallest valid size, so the layer arithmetic holds.)
+            let s = self.preprocess.image_size.max(32);
+            floats = floats.saturating_add(mul(3, s).saturating_mul(s as u64));
+            let mut max_cols = 0u64;
+            for l in super::backbone::conv_layers(self.backbone, s) {
+                let o = l.size_out();
+                let oo = mul(o, o);
+                floats = floats.saturating_add(oo.saturating_mul(l.cout as u64));
+                max_cols = max_cols.max(oo.saturating_mul(mul(l.cin, l.k * l.k)));
+            }
+            floats = floats.saturating_add(max_cols);
+        }
+        if self.uses_scan() {
+            let mut scan: u64 = mul(self.preprocess.num_points, 2);
+            let mut c = 0usize;
+            let mut last_n = self.preprocess.num_points;
+            for sa in &self.sa {
+                let rows = mul(sa.npoint, sa.nsample);
+                let widths: u64 = sa
+                    .mlp
+                    .iter()
+                    .fold((c + 2) as u64, |a, &w| a.saturating_add(w as u64));
+                scan = scan.saturating_add(rows.saturating_mul(widths).saturating_mul(2));
+                c = sa.mlp.last().copied().unwrap_or(0);
+                last_n = sa.npoint;
+            }
+            let ga: u64 = self
+                .group_all
+                .iter()
+                .chain(std::iter::once(&self.d_scan))
+                .fold((c as u64).saturating_mul(4).saturating_add(2), |a, &w| {
+                    a.saturating_add(w as u64)
+                });
+            scan = scan.saturating_add((last_n as u64).saturating_mul(ga).saturating_mul(2));
+            floats = floats.saturating_add(scan);
+        }
+        let d = self.feature_dim() as u64;
+        let blocks = (self.layers as u64).saturating_add(1);
+        floats = floats.saturating_add(d.saturating_mul(16).saturating_mul(blocks));
+        floats.saturating_mul(4)
     }
 }
 
@@ -469,6 +555,40 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("sa[0].npoint"));
+    }
+
+    #[test]
+    fn forward_memory_is_bounded_by_what_the_architecture_needs() {
+        let paper = ModelConfig::new(Variant::FusionLoc);
+        let mib = paper.forward_bytes_per_sample() >> 20;
+        assert!((10..200).contains(&mib), "paper config: {mib} MiB");
+        assert!(ModelConfig::tiny(Variant::FusionLoc, 32, 64).forward_bytes_per_sample() < 1 << 20);
+        // The attack: huge set abstractions over many points (each field
+        // alone used to pass).
+        let mut c = ModelConfig::new(Variant::PointLoc);
+        c.preprocess.num_points = 65_536;
+        c.sa[0].npoint = 16_384;
+        c.sa[0].nsample = 1024;
+        assert!(c.validate().is_err());
+        // Every value within its own bound, the product far too large.
+        let mut c = ModelConfig::new(Variant::PointLoc);
+        c.preprocess.num_points = 8192;
+        c.sa[0].npoint = 8192;
+        c.sa[0].nsample = MAX_NSAMPLE;
+        c.sa[0].mlp = vec![4096, 4096];
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("MiB"), "{e}");
+        c.sa[0].mlp = vec![usize::MAX / 2];
+        assert!(c.forward_bytes_per_sample() > MAX_FORWARD_BYTES_PER_SAMPLE);
+        let mut big = ModelConfig::new(Variant::AtLoc);
+        big.preprocess.image_size = MAX_IMAGE_SIZE + 1;
+        assert!(big
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("image_size"));
+        big.preprocess.image_size = MAX_IMAGE_SIZE;
+        big.validate().unwrap();
     }
 
     #[test]
