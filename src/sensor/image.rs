@@ -80,7 +80,7 @@ pub fn decode_image(
         }
     }
     let format = match actual {
-        ImageFormat::Jpeg => image::ImageFormat::Jpeg,
+        ImageFormat::Jpeg => return decode_jpeg_strict(bytes, limits),
         ImageFormat::Png => image::ImageFormat::Png,
     };
     let mut reader = image::ImageReader::with_format(Cursor::new(bytes), format);
@@ -95,6 +95,35 @@ pub fn decode_image(
     Ok(img.into_rgb8())
 }
 
+/// JPEG through zune-jpeg in strict mode: a stream that ends before the last
+/// MCU (headers without scan data, a cut-off file) or holds markers where none
+/// may be is an error. The lenient default (what the `image` crate uses) fills
+/// the missing rows with grey and calls it a picture.
+fn decode_jpeg_strict(bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage, ImageDecodeError> {
+    use zune_core::bytestream::ZCursor;
+    use zune_core::colorspace::ColorSpace;
+    use zune_core::options::DecoderOptions;
+    let options = DecoderOptions::default()
+        .set_strict_mode(true)
+        .set_max_width(limits.max_width as usize)
+        .set_max_height(limits.max_height as usize)
+        .jpeg_set_out_colorspace(ColorSpace::RGB);
+    let mut dec = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
+    let err = |e: zune_jpeg::errors::DecodeErrors| ImageDecodeError::Decode(e.to_string());
+    dec.decode_headers().map_err(err)?;
+    let (w, h) = dec
+        .dimensions()
+        .ok_or_else(|| ImageDecodeError::Decode("JPEG without a frame header".into()))?;
+    let pixels = dec.decode().map_err(err)?;
+    let (w, h) = (
+        u32::try_from(w).map_err(|_| ImageDecodeError::Decode("JPEG too wide".into()))?,
+        u32::try_from(h).map_err(|_| ImageDecodeError::Decode("JPEG too tall".into()))?,
+    );
+    RgbImage::from_raw(w, h, pixels).ok_or_else(|| {
+        ImageDecodeError::Decode(format!("JPEG decoder gave a short buffer for {w}x{h}"))
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -106,6 +135,52 @@ mod tests {
             .write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
             .expect("encode png");
         out
+    }
+
+    fn jpeg_bytes(w: u32, h: u32) -> Vec<u8> {
+        let img = RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 9) as u8, (y * 5) as u8, 77]));
+        let mut out = Vec::new();
+        image::DynamicImage::ImageRgb8(img)
+            .write_to(&mut Cursor::new(&mut out), image::ImageFormat::Jpeg)
+            .expect("encode jpeg");
+        out
+    }
+
+    /// Offset of the first byte after the SOS segment (where scan data starts).
+    fn scan_data_start(b: &[u8]) -> usize {
+        let sos = b.windows(2).position(|w| w == [0xFF, 0xDA]).expect("SOS");
+        sos + 2 + u16::from_be_bytes([b[sos + 2], b[sos + 3]]) as usize
+    }
+
+    #[test]
+    fn jpeg_decodes_and_a_truncated_one_is_an_error() {
+        let l = ImageLimits::default();
+        let b = jpeg_bytes(64, 48);
+        let img = decode_image(&b, Some(ImageFormat::Jpeg), &l).unwrap();
+        assert_eq!(img.dimensions(), (64, 48));
+        let p = img.get_pixel(30, 20).0;
+        assert!(
+            (p[0] as i32 - 14).abs() < 24 && (p[2] as i32 - 77).abs() < 24,
+            "{p:?}"
+        );
+        let gray = image::DynamicImage::ImageLuma8(image::GrayImage::from_pixel(
+            16,
+            16,
+            image::Luma([200]),
+        ));
+        let mut g = Vec::new();
+        gray.write_to(&mut Cursor::new(&mut g), image::ImageFormat::Jpeg)
+            .unwrap();
+        let gi = decode_image(&g, None, &l).unwrap();
+        assert!(gi
+            .pixels()
+            .all(|p| (p.0[0] as i32 - 200).abs() < 4 && p.0[0] == p.0[2]));
+        // Valid headers and no scan data at all, or only part of it.
+        let start = scan_data_start(&b);
+        for cut in [start, start + (b.len() - start) / 3] {
+            let e = decode_image(&b[..cut], None, &l).unwrap_err();
+            assert!(matches!(e, ImageDecodeError::Decode(_)), "cut {cut}: {e}");
+        }
     }
 
     #[test]
@@ -137,6 +212,7 @@ mod tests {
             Err(ImageDecodeError::Decode(_))
         ));
         let small = ImageLimits { max_width: 8, ..l };
+        assert!(decode_image(&jpeg_bytes(16, 16), None, &small).is_err());
         assert!(decode_image(&b, None, &small).is_err());
         let tiny = ImageLimits { max_bytes: 10, ..l };
         assert!(matches!(
