@@ -28,6 +28,11 @@ use std::path::{Path, PathBuf};
 /// Longest site id accepted.
 pub const MAX_SITE_ID_LEN: usize = 64;
 
+/// Folder under the root where uploads are received before they are
+/// validated and stored; emptied at start-up (not a site: ids cannot start
+/// with a dot).
+pub const INCOMING_DIR: &str = ".incoming";
+
 #[derive(Debug, thiserror::Error)]
 pub enum RegistryError {
     #[error("registry I/O on {path}: {source}")]
@@ -131,6 +136,24 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     hex::encode(Sha256::digest(bytes))
 }
 
+/// Removes what an interrupted [`atomic_write`] left in `dir` (a `kill -9`
+/// between create and rename), e.g. `.tmp-<pid>-<n>-site.json`.
+fn remove_tmp_files(dir: &Path) {
+    let Ok(entries) = fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.filter_map(|e| e.ok()) {
+        let is_tmp = e
+            .file_name()
+            .to_str()
+            .is_some_and(|n| n.starts_with(crate::fsutil::TMP_PREFIX));
+        if is_tmp && e.path().is_file() {
+            tracing::info!(file = %e.path().display(), "removing interrupted registry write");
+            let _ = fs::remove_file(e.path());
+        }
+    }
+}
+
 fn now_secs() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -157,6 +180,10 @@ impl Registry {
             .collect();
         names.sort();
         for site in names {
+            if site == INCOMING_DIR {
+                remove_tmp_files(&reg.root.join(INCOMING_DIR));
+                continue;
+            }
             if validate_site_id(&site).is_err() {
                 tracing::warn!(folder = %site, "ignoring registry folder that is not a valid site id");
                 continue;
@@ -190,6 +217,7 @@ impl Registry {
         let dir = self.site_dir(site);
         let vdir = dir.join("versions");
         let mut entry = SiteEntry::default();
+        remove_tmp_files(&dir);
         let state_path = dir.join("site.json");
         if state_path.exists() {
             let text = fs::read_to_string(&state_path).map_err(io_err(&state_path))?;
@@ -302,6 +330,12 @@ impl Registry {
         &self.root
     }
 
+    /// Where uploads are received (see [`INCOMING_DIR`]); on the registry's
+    /// file system.
+    pub fn incoming_dir(&self) -> PathBuf {
+        self.root.join(INCOMING_DIR)
+    }
+
     /// Problems found when the registry was opened (corrupt files, dangling active versions).
     pub fn problems(&self) -> &[Problem] {
         &self.problems
@@ -339,6 +373,23 @@ impl Registry {
     pub fn active(&self, site: &str) -> Option<VersionMeta> {
         let e = self.sites.get(site)?;
         e.state.active.and_then(|v| e.versions.get(&v).cloned())
+    }
+
+    /// The version `site.json` names as active, whether or not it is intact
+    /// (compare [`Registry::active`], which is `None` for a corrupt one).
+    pub fn recorded_active(&self, site: &str) -> Option<u64> {
+        self.sites.get(site)?.state.active
+    }
+
+    /// The stored version of `site` whose file has this sha256, if any (the
+    /// newest when several have).
+    pub fn find_by_sha256(&self, site: &str, sha256: &str) -> Option<VersionMeta> {
+        let e = self.sites.get(site)?;
+        e.versions
+            .values()
+            .rev()
+            .find(|m| m.sha256.eq_ignore_ascii_case(sha256))
+            .cloned()
     }
 
     /// The model file of a version, re-verified against its checksum.
@@ -508,11 +559,18 @@ mod tests {
         let v = dir.path().join("s/versions");
         fs::write(v.join("000002.safetensors"), b"half").unwrap();
         fs::write(v.join(".tmp-1-000003.safetensors"), b"partial").unwrap();
+        // kill -9 while site.json was being replaced.
+        let stale_state = dir.path().join("s/.tmp-77-0-site.json");
+        fs::write(&stale_state, b"{\"act").unwrap();
         let mut reg = Registry::open(dir.path()).unwrap();
         assert_eq!(reg.versions("s").unwrap().len(), 1);
         assert_eq!(reg.active("s").unwrap().version, 1);
         assert!(!v.join("000002.safetensors").exists());
         assert!(!v.join(".tmp-1-000003.safetensors").exists());
+        assert!(
+            !stale_state.exists(),
+            "stale site.json temp file left behind"
+        );
         // The interrupted number is not reused for different bytes.
         assert_eq!(put(&mut reg, "s", b"new").version, 3);
     }
