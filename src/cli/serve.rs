@@ -293,22 +293,17 @@ async fn start_admin(
         registry,
         host,
         Arc::new(admin::ModelFileValidator),
-        admin::AdminConfig {
-            max_upload_bytes: cfg.admin.max_upload_bytes,
-            tokens,
-        },
+        cfg.admin.admin_config(tokens),
     );
     let app = admin::router(state);
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let limits = cfg.admin.http_limits();
     let task = tokio::spawn(async move {
-        let r = axum::serve(listener, app)
-            .with_graceful_shutdown(async {
-                let _ = rx.await;
-            })
-            .await;
-        if let Err(e) = r {
-            tracing::error!(error = %e, "admin API stopped");
-        }
+        let counters = Arc::new(admin::HttpCounters::default());
+        admin::http::serve(listener, app, limits, counters, async {
+            let _ = rx.await;
+        })
+        .await;
     });
     eprintln!("fusionloc serve: admin API on http://{bound}");
     Ok((tx, task))

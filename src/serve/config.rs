@@ -74,6 +74,20 @@ pub struct Limits {
     pub max_inflight: usize,
     /// Budget of a request that names none, milliseconds (0 = none).
     pub default_deadline_ms: u32,
+    /// Requests per second one robot (`<site>/<robot>`) may send on average;
+    /// beyond it (after a burst of `robot_burst`) it is answered OVERLOADED
+    /// at once. 0 = no limit.
+    pub robot_rate: f64,
+    pub robot_burst: u32,
+    /// Replies to one robot queued and not yet sent; further replies to it
+    /// are dropped and counted (a robot that does not read its pose key
+    /// must not hold up the others).
+    pub max_queued_replies_per_robot: usize,
+    /// Most requests of one site decoded and preprocessed at once. The
+    /// preprocessing threads always take the sites' requests in turn (round
+    /// robin), so one site's large images never queue in front of another
+    /// site's request; this adds a hard cap per site. 0 = no cap.
+    pub max_site_preprocess: usize,
 }
 
 impl Default for Limits {
@@ -85,6 +99,10 @@ impl Default for Limits {
             max_image_height: 4096,
             max_inflight: 1024,
             default_deadline_ms: 10_000,
+            robot_rate: 100.0,
+            robot_burst: 200,
+            max_queued_replies_per_robot: 16,
+            max_site_preprocess: 0,
         }
     }
 }
@@ -143,6 +161,17 @@ pub struct AdminSettings {
     /// Bearer tokens for the mutating endpoints (`[[admin.tokens]]` with
     /// `name` and `token`); `FUSIONLOC_ADMIN_TOKEN` adds one named `env`.
     pub tokens: Vec<super::admin::Token>,
+    /// Longest wait for a complete request head, also between keep-alive
+    /// requests, milliseconds; then the connection is closed.
+    pub header_read_timeout_ms: u64,
+    /// Longest pause between two chunks of an upload body, milliseconds; then 408.
+    pub body_idle_timeout_ms: u64,
+    /// Longest time a whole upload body may take, seconds; then 408.
+    pub upload_timeout_s: u64,
+    /// Most admin connections open at once; more get 503 and are closed.
+    pub max_connections: usize,
+    /// Uploads received or validated at once; more get 429.
+    pub max_concurrent_uploads: usize,
 }
 
 impl Default for AdminSettings {
@@ -151,6 +180,32 @@ impl Default for AdminSettings {
             listen: "127.0.0.1:8080".into(),
             max_upload_bytes: 512 * 1024 * 1024,
             tokens: vec![],
+            header_read_timeout_ms: 10_000,
+            body_idle_timeout_ms: 30_000,
+            upload_timeout_s: 600,
+            max_connections: 256,
+            max_concurrent_uploads: 2,
+        }
+    }
+}
+
+impl AdminSettings {
+    /// The admin API's settings as its router and server take them.
+    pub fn admin_config(&self, tokens: super::admin::Tokens) -> super::admin::AdminConfig {
+        super::admin::AdminConfig {
+            max_upload_bytes: self.max_upload_bytes,
+            tokens,
+            max_concurrent_uploads: self.max_concurrent_uploads,
+            body_idle_timeout: Duration::from_millis(self.body_idle_timeout_ms),
+            upload_timeout: Duration::from_secs(self.upload_timeout_s),
+        }
+    }
+
+    pub fn http_limits(&self) -> super::admin::HttpLimits {
+        super::admin::HttpLimits {
+            header_read_timeout: Duration::from_millis(self.header_read_timeout_ms),
+            max_connections: self.max_connections,
+            ..Default::default()
         }
     }
 }
@@ -249,6 +304,24 @@ impl ServeConfig {
             if let Err(e) = super::keys::validate_id(id) {
                 return bad(format!("server_id {id:?}: {e}"));
             }
+        }
+        let a = &self.admin;
+        if a.header_read_timeout_ms == 0
+            || a.body_idle_timeout_ms == 0
+            || a.upload_timeout_s == 0
+            || a.max_connections == 0
+            || a.max_concurrent_uploads == 0
+        {
+            return bad(
+                "[admin] timeouts, max_connections and max_concurrent_uploads must be >= 1".into(),
+            );
+        }
+        let l = &self.limits;
+        if !(l.robot_rate.is_finite() && l.robot_rate >= 0.0) || l.robot_burst == 0 {
+            return bad("limits.robot_rate must be >= 0 and limits.robot_burst >= 1".into());
+        }
+        if l.max_queued_replies_per_robot == 0 {
+            return bad("limits.max_queued_replies_per_robot must be >= 1".into());
         }
         if self.limits.max_inflight == 0 || self.limits.max_message_bytes == 0 {
             return bad("limits.max_inflight and limits.max_message_bytes must be >= 1".into());

@@ -3,7 +3,9 @@
 
 use super::config::{Limits, ZenohSettings};
 use super::keys;
+use super::outbox::{Outbox, OutboxCounters};
 use super::service::Service;
+use super::warn_limit::{truncate_for_log, WarnLimiter};
 use crate::proto::{RelocalizeResponse, Status};
 use prost::Message;
 use std::collections::BTreeMap;
@@ -14,6 +16,7 @@ use zenoh::pubsub::Subscriber;
 use zenoh::qos::CongestionControl;
 use zenoh::query::{Query, Queryable};
 use zenoh::sample::Sample;
+use zenoh::Wait;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ServerError {
@@ -84,6 +87,10 @@ struct Declarations {
 /// A running server: the service behind a Zenoh session.
 pub struct Server {
     service: Arc<Service>,
+    /// Replies on their way to robots (never sent on the async runtime).
+    outbox: Arc<Outbox>,
+    /// Warnings about bad keys, at most one per kind per 10 s.
+    warn: Arc<WarnLimiter>,
     session: zenoh::Session,
     server_id: String,
     only_own_sites: bool,
@@ -119,12 +126,18 @@ impl Server {
             .server_id
             .unwrap_or_else(|| format!("fl-{}", session.zid()));
         keys::validate_id(&server_id).map_err(|_| ServerError::ServerId(server_id.clone()))?;
+        let runtime = tokio::runtime::Handle::current();
         let server = Self {
+            outbox: Outbox::new(
+                service.limits().max_queued_replies_per_robot,
+                runtime.clone(),
+            ),
+            warn: Arc::new(WarnLimiter::new(Duration::from_secs(10))),
             service: service.clone(),
             session,
             server_id,
             only_own_sites: opts.only_own_sites,
-            runtime: tokio::runtime::Handle::current(),
+            runtime,
             token: parking_lot::Mutex::new(None),
             declared: tokio::sync::Mutex::new(BTreeMap::new()),
         };
@@ -161,26 +174,27 @@ impl Server {
         if declared.contains_key(site) {
             return Ok(());
         }
-        let (svc, sess, handle) = (
-            self.service.clone(),
-            self.session.clone(),
-            self.runtime.clone(),
-        );
+        let ctx = Ctx {
+            service: self.service.clone(),
+            session: self.session.clone(),
+            outbox: self.outbox.clone(),
+            warn: self.warn.clone(),
+        };
+        let (c, handle) = (ctx.clone(), self.runtime.clone());
         let subscriber = self
             .session
             .declare_subscriber(format!("{}/{site}/*/request", keys::PREFIX))
             .callback(move |sample: Sample| {
-                let (svc, sess) = (svc.clone(), sess.clone());
-                handle.spawn(on_sample(svc, sess, sample));
+                handle.spawn(on_sample(c.clone(), sample));
             })
             .await
             .map_err(zerr)?;
-        let (svc, handle) = (self.service.clone(), self.runtime.clone());
+        let handle = self.runtime.clone();
         let queryable = self
             .session
             .declare_queryable(format!("{}/{site}/*/relocalize", keys::PREFIX))
             .callback(move |query: Query| {
-                handle.spawn(on_query(svc.clone(), query));
+                handle.spawn(on_query(ctx.clone(), query));
             })
             .await
             .map_err(zerr)?;
@@ -204,6 +218,11 @@ impl Server {
 
     pub fn server_id(&self) -> &str {
         &self.server_id
+    }
+
+    /// Replies sent, dropped (robot not reading) and slow, since start.
+    pub fn reply_counters(&self) -> &OutboxCounters {
+        self.outbox.counters()
     }
 
     /// Graceful shutdown: withdraws the liveliness token, answers every
@@ -230,54 +249,115 @@ impl Server {
     }
 }
 
+/// What the request callbacks share.
+#[derive(Clone)]
+struct Ctx {
+    service: Arc<Service>,
+    session: zenoh::Session,
+    outbox: Arc<Outbox>,
+    warn: Arc<WarnLimiter>,
+}
+
+/// Longest part of an untrusted key or id that goes into a log line.
+const LOG_KEY_CHARS: usize = 96;
+
 fn malformed_key(key: &str, e: &keys::KeyError) -> RelocalizeResponse {
     RelocalizeResponse {
         status: Status::MalformedMessage as i32,
-        message: format!("bad key {key:?}: {e}"),
+        message: format!(
+            "bad key {:?}: {}",
+            truncate_for_log(key, LOG_KEY_CHARS),
+            truncate_for_log(&e.to_string(), LOG_KEY_CHARS)
+        ),
         ..Default::default()
     }
 }
 
-async fn on_sample(service: Arc<Service>, session: zenoh::Session, sample: Sample) {
+async fn on_sample(ctx: Ctx, sample: Sample) {
     let key = sample.key_expr().as_str();
     let (site, robot) = match keys::parse_robot_key(key, "request") {
         Ok(v) => v,
         Err(e) => {
             // No robot-specific key to answer on: count and drop.
-            service.record_unrouted(Status::MalformedMessage);
-            tracing::warn!(key, error = %e, "request on an invalid key dropped");
+            ctx.service.record_unrouted(Status::MalformedMessage);
+            if let Some(suppressed) = ctx.warn.allow("bad-request-key") {
+                tracing::warn!(
+                    key = %truncate_for_log(key, LOG_KEY_CHARS),
+                    error = %truncate_for_log(&e.to_string(), LOG_KEY_CHARS),
+                    suppressed,
+                    "request on an invalid key dropped"
+                );
+            }
             return;
         }
     };
     let payload = sample.payload().to_bytes();
-    let reply = service.relocalize(&payload, site, robot).await;
+    let reply = ctx.service.relocalize(&payload, site, robot).await;
     let bytes = reply.response.encode_to_vec();
-    if let Err(e) = session
-        .put(keys::pose_key(site, robot), bytes)
-        .congestion_control(CongestionControl::Block)
-        .await
-    {
-        tracing::warn!(site, robot, error = %e, "cannot publish response");
-    }
-    drop(reply);
+    let (session, pose_key) = (ctx.session.clone(), keys::pose_key(site, robot));
+    let (s, r) = (site.to_string(), robot.to_string());
+    let warn = ctx.warn.clone();
+    // Drop, never block: a robot that does not read loses its own replies.
+    ctx.outbox.submit(
+        site,
+        robot,
+        Box::new(move || {
+            if let Err(e) = session
+                .put(pose_key, bytes)
+                .congestion_control(CongestionControl::Drop)
+                .wait()
+            {
+                if warn.allow("publish").is_some() {
+                    tracing::warn!(site = %s, robot = %r, error = %e, "cannot publish response");
+                }
+            }
+            drop(reply);
+        }),
+    );
 }
 
-async fn on_query(service: Arc<Service>, query: Query) {
+async fn on_query(ctx: Ctx, query: Query) {
     let key = query.key_expr().as_str().to_string();
     let (site, robot) = match keys::parse_robot_key(&key, "relocalize") {
         Ok(v) => v,
         Err(e) => {
-            service.record_unrouted(Status::MalformedMessage);
+            ctx.service.record_unrouted(Status::MalformedMessage);
+            if let Some(suppressed) = ctx.warn.allow("bad-query-key") {
+                tracing::warn!(
+                    key = %truncate_for_log(&key, LOG_KEY_CHARS),
+                    error = %truncate_for_log(&e.to_string(), LOG_KEY_CHARS),
+                    suppressed,
+                    "query on an invalid key answered MALFORMED_MESSAGE"
+                );
+            }
             let bytes = malformed_key(&key, &e).encode_to_vec();
-            let _ = query.reply_err(bytes).await;
+            // Keyed by the whole (invalid) key: bounded by the outbox like any robot.
+            let k = truncate_for_log(&key, LOG_KEY_CHARS);
+            ctx.outbox.submit(
+                "_invalid",
+                &k,
+                Box::new(move || {
+                    let _ = query.reply_err(bytes).wait();
+                }),
+            );
             return;
         }
     };
     let payload = query.payload().map(|p| p.to_bytes()).unwrap_or_default();
-    let reply = service.relocalize(&payload, site, robot).await;
+    let reply = ctx.service.relocalize(&payload, site, robot).await;
     let bytes = reply.response.encode_to_vec();
-    if let Err(e) = query.reply(query.key_expr().clone(), bytes).await {
-        tracing::warn!(site, robot, error = %e, "cannot send reply");
-    }
-    drop(reply);
+    let (s, r) = (site.to_string(), robot.to_string());
+    let warn = ctx.warn.clone();
+    ctx.outbox.submit(
+        site,
+        robot,
+        Box::new(move || {
+            if let Err(e) = query.reply(query.key_expr().clone(), bytes).wait() {
+                if warn.allow("reply").is_some() {
+                    tracing::warn!(site = %s, robot = %r, error = %e, "cannot send reply");
+                }
+            }
+            drop(reply);
+        }),
+    );
 }

@@ -75,19 +75,14 @@ pub fn admin_stats(s: &SiteStatsSnapshot) -> SiteStats {
     }
 }
 
-impl ModelHost for ServiceHost {
-    fn install(&self, site: &str, version: u64, bytes: &[u8]) -> Result<(), String> {
-        let name = version.to_string();
-        let backend = self
-            .loader
-            .load(site, &name, bytes)
-            .map_err(|e| e.to_string())?;
+impl ServiceHost {
+    /// The service's site `site`, added (and its keys declared) if new.
+    fn ensure_site(&self, site: &str) -> Result<Arc<super::Site>, String> {
         let existed = self.service.site(site).is_some();
         let s = self
             .service
             .add_site(site, Some((self.batching_for)(site)))
             .map_err(|e| e.to_string())?;
-        s.activate(ActiveModel::new(name, backend));
         if !existed {
             if let Some((server, rt)) = self.server.get() {
                 let (server, site) = (server.clone(), site.to_string());
@@ -98,7 +93,24 @@ impl ModelHost for ServiceHost {
                 });
             }
         }
+        Ok(s)
+    }
+}
+
+impl ModelHost for ServiceHost {
+    fn install(&self, site: &str, version: u64, bytes: &[u8]) -> Result<(), String> {
+        let name = version.to_string();
+        let backend = self
+            .loader
+            .load(site, &name, bytes)
+            .map_err(|e| e.to_string())?;
+        self.ensure_site(site)?
+            .activate(ActiveModel::new(name, backend));
         Ok(())
+    }
+
+    fn add_site(&self, site: &str) -> Result<(), String> {
+        self.ensure_site(site).map(|_| ())
     }
 
     fn loaded_version(&self, site: &str) -> Option<u64> {
@@ -113,7 +125,28 @@ impl ModelHost for ServiceHost {
     }
 
     fn metrics(&self) -> String {
-        prometheus_text(&self.service.stats())
+        let mut out = prometheus_text(&self.service.stats());
+        if let Some((server, _)) = self.server.get() {
+            use std::sync::atomic::Ordering::Relaxed;
+            let c = server.reply_counters();
+            let _ = writeln!(
+                out,
+                "# HELP fusionloc_replies_total Replies to robots by outcome: sent, dropped (the robot's reply queue was full: it does not read), slow (a send took over 100 ms)."
+            );
+            let _ = writeln!(out, "# TYPE fusionloc_replies_total counter");
+            for (k, v) in [
+                ("sent", &c.sent),
+                ("dropped", &c.dropped),
+                ("slow", &c.slow),
+            ] {
+                let _ = writeln!(
+                    out,
+                    "fusionloc_replies_total{{outcome=\"{k}\"}} {}",
+                    v.load(Relaxed)
+                );
+            }
+        }
+        out
     }
 }
 

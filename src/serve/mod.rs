@@ -12,13 +12,17 @@ pub mod backend;
 pub(crate) mod batcher;
 pub mod config;
 pub mod endpoint;
+pub(crate) mod fair;
 pub mod host;
 pub mod keys;
+pub mod outbox;
 pub mod predictor;
+pub mod rate;
 pub mod service;
 pub mod site;
 pub mod stats;
 pub mod store;
+pub mod warn_limit;
 
 pub use backend::{ActiveModel, BackendError, ModelLoader, PoseBackend};
 pub use config::{BatchConfig, Limits, ServeConfig, ZenohSettings};

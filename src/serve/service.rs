@@ -5,7 +5,9 @@
 use super::backend::{ActiveModel, ModelLoader};
 use super::batcher::Job;
 use super::config::{BatchConfig, Limits};
+use super::fair::FairPool;
 use super::keys;
+use super::rate::RobotRateLimiter;
 use super::site::{Site, SiteError};
 use super::stats::{SiteStats, SiteStatsSnapshot};
 use super::store::{ModelStore, StoreError};
@@ -50,11 +52,18 @@ pub struct Service {
     sites: RwLock<BTreeMap<String, Arc<Site>>>,
     default_batching: BatchConfig,
     limits: Limits,
-    pool: rayon::ThreadPool,
+    /// Decoding and preprocessing, shared round robin between sites.
+    pool: FairPool,
     inflight: Arc<Semaphore>,
     accepting: AtomicBool,
     batch_ids: Arc<AtomicU64>,
     unrouted: SiteStats,
+    robot_rate: RobotRateLimiter,
+    /// Per site: its share of the preprocessing pool (see
+    /// [`Limits::max_site_preprocess`]).
+    preprocess_slots: parking_lot::Mutex<BTreeMap<String, Arc<Semaphore>>>,
+    /// Hard cap per site on top of the round robin; `None`: none.
+    site_preprocess: Option<usize>,
 }
 
 struct Rejection {
@@ -81,7 +90,13 @@ impl Service {
             .thread_name(|i| format!("preprocess-{i}"))
             .build()
             .map_err(|e| ServiceError::Pool(e.to_string()))?;
+        let site_preprocess =
+            (limits.max_site_preprocess > 0).then_some(limits.max_site_preprocess);
+        let pool = FairPool::new(pool);
         Ok(Arc::new(Self {
+            robot_rate: RobotRateLimiter::new(limits.robot_rate, limits.robot_burst),
+            preprocess_slots: parking_lot::Mutex::new(BTreeMap::new()),
+            site_preprocess,
             sites: RwLock::new(BTreeMap::new()),
             default_batching,
             inflight: Arc::new(Semaphore::new(limits.max_inflight)),
@@ -137,6 +152,19 @@ impl Service {
 
     pub fn site_names(&self) -> Vec<String> {
         self.sites.read().keys().cloned().collect()
+    }
+
+    /// The semaphore bounding how many of `site`'s requests are preprocessed
+    /// at once, when `limits.max_site_preprocess` sets a cap.
+    fn preprocess_slots(&self, site: &str) -> Option<Arc<Semaphore>> {
+        let n = self.site_preprocess?;
+        Some(
+            self.preprocess_slots
+                .lock()
+                .entry(site.to_string())
+                .or_insert_with(|| Arc::new(Semaphore::new(n)))
+                .clone(),
+        )
     }
 
     /// Counts a request that could not even be attributed to a robot (bad key).
@@ -198,6 +226,14 @@ impl Service {
         let mut permit = None;
         let outcome = if !self.accepting.load(Ordering::Acquire) {
             Err(reject(Status::ShuttingDown, "server is shutting down"))
+        } else if !self.robot_rate.allow(key_site, key_robot) {
+            Err(reject(
+                Status::Overloaded,
+                format!(
+                    "robot {key_robot:?} sends more than {} requests/s (burst {})",
+                    self.limits.robot_rate, self.limits.robot_burst
+                ),
+            ))
         } else {
             match self.inflight.clone().try_acquire_owned() {
                 Ok(p) => {
@@ -328,7 +364,29 @@ impl Service {
         };
         let deadline = (budget_ms > 0).then(|| received + Duration::from_millis(budget_ms as u64));
 
-        // Decode and preprocess on the pool, off the async runtime.
+        // An optional hard cap on the site's share of the pool.
+        let _slot = match self.preprocess_slots(key_site) {
+            None => None,
+            Some(slots) => {
+                let slot = match deadline {
+                    Some(d) => tokio::time::timeout_at(d.into(), slots.acquire_owned())
+                        .await
+                        .map_err(|_| {
+                            reject(
+                                Status::DeadlineExceeded,
+                                format!(
+                                    "deadline of {budget_ms} ms passed waiting to be preprocessed"
+                                ),
+                            )
+                        })?,
+                    None => slots.acquire_owned().await,
+                };
+                Some(slot.map_err(|_| reject(Status::Internal, "preprocessing closed"))?)
+            }
+        };
+        // Decode and preprocess on the pool, off the async runtime; the
+        // pool takes the sites' jobs in turn (one site's big images queue
+        // behind each other, not in front of another site's requests).
         let (tx, rx) = oneshot::channel();
         let limits = ImageLimits {
             max_bytes: self.limits.max_image_bytes,
@@ -336,7 +394,7 @@ impl Service {
             max_height: self.limits.max_image_height,
         };
         let prep_model = model.clone();
-        self.pool.spawn(move || {
+        self.pool.spawn(key_site, move || {
             let t0 = Instant::now();
             let r = prepare(&prep_model, image.as_ref(), scan.as_ref(), &limits);
             let _ = tx.send((r, t0.elapsed()));

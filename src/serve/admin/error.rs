@@ -1,6 +1,6 @@
 //! The admin API's one error type, rendered as RFC 9457 `application/problem+json`.
 
-use axum::http::{header, StatusCode};
+use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 use utoipa::ToSchema;
@@ -33,6 +33,12 @@ pub enum ApiError {
     InvalidModel(String),
     #[error("{0}")]
     PayloadTooLarge(String),
+    /// The client sent its request too slowly (408).
+    #[error("{0}")]
+    Timeout(String),
+    /// Too many requests of this kind at once; retry later (429).
+    #[error("{0}")]
+    TooManyRequests(String),
     #[error("{0}")]
     Internal(String),
 }
@@ -53,6 +59,16 @@ impl ApiError {
                 StatusCode::PAYLOAD_TOO_LARGE,
                 "payload-too-large",
                 "Upload too large",
+            ),
+            ApiError::Timeout(_) => (
+                StatusCode::REQUEST_TIMEOUT,
+                "request-timeout",
+                "Request timeout",
+            ),
+            ApiError::TooManyRequests(_) => (
+                StatusCode::TOO_MANY_REQUESTS,
+                "too-many-requests",
+                "Too many requests",
             ),
             ApiError::Internal(_) => (
                 StatusCode::INTERNAL_SERVER_ERROR,
@@ -104,4 +120,55 @@ impl IntoResponse for ApiError {
         )
             .into_response()
     }
+}
+
+/// Every error the admin API sends is `application/problem+json`, also the
+/// ones axum makes itself (a path or query that does not parse, an unknown
+/// route, a wrong method): those are rewritten here, their text kept as the
+/// `detail`.
+pub(super) async fn ensure_problem_json(resp: Response) -> Response {
+    let status = resp.status();
+    // A JSON document of its own (e.g. /readyz's 503 Readiness) is left alone.
+    let is_json = resp
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| {
+            v.starts_with("application/problem+json") || v.starts_with("application/json")
+        });
+    if !(status.is_client_error() || status.is_server_error()) || is_json {
+        return resp;
+    }
+    let (parts, body) = resp.into_parts();
+    let text = axum::body::to_bytes(body, 16 * 1024)
+        .await
+        .map(|b| String::from_utf8_lossy(&b).trim().to_string())
+        .unwrap_or_default();
+    let title = status.canonical_reason().unwrap_or("Error").to_string();
+    let kind = title.to_ascii_lowercase().replace(' ', "-");
+    let problem = Problem {
+        kind: format!("urn:fusionloc:problem:{kind}"),
+        detail: if text.is_empty() { title.clone() } else { text },
+        title,
+        status: status.as_u16(),
+    };
+    let body = serde_json::to_vec(&problem).unwrap_or_default();
+    let mut out = (status, body).into_response();
+    // Keep what the original response said besides its body (Allow on 405...).
+    for (k, v) in parts.headers.iter() {
+        if k != header::CONTENT_TYPE && k != header::CONTENT_LENGTH {
+            out.headers_mut().insert(k.clone(), v.clone());
+        }
+    }
+    out.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/problem+json"),
+    );
+    out
+}
+
+/// The answer for a path the API does not have.
+pub(super) async fn not_found(uri: axum::http::Uri) -> ApiError {
+    let path = crate::serve::warn_limit::truncate_for_log(uri.path(), 200);
+    ApiError::NotFound(format!("no such endpoint: {path}"))
 }

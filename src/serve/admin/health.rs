@@ -12,7 +12,8 @@ use super::{AdminState, ApiDoc};
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Readiness {
     pub ready: bool,
-    /// Sites whose active version is not (yet) the one being served.
+    /// Sites whose recorded active version is not (yet) the one being
+    /// served: not loaded yet, failed to load, or missing/corrupt on disk.
     pub not_ready: Vec<String>,
     /// Registry problems found at start-up (corrupt files and the like).
     pub problems: Vec<String>,
@@ -24,7 +25,8 @@ pub async fn healthz() -> &'static str {
     "ok"
 }
 
-/// Ready when every site with an active model is serving it.
+/// Ready when every site with an active version is serving it (a site whose
+/// active version is corrupt or missing is not ready).
 #[utoipa::path(get, path = "/readyz", tag = "health",
     responses((status = 200, body = Readiness), (status = 503, body = Readiness)))]
 pub async fn readyz(State(state): State<AdminState>) -> impl IntoResponse {
@@ -33,8 +35,8 @@ pub async fn readyz(State(state): State<AdminState>) -> impl IntoResponse {
         .sites()
         .into_iter()
         .filter(|s| {
-            reg.active(s)
-                .is_some_and(|m| state.host.loaded_version(s) != Some(m.version))
+            reg.recorded_active(s)
+                .is_some_and(|v| state.host.loaded_version(s) != Some(v))
         })
         .collect();
     let problems = reg

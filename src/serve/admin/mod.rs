@@ -7,10 +7,13 @@
 mod auth;
 mod error;
 mod health;
+pub mod http;
 mod models;
+pub mod upload_body;
 
 pub use auth::{BindError, Token, Tokens};
 pub use error::{ApiError, Problem};
+pub use http::{HttpCounters, HttpLimits};
 
 use axum::extract::DefaultBodyLimit;
 use axum::routing::{get, post};
@@ -28,6 +31,10 @@ pub trait ModelHost: Send + Sync + 'static {
     /// Loads a model file (already validated, checksum verified) and makes it
     /// the site's serving model. Batches in flight finish on the old model.
     fn install(&self, site: &str, version: u64, bytes: &[u8]) -> Result<(), String>;
+    /// Serves `site` without a model (robots get NO_ACTIVE_MODEL) unless it
+    /// is served already: a registry site whose active version is missing or
+    /// corrupt, or that has versions but none active.
+    fn add_site(&self, site: &str) -> Result<(), String>;
     /// The version a site is serving now, if any.
     fn loaded_version(&self, site: &str) -> Option<u64>;
     /// Serving statistics of a site, if the service knows it.
@@ -79,6 +86,12 @@ pub struct SiteStats {
 pub struct AdminConfig {
     pub max_upload_bytes: usize,
     pub tokens: Tokens,
+    /// Uploads received or validated at once; more get 429.
+    pub max_concurrent_uploads: usize,
+    /// Longest pause between two chunks of an upload body; then 408.
+    pub body_idle_timeout: std::time::Duration,
+    /// Longest time a whole upload body may take; then 408.
+    pub upload_timeout: std::time::Duration,
 }
 
 impl Default for AdminConfig {
@@ -86,6 +99,9 @@ impl Default for AdminConfig {
         Self {
             max_upload_bytes: 512 * 1024 * 1024,
             tokens: Tokens::default(),
+            max_concurrent_uploads: 2,
+            body_idle_timeout: std::time::Duration::from_secs(30),
+            upload_timeout: std::time::Duration::from_secs(600),
         }
     }
 }
@@ -97,6 +113,8 @@ pub struct AdminState {
     pub host: Arc<dyn ModelHost>,
     pub validator: Arc<dyn ModelValidator>,
     pub config: Arc<AdminConfig>,
+    /// One permit per upload being received or validated.
+    pub uploads: Arc<tokio::sync::Semaphore>,
 }
 
 impl AdminState {
@@ -110,6 +128,9 @@ impl AdminState {
             registry: Arc::new(Mutex::new(registry)),
             host,
             validator,
+            uploads: Arc::new(tokio::sync::Semaphore::new(
+                config.max_concurrent_uploads.max(1),
+            )),
             config: Arc::new(config),
         }
     }
@@ -122,6 +143,14 @@ pub fn load_active_models(registry: &Registry, host: &dyn ModelHost) -> Vec<(Str
     let mut failed = Vec::new();
     for site in registry.sites() {
         let Some(meta) = registry.active(&site) else {
+            if let Err(e) = host.add_site(&site) {
+                tracing::error!(site = %site, error = %e, "cannot serve site");
+                failed.push((site, e));
+            } else if let Some(v) = registry.recorded_active(&site) {
+                let e = format!("active version {v} is missing or corrupt");
+                tracing::error!(site = %site, version = v, "site served without a model: {e}");
+                failed.push((site, e));
+            }
             continue;
         };
         let res = registry
@@ -132,6 +161,9 @@ pub fn load_active_models(registry: &Registry, host: &dyn ModelHost) -> Vec<(Str
             Ok(()) => tracing::info!(site = %site, version = meta.version, "serving active model"),
             Err(e) => {
                 tracing::error!(site = %site, version = meta.version, error = %e, "cannot load active model");
+                if let Err(e2) = host.add_site(&site) {
+                    tracing::error!(site = %site, error = %e2, "cannot serve site");
+                }
                 failed.push((site, e));
             }
         }
@@ -190,7 +222,9 @@ pub fn router(state: AdminState) -> Router {
         .route("/readyz", get(health::readyz))
         .route("/metrics", get(health::metrics))
         .route("/openapi.json", get(health::openapi_json))
+        .fallback(error::not_found)
         .layer(DefaultBodyLimit::max(limit))
+        .layer(axum::middleware::map_response(error::ensure_problem_json))
         .with_state(state)
 }
 

@@ -1,6 +1,5 @@
 //! Model versions per site: upload, list, describe, activate, delete; site stats.
 
-use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::Json;
@@ -8,6 +7,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
 use super::error::{ApiError, Problem};
+use super::upload_body::{body_to_file, BodyError, BodyLimits, ReceivedFile};
 use super::{AdminState, SiteStats};
 use crate::registry::{validate_site_id, VersionMeta};
 
@@ -86,59 +86,81 @@ fn check_site(site: &str) -> Result<(), ApiError> {
     validate_site_id(site).map_err(ApiError::from)
 }
 
-async fn read_upload(req: Request, state: &AdminState) -> Result<Bytes, ApiError> {
-    let limit = state.config.max_upload_bytes;
-    let too_large =
-        || ApiError::PayloadTooLarge(format!("model uploads are limited to {limit} bytes"));
+fn body_error(e: BodyError) -> ApiError {
+    match e {
+        BodyError::TooLarge(limit) => {
+            ApiError::PayloadTooLarge(format!("model uploads are limited to {limit} bytes"))
+        }
+        BodyError::Idle(_) | BodyError::Slow(_) => ApiError::Timeout(e.to_string()),
+        BodyError::Read(_) => ApiError::BadRequest(e.to_string()),
+        BodyError::Io(_) => ApiError::Internal(e.to_string()),
+    }
+}
+
+/// Receives the upload (raw body, or the multipart field `model`) into a
+/// temporary file in the registry's incoming folder (see [`body_to_file`]).
+async fn read_upload(req: Request, state: &AdminState) -> Result<ReceivedFile, ApiError> {
+    let limits = BodyLimits {
+        max_bytes: state.config.max_upload_bytes as u64,
+        idle_timeout: state.config.body_idle_timeout,
+        total_timeout: state.config.upload_timeout,
+    };
+    let declared = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limits.max_bytes) {
+        return Err(body_error(BodyError::TooLarge(limits.max_bytes)));
+    }
+    let dir = state.registry.lock().incoming_dir();
     let is_multipart = req
         .headers()
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
         .is_some_and(|v| v.starts_with("multipart/form-data"));
-    if is_multipart {
-        let mut mp = Multipart::from_request(req, state)
-            .await
-            .map_err(|e| ApiError::BadRequest(e.body_text()))?;
-        while let Some(field) = mp.next_field().await.map_err(|e| {
-            if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-                too_large()
-            } else {
-                ApiError::BadRequest(e.body_text())
+    if !is_multipart {
+        let body = req.into_body().into_data_stream();
+        return body_to_file(body, &dir, limits).await.map_err(body_error);
+    }
+    let mut mp = Multipart::from_request(req, state)
+        .await
+        .map_err(|e| ApiError::BadRequest(e.body_text()))?;
+    loop {
+        let next = tokio::time::timeout(limits.idle_timeout, mp.next_field()).await;
+        let field = match next {
+            Err(_) => return Err(body_error(BodyError::Idle(limits.idle_timeout))),
+            Ok(Err(e)) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => {
+                return Err(body_error(BodyError::TooLarge(limits.max_bytes)))
             }
-        })? {
-            if field.name() == Some("model") || field.file_name().is_some() {
-                return field.bytes().await.map_err(|e| {
-                    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-                        too_large()
-                    } else {
-                        ApiError::BadRequest(e.body_text())
-                    }
-                });
+            Ok(Err(e)) => return Err(ApiError::BadRequest(e.body_text())),
+            Ok(Ok(None)) => {
+                return Err(ApiError::BadRequest(
+                    "multipart upload has no 'model' file field".into(),
+                ))
             }
+            Ok(Ok(Some(f))) => f,
+        };
+        if field.name() == Some("model") || field.file_name().is_some() {
+            return body_to_file(field, &dir, limits).await.map_err(body_error);
         }
-        Err(ApiError::BadRequest(
-            "multipart upload has no 'model' file field".into(),
-        ))
-    } else {
-        Bytes::from_request(req, state).await.map_err(|e| {
-            if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-                too_large()
-            } else {
-                ApiError::BadRequest(e.body_text())
-            }
-        })
     }
 }
 
 /// Upload a model for a site (raw body or multipart field `model`).
 ///
 /// The file is fully validated (parse, config, every tensor, a dummy forward
-/// pass with finite output) before anything is stored.
+/// pass with finite output) before anything is stored. Bytes identical to a
+/// stored version of the site store nothing: the reply is 200 with that
+/// version (activated first if `activate=true`), so a retry is safe.
 #[utoipa::path(post, path = "/v1/sites/{site}/models", tag = "models",
     params(("site" = String, Path, description = "Site id"), UploadParams),
     request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The model's safetensors file"),
     responses(
         (status = 201, description = "Stored", body = VersionView),
+        (status = 200, description = "The same bytes are stored already as this version", body = VersionView),
+        (status = 408, body = Problem, content_type = "application/problem+json"),
+        (status = 429, description = "Too many uploads at once", body = Problem, content_type = "application/problem+json"),
         (status = 401, body = Problem, content_type = "application/problem+json"),
         (status = 413, body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Not a valid model", body = Problem, content_type = "application/problem+json")),
@@ -151,13 +173,42 @@ pub async fn upload(
 ) -> Result<(StatusCode, Json<VersionView>), ApiError> {
     let who = state.config.tokens.authorize(req.headers())?;
     check_site(&site)?;
-    let bytes = read_upload(req, &state).await?;
-    if bytes.is_empty() {
+    // Bounds the memory and CPU of uploads: each holds its file's bytes and
+    // loaded tensors while it is validated.
+    let Ok(_permit) = state.uploads.clone().try_acquire_owned() else {
+        return Err(ApiError::TooManyRequests(format!(
+            "{} uploads are in progress already; retry later",
+            state.config.max_concurrent_uploads
+        )));
+    };
+    let file = read_upload(req, &state).await?;
+    if file.size == 0 {
         return Err(ApiError::InvalidModel("the upload is empty".into()));
     }
+    // The same bytes again (a retry whose reply was lost, or that died
+    // between storing and activating): the stored version, activated if asked.
+    let existing = state.registry.lock().find_by_sha256(&site, &file.sha256);
+    if let Some(meta) = existing {
+        tracing::info!(site = %site, version = meta.version, "upload repeats a stored version");
+        let version = meta.version;
+        let active_now = state.registry.lock().active(&site).map(|m| m.version);
+        if params.activate && active_now != Some(version) {
+            activate_version(&state, &site, version).await?;
+        }
+        let active = state.registry.lock().active(&site).map(|m| m.version);
+        return Ok((StatusCode::OK, Json(VersionView::new(meta, active))));
+    }
+    let path = file.path.to_path_buf();
+    let bytes = tokio::fs::read(&path)
+        .await
+        .map_err(|e| ApiError::Internal(format!("cannot read the received upload: {e}")))?;
+    drop(file);
     let validator = state.validator.clone();
-    let b = bytes.clone();
-    let summary = blocking(move || validator.validate(&b).map_err(ApiError::InvalidModel)).await?;
+    let (summary, bytes) = blocking(move || {
+        let s = validator.validate(&bytes).map_err(ApiError::InvalidModel)?;
+        Ok((s, bytes))
+    })
+    .await?;
     if let Some(model_site) = &summary.site_id {
         if model_site != &site && !params.force {
             return Err(ApiError::InvalidModel(format!(
