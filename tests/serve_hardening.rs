@@ -597,7 +597,7 @@ async fn a_robot_that_does_not_read_does_not_block_the_others() {
         let flooder = {
             let stuck = stuck.clone();
             tokio::spawn(async move {
-                for _ in 0..20_000 {
+                for _ in 0..200_000 {
                     let _ = stuck
                         .put("fusionloc/cafe/stuck/request", vec![0xFFu8; 8])
                         .await;
@@ -684,7 +684,11 @@ async fn oversized_ids_are_truncated_and_repeated_warnings_limited() {
         let long = "x".repeat(10_000);
         let key = format!("fusionloc/cafe/{long}/request");
         for _ in 0..50 {
-            c.session().put(&key, vec![1u8, 2, 3]).await.unwrap();
+            c.session()
+                .put(&key, vec![1u8, 2, 3])
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .await
+                .unwrap();
         }
         // Wait until the server has counted them all.
         let until = Instant::now() + Duration::from_secs(20);
@@ -695,10 +699,9 @@ async fn oversized_ids_are_truncated_and_repeated_warnings_limited() {
                 .find(|s| s.site == fusionloc::serve::service::UNROUTED)
                 .map(|s| s.requests)
                 .unwrap_or(0);
-            // (Zenoh may drop a put or two under this burst.)
-            if n >= 40 || Instant::now() > until {
-                assert!(n >= 40, "only {n} of 50 bad requests arrived");
-                tokio::time::sleep(Duration::from_millis(300)).await;
+            if n >= 50 || Instant::now() > until {
+                assert!(n >= 50, "only {n} of 50 bad requests arrived");
+                tokio::time::sleep(Duration::from_millis(200)).await;
                 break;
             }
             tokio::time::sleep(Duration::from_millis(50)).await;
