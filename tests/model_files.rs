@@ -331,8 +331,7 @@ fn crafted_huge_set_abstraction_is_refused_before_any_forward_pass() {
         j["sa"][0]["nsample"] = 1024.into();
     });
     let e = fusionloc::model::validate_model_bytes(&attack, &Device::Cpu)
-        .err()
-        .expect("accepted")
+        .expect_err("accepted")
         .to_string();
     assert!(e.contains("num_points"), "{e}");
     // Each value within its own bound, together about 1 GiB per sample.
@@ -342,8 +341,7 @@ fn crafted_huge_set_abstraction_is_refused_before_any_forward_pass() {
         j["sa"][0]["nsample"] = 256.into();
     });
     let e = fusionloc::model::validate_model_bytes(&within, &Device::Cpu)
-        .err()
-        .expect("accepted")
+        .expect_err("accepted")
         .to_string();
     assert!(e.contains("MiB"), "{e}");
 }
@@ -368,8 +366,7 @@ fn a_single_nan_weight_is_refused_and_named() {
             t.insert(name.to_string(), nt);
         });
         let e = fusionloc::model::validate_model_bytes(&bad, &Device::Cpu)
-            .err()
-            .expect("accepted a NaN weight")
+            .expect_err("accepted a NaN weight")
             .to_string();
         assert!(e.contains(name) && e.contains("non-finite"), "{e}");
     }
