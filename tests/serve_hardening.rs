@@ -79,12 +79,13 @@ impl ModelHost for FakeHost {
 async fn start_admin(state: AdminState, limits: HttpLimits) -> (String, std::net::SocketAddr) {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
+    let counters = state.http.clone();
     let app = admin::router(state);
     tokio::spawn(admin::http::serve(
         listener,
         app,
         limits,
-        Arc::new(admin::HttpCounters::default()),
+        counters,
         std::future::pending(),
     ));
     (format!("http://{addr}"), addr)
@@ -291,6 +292,16 @@ async fn idle_and_slow_connections_are_closed_and_the_limit_holds() {
         }
         let r = reqwest::get(format!("{url}/healthz")).await.unwrap();
         assert_eq!(r.status().as_u16(), 200);
+        let m = reqwest::get(format!("{url}/metrics"))
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap();
+        assert!(
+            m.contains("fusionloc_admin_refused_connections_total 1"),
+            "{m}"
+        );
     })
     .await;
 }

@@ -295,11 +295,11 @@ async fn start_admin(
         Arc::new(admin::ModelFileValidator),
         cfg.admin.admin_config(tokens),
     );
+    let counters = state.http.clone();
     let app = admin::router(state);
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     let limits = cfg.admin.http_limits();
     let task = tokio::spawn(async move {
-        let counters = Arc::new(admin::HttpCounters::default());
         admin::http::serve(listener, app, limits, counters, async {
             let _ = rx.await;
         })

@@ -91,6 +91,15 @@ pub async fn metrics(State(state): State<AdminState>) -> impl IntoResponse {
             reg.problems().len()
         ));
     }
+    out.push_str("# HELP fusionloc_admin_refused_connections_total Admin connections refused at the connection limit.\n");
+    out.push_str("# TYPE fusionloc_admin_refused_connections_total counter\n");
+    out.push_str(&format!(
+        "fusionloc_admin_refused_connections_total {}\n",
+        state
+            .http
+            .refused_connections
+            .load(std::sync::atomic::Ordering::Relaxed)
+    ));
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out)
 }
 

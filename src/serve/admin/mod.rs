@@ -115,6 +115,9 @@ pub struct AdminState {
     pub config: Arc<AdminConfig>,
     /// One permit per upload being received or validated.
     pub uploads: Arc<tokio::sync::Semaphore>,
+    /// Counters of the HTTP server in front of the router (give the same
+    /// `Arc` to [`http::serve`]), exported in `/metrics`.
+    pub http: Arc<HttpCounters>,
 }
 
 impl AdminState {
@@ -132,6 +135,7 @@ impl AdminState {
                 config.max_concurrent_uploads.max(1),
             )),
             config: Arc::new(config),
+            http: Arc::default(),
         }
     }
 }
