@@ -559,6 +559,10 @@ mod tests {
         let v = dir.path().join("s/versions");
         fs::write(v.join("000002.safetensors"), b"half").unwrap();
         fs::write(v.join(".tmp-1-000003.safetensors"), b"partial").unwrap();
+        // A streamed upload cut off by kill -9.
+        let incoming = dir.path().join(INCOMING_DIR);
+        fs::create_dir_all(&incoming).unwrap();
+        fs::write(incoming.join(".tmp-abc.upload"), b"half a model").unwrap();
         // kill -9 while site.json was being replaced.
         let stale_state = dir.path().join("s/.tmp-77-0-site.json");
         fs::write(&stale_state, b"{\"act").unwrap();
@@ -571,6 +575,8 @@ mod tests {
             !stale_state.exists(),
             "stale site.json temp file left behind"
         );
+        assert_eq!(fs::read_dir(&incoming).unwrap().count(), 0);
+        assert_eq!(reg.sites(), vec!["s".to_string()]);
         // The interrupted number is not reused for different bytes.
         assert_eq!(put(&mut reg, "s", b"new").version, 3);
     }
