@@ -75,7 +75,12 @@ pub fn validate_site_id(site: &str) -> Result<(), RegistryError> {
     if ok {
         Ok(())
     } else {
-        Err(RegistryError::InvalidSiteId(site.to_string()))
+        // Echoed in replies and logs: keep an absurdly long id short.
+        let mut shown: String = site.chars().take(MAX_SITE_ID_LEN + 1).collect();
+        if shown.len() < site.len() {
+            shown.push_str("...");
+        }
+        Err(RegistryError::InvalidSiteId(shown))
     }
 }
 

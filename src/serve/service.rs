@@ -316,6 +316,8 @@ impl Service {
             ("robot_id", &req.robot_id, key_robot),
         ] {
             if !body.is_empty() && body != key {
+                // (The body's id is untrusted and may be huge: echo only its start.)
+                let body = super::warn_limit::truncate_for_log(body, keys::MAX_ID_LEN);
                 return Err(reject(
                     Status::MalformedMessage,
                     format!("{field} {body:?} does not match the key's {key:?}"),
