@@ -6,16 +6,14 @@ mod serve_common;
 use fusionloc::proto::{self, RangeEncoding, RelocalizeRequest, Status};
 use fusionloc::registry::Registry;
 use fusionloc::sensor::LaserScan;
-use fusionloc::serve::admin::{self, AdminConfig, AdminState, HttpLimits, ModelHost, SiteStats};
-use fusionloc::serve::host::ServiceHost;
+use fusionloc::serve::admin::{self, AdminConfig, AdminState, HttpLimits};
 use fusionloc::serve::{
-    ActiveModel, BackendError, BatchConfig, Limits, ModelLoader, PoseBackend, Service,
-    ZenohSettings,
+    ActiveModel, BackendError, BatchConfig, Limits, LoadedModel, ModelLoader, ModelManager,
+    ModelSummary, ModelVersion, Models, PoseBackend, PredictorLoader, Service, ZenohSettings,
 };
 use parking_lot::Mutex;
 use prost::Message;
 use serve_common::*;
-use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -37,41 +35,27 @@ fn request(image: Vec<u8>, fmt: proto::ImageFormat, scan: &LaserScan) -> Vec<u8>
 struct TestLoader;
 
 impl ModelLoader for TestLoader {
-    fn load(
-        &self,
-        _site: &str,
-        _version: &str,
-        _bytes: &[u8],
-    ) -> Result<Arc<dyn PoseBackend>, BackendError> {
-        Ok(TestBackend::new(0.0))
+    fn load(&self, _bytes: &[u8]) -> Result<LoadedModel, BackendError> {
+        Ok(LoadedModel {
+            backend: TestBackend::new(0.0),
+            summary: ModelSummary {
+                config: serde_json::json!({}),
+                training: None,
+                site_id: None,
+            },
+        })
     }
 }
 
-/// A host that records what the admin API installs.
-#[derive(Default)]
-struct FakeHost {
-    loaded: Mutex<BTreeMap<String, u64>>,
-    installs: Mutex<Vec<(String, u64)>>,
-}
-
-impl ModelHost for FakeHost {
-    fn install(&self, site: &str, version: u64, _bytes: &[u8]) -> Result<(), String> {
-        self.loaded.lock().insert(site.to_string(), version);
-        self.installs.lock().push((site.to_string(), version));
-        Ok(())
-    }
-    fn add_site(&self, _site: &str) -> Result<(), String> {
-        Ok(())
-    }
-    fn loaded_version(&self, site: &str) -> Option<u64> {
-        self.loaded.lock().get(site).copied()
-    }
-    fn site_stats(&self, _site: &str) -> Option<SiteStats> {
-        None
-    }
-    fn metrics(&self) -> String {
-        String::new()
-    }
+/// The model lifecycle over the registry in `dir`, with `loader`.
+fn manager(dir: &std::path::Path, loader: Arc<dyn ModelLoader>) -> Arc<ModelManager> {
+    let service = Service::new(BatchConfig::default(), Limits::default(), 1).unwrap();
+    Arc::new(ModelManager::new(
+        Registry::open(dir).unwrap(),
+        service,
+        loader,
+        Box::new(|_: &str| BatchConfig::default()),
+    ))
 }
 
 /// Serves `state` with the admin server on a free loopback port; returns the
@@ -162,16 +146,10 @@ async fn corrupt_or_missing_active_version_is_no_active_model_and_not_ready() {
         reg.activate("good", 1).unwrap();
         drop(reg);
         std::fs::write(dir.path().join("bad/versions/000001.safetensors"), b"bax").unwrap();
-        let reg = Registry::open(dir.path()).unwrap();
-
-        let service = Service::new(BatchConfig::default(), Limits::default(), 1).unwrap();
-        let host = Arc::new(ServiceHost::new(
-            service.clone(),
-            Arc::new(TestLoader),
-            Box::new(|_: &str| BatchConfig::default()),
-        ));
-        let failed = admin::load_active_models(&reg, host.as_ref());
+        let m = manager(dir.path(), Arc::new(TestLoader));
+        let failed = m.load_active();
         assert!(failed.iter().any(|(s, _)| s == "bad"), "{failed:?}");
+        let service = m.service().clone();
         let payload = request(png(20, 20, 1), proto::ImageFormat::Png, &scan(1));
         for (site, want) in [
             ("bad", Status::NoActiveModel),
@@ -183,12 +161,7 @@ async fn corrupt_or_missing_active_version_is_no_active_model_and_not_ready() {
             assert_eq!(r.response.status(), want, "{site}: {}", r.response.message);
         }
 
-        let state = AdminState::new(
-            reg,
-            host.clone(),
-            Arc::new(admin::ModelFileValidator),
-            AdminConfig::default(),
-        );
+        let state = AdminState::new(m, AdminConfig::default());
         let (url, _) = start_admin(state, HttpLimits::default()).await;
         let r = reqwest::get(format!("{url}/readyz")).await.unwrap();
         assert_eq!(r.status().as_u16(), 503);
@@ -204,9 +177,7 @@ async fn every_admin_error_is_problem_json() {
     bounded(async {
         let dir = tempfile::tempdir().unwrap();
         let state = AdminState::new(
-            Registry::open(dir.path()).unwrap(),
-            Arc::new(FakeHost::default()),
-            Arc::new(admin::ModelFileValidator),
+            manager(dir.path(), Arc::new(PredictorLoader::cpu())),
             AdminConfig::default(),
         );
         let (url, _) = start_admin(state, HttpLimits::default()).await;
@@ -257,9 +228,7 @@ async fn idle_and_slow_connections_are_closed_and_the_limit_holds() {
     bounded(async {
         let dir = tempfile::tempdir().unwrap();
         let state = AdminState::new(
-            Registry::open(dir.path()).unwrap(),
-            Arc::new(FakeHost::default()),
-            Arc::new(admin::ModelFileValidator),
+            manager(dir.path(), Arc::new(PredictorLoader::cpu())),
             AdminConfig::default(),
         );
         let limits = HttpLimits {
@@ -267,6 +236,7 @@ async fn idle_and_slow_connections_are_closed_and_the_limit_holds() {
             max_connections: 4,
             ..Default::default()
         };
+        let counters = state.http.clone();
         let (url, addr) = start_admin(state, limits).await;
         let mut held = Vec::new();
         for i in 0..4 {
@@ -292,16 +262,10 @@ async fn idle_and_slow_connections_are_closed_and_the_limit_holds() {
         }
         let r = reqwest::get(format!("{url}/healthz")).await.unwrap();
         assert_eq!(r.status().as_u16(), 200);
-        let m = reqwest::get(format!("{url}/metrics"))
-            .await
-            .unwrap()
-            .text()
-            .await
-            .unwrap();
-        assert!(
-            m.contains("fusionloc_admin_refused_connections_total 1"),
-            "{m}"
-        );
+        let refused = counters
+            .refused_connections
+            .load(std::sync::atomic::Ordering::Relaxed);
+        assert_eq!(refused, 1);
     })
     .await;
 }
@@ -313,11 +277,8 @@ async fn idle_and_slow_connections_are_closed_and_the_limit_holds() {
 async fn stalled_upload_times_out_and_concurrent_uploads_are_capped() {
     bounded(async {
         let dir = tempfile::tempdir().unwrap();
-        let host = Arc::new(FakeHost::default());
-        let state = AdminState::new(
-            Registry::open(dir.path()).unwrap(),
-            host.clone(),
-            Arc::new(admin::ModelFileValidator),
+                let state = AdminState::new(
+            manager(dir.path(), Arc::new(PredictorLoader::cpu())),
             AdminConfig {
                 max_concurrent_uploads: 1,
                 body_idle_timeout: Duration::from_millis(500),
@@ -378,14 +339,9 @@ async fn retried_upload_with_activate_is_idempotent() {
         // What a crash after `put` and before `activate` leaves.
         reg.put("cafe", &model, "ops", serde_json::json!({}), None)
             .unwrap();
-        let host = Arc::new(FakeHost::default());
-        let state = AdminState::new(
-            reg,
-            host.clone(),
-            Arc::new(admin::ModelFileValidator),
-            AdminConfig::default(),
-        );
-        let registry = state.registry.clone();
+        drop(reg);
+        let m = manager(dir.path(), Arc::new(PredictorLoader::cpu()));
+        let state = AdminState::new(m.clone(), AdminConfig::default());
         let (url, _) = start_admin(state, HttpLimits::default()).await;
         let http = reqwest::Client::new();
         for _ in 0..2 {
@@ -403,9 +359,14 @@ async fn retried_upload_with_activate_is_idempotent() {
                 "{v}"
             );
         }
-        assert_eq!(registry.lock().versions("cafe").unwrap().len(), 1);
-        assert_eq!(registry.lock().active("cafe").unwrap().version, 1);
-        assert_eq!(host.installs.lock().len(), 1, "activated once");
+        assert_eq!(m.versions("cafe").unwrap().len(), 1);
+        assert_eq!(m.active_version("cafe"), Some(1));
+        let served = m.service().site("cafe").unwrap().active_model().unwrap();
+        assert_eq!(
+            served.version,
+            ModelVersion::Stored(1),
+            "the stored version is served"
+        );
         // Different bytes are a new version as before.
         let r = http
             .post(format!("{url}/v1/sites/cafe/models"))
@@ -444,9 +405,7 @@ async fn crafted_model_gets_422_with_a_reason() {
 
         let dir = tempfile::tempdir().unwrap();
         let state = AdminState::new(
-            Registry::open(dir.path()).unwrap(),
-            Arc::new(FakeHost::default()),
-            Arc::new(admin::ModelFileValidator),
+            manager(dir.path(), Arc::new(PredictorLoader::cpu())),
             AdminConfig::default(),
         );
         let (url, _) = start_admin(state, HttpLimits::default()).await;
@@ -554,8 +513,7 @@ async fn start_small_buffer_server(service: Arc<Service>) -> (fusionloc::serve::
             listen: vec![format!("{endpoint}#so_sndbuf=4096")],
             ..Default::default()
         };
-        let cfg =
-            fusionloc::serve::endpoint::server_zenoh_config(&settings, service.limits()).unwrap();
+        let cfg = fusionloc::serve::server_zenoh_config(&settings, service.limits()).unwrap();
         match fusionloc::serve::Server::start(service.clone(), cfg, Some("hard".into())).await {
             Ok(s) => return (s, endpoint),
             Err(e) => eprintln!("retrying server start: {e}"),
@@ -707,7 +665,7 @@ async fn oversized_ids_are_truncated_and_repeated_warnings_limited() {
             let st = srv.service().stats();
             let n = st
                 .iter()
-                .find(|s| s.site == fusionloc::serve::service::UNROUTED)
+                .find(|s| s.site == fusionloc::serve::UNROUTED)
                 .map(|s| s.requests)
                 .unwrap_or(0);
             if n >= 50 || Instant::now() > until {

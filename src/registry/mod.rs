@@ -26,7 +26,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 /// Longest site id accepted.
-pub const MAX_SITE_ID_LEN: usize = 64;
+pub const MAX_SITE_ID_LEN: usize = crate::proto::keys::MAX_ID_LEN;
 
 /// Folder under the root where uploads are received before they are
 /// validated and stored; emptied at start-up (not a site: ids cannot start
@@ -67,21 +67,14 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RegistryError + '_ {
 
 /// Checks that a site id is safe as a folder name and a Zenoh key chunk.
 pub fn validate_site_id(site: &str) -> Result<(), RegistryError> {
-    let ok = !site.is_empty()
-        && site.len() <= MAX_SITE_ID_LEN
-        && site
-            .bytes()
-            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
-    if ok {
-        Ok(())
-    } else {
+    crate::proto::keys::validate_id(site).map_err(|_| {
         // Echoed in replies and logs: keep an absurdly long id short.
         let mut shown: String = site.chars().take(MAX_SITE_ID_LEN + 1).collect();
         if shown.len() < site.len() {
             shown.push_str("...");
         }
-        Err(RegistryError::InvalidSiteId(shown))
-    }
+        RegistryError::InvalidSiteId(shown)
+    })
 }
 
 /// What the registry records about one stored model version.

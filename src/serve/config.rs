@@ -150,6 +150,22 @@ pub struct SiteSettings {
     pub batching: Option<BatchConfig>,
 }
 
+/// A named bearer token from the config file or the environment.
+#[derive(Clone, Deserialize)]
+pub struct Token {
+    pub name: String,
+    pub token: String,
+}
+
+impl std::fmt::Debug for Token {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Token")
+            .field("name", &self.name)
+            .field("token", &"<redacted>")
+            .finish()
+    }
+}
+
 /// The operator REST admin API (docs/API.md).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -160,7 +176,7 @@ pub struct AdminSettings {
     pub max_upload_bytes: usize,
     /// Bearer tokens for the mutating endpoints (`[[admin.tokens]]` with
     /// `name` and `token`); `FUSIONLOC_ADMIN_TOKEN` adds one named `env`.
-    pub tokens: Vec<super::admin::Token>,
+    pub tokens: Vec<Token>,
     /// Longest wait for a complete request head, also between keep-alive
     /// requests, milliseconds; then the connection is closed.
     pub header_read_timeout_ms: u64,
@@ -185,27 +201,6 @@ impl Default for AdminSettings {
             upload_timeout_s: 600,
             max_connections: 256,
             max_concurrent_uploads: 2,
-        }
-    }
-}
-
-impl AdminSettings {
-    /// The admin API's settings as its router and server take them.
-    pub fn admin_config(&self, tokens: super::admin::Tokens) -> super::admin::AdminConfig {
-        super::admin::AdminConfig {
-            max_upload_bytes: self.max_upload_bytes,
-            tokens,
-            max_concurrent_uploads: self.max_concurrent_uploads,
-            body_idle_timeout: Duration::from_millis(self.body_idle_timeout_ms),
-            upload_timeout: Duration::from_secs(self.upload_timeout_s),
-        }
-    }
-
-    pub fn http_limits(&self) -> super::admin::HttpLimits {
-        super::admin::HttpLimits {
-            header_read_timeout: Duration::from_millis(self.header_read_timeout_ms),
-            max_connections: self.max_connections,
-            ..Default::default()
         }
     }
 }
@@ -296,12 +291,12 @@ impl ServeConfig {
             }
         }
         for s in self.sites.keys() {
-            if let Err(e) = super::keys::validate_id(s) {
+            if let Err(e) = crate::proto::keys::validate_id(s) {
                 return bad(format!("site {s:?}: {e}"));
             }
         }
         if let Some(id) = &self.server_id {
-            if let Err(e) = super::keys::validate_id(id) {
+            if let Err(e) = crate::proto::keys::validate_id(id) {
                 return bad(format!("server_id {id:?}: {e}"));
             }
         }

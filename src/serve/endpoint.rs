@@ -2,10 +2,10 @@
 //! queryable, the pose publications and the server's liveliness token.
 
 use super::config::{Limits, ZenohSettings};
-use super::keys;
 use super::outbox::{Outbox, OutboxCounters};
 use super::service::Service;
 use super::warn_limit::{truncate_for_log, WarnLimiter};
+use crate::proto::keys;
 use crate::proto::{RelocalizeResponse, Status};
 use prost::Message;
 use std::collections::BTreeMap;
@@ -130,6 +130,7 @@ impl Server {
         let server = Self {
             outbox: Outbox::new(
                 service.limits().max_queued_replies_per_robot,
+                service.reply_counters().clone(),
                 runtime.clone(),
             ),
             warn: Arc::new(WarnLimiter::new(Duration::from_secs(10))),

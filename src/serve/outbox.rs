@@ -43,19 +43,24 @@ struct RobotQueue {
 pub struct Outbox {
     robots: Mutex<HashMap<(String, String), RobotQueue>>,
     max_pending: usize,
-    counters: OutboxCounters,
+    counters: Arc<OutboxCounters>,
     warn: WarnLimiter,
     runtime: tokio::runtime::Handle,
 }
 
 impl Outbox {
     /// `max_pending`: replies a robot may have queued (not yet sent) before
-    /// new ones are dropped. Workers run on `runtime`'s blocking pool.
-    pub fn new(max_pending: usize, runtime: tokio::runtime::Handle) -> Arc<Self> {
+    /// new ones are dropped; counted in `counters`. Workers run on
+    /// `runtime`'s blocking pool.
+    pub fn new(
+        max_pending: usize,
+        counters: Arc<OutboxCounters>,
+        runtime: tokio::runtime::Handle,
+    ) -> Arc<Self> {
         Arc::new(Self {
             robots: Mutex::new(HashMap::new()),
             max_pending: max_pending.max(1),
-            counters: OutboxCounters::default(),
+            counters,
             warn: WarnLimiter::new(Duration::from_secs(10)),
             runtime,
         })
@@ -122,6 +127,7 @@ impl Outbox {
     }
 
     /// Replies queued and not yet sent, all robots.
+    #[cfg(test)]
     pub fn queued(&self) -> usize {
         self.robots.lock().values().map(|q| q.queue.len()).sum()
     }
@@ -133,7 +139,7 @@ mod tests {
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_stuck_robot_fills_only_its_own_queue() {
-        let ob = Outbox::new(2, tokio::runtime::Handle::current());
+        let ob = Outbox::new(2, Arc::default(), tokio::runtime::Handle::current());
         let (release_tx, release_rx) = std::sync::mpsc::channel::<()>();
         let release_rx = Arc::new(std::sync::Mutex::new(release_rx));
         // The stuck robot's first send blocks until released.
