@@ -148,14 +148,15 @@ impl Collector for Scrape {
                 }
             }
         }
-        let mut m = enc.encode_descriptor(
-            "fusionloc_registry_problems",
-            "Registry problems found at start-up.",
-            None,
-            MetricType::Gauge,
-        )?;
-        m.encode_gauge(&(self.problems as i64))?;
-        drop(m);
+        {
+            let mut m = enc.encode_descriptor(
+                "fusionloc_registry_problems",
+                "Registry problems found at start-up.",
+                None,
+                MetricType::Gauge,
+            )?;
+            m.encode_gauge(&(self.problems as i64))?;
+        }
         let mut m = enc.encode_descriptor(
             "fusionloc_replies",
             "Replies to robots by outcome: sent, dropped (the robot's reply queue was full: it does not read), slow (a send took over 100 ms).",
