@@ -112,7 +112,9 @@ fn admin_is_http_only() {
     forbid(
         "serve::admin reaches the lifecycle only through the Models trait",
         "serve/admin",
-        &["serve/admin/tests.rs"],
+        // http.rs: the accept loop's hyper/tower `Service` adapter (the word,
+        // not the relocalization service); it touches no lifecycle state.
+        &["serve/admin/tests.rs", "serve/admin/http.rs"],
         &[
             "crate::model",
             "Registry::",

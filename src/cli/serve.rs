@@ -296,22 +296,17 @@ async fn start_admin(
     let bound = listener.local_addr()?;
     let state = admin::AdminState::new(
         manager,
-        admin::AdminConfig {
-            max_upload_bytes: cfg.admin.max_upload_bytes,
-            tokens,
-        },
+        admin::AdminConfig::from_settings(&cfg.admin, tokens),
     );
+    let counters = state.http.clone();
     let app = admin::router(state);
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let limits = admin::HttpLimits::from_settings(&cfg.admin);
     let task = tokio::spawn(async move {
-        let r = axum::serve(listener, app)
-            .with_graceful_shutdown(async {
-                let _ = rx.await;
-            })
-            .await;
-        if let Err(e) = r {
-            tracing::error!(error = %e, "admin API stopped");
-        }
+        admin::http::serve(listener, app, limits, counters, async {
+            let _ = rx.await;
+        })
+        .await;
     });
     eprintln!("fusionloc serve: admin API on http://{bound}");
     Ok((tx, task))

@@ -11,7 +11,9 @@
 //! | `fusionloc_registry_versions` | gauge | `site` |
 //! | `fusionloc_active_version` | gauge | `site` |
 //! | `fusionloc_registry_problems` | gauge | — |
+//! | `fusionloc_replies` | counter | `outcome` (`sent`, `dropped`: the robot's reply queue was full, `slow`: a send took over 100 ms) |
 
+use super::outbox::OutboxCounters;
 use super::service::UNROUTED;
 use super::stats::SiteStatsSnapshot;
 use prometheus_client::collector::Collector;
@@ -34,6 +36,8 @@ struct Scrape {
     stats: Vec<SiteStatsSnapshot>,
     registry: Vec<RegistrySite>,
     problems: usize,
+    /// Replies sent, dropped, slow.
+    replies: [u64; 3],
 }
 
 /// Upper-case status name as the metrics and the admin API report it.
@@ -150,24 +154,48 @@ impl Collector for Scrape {
                 }
             }
         }
+        {
+            let mut m = enc.encode_descriptor(
+                "fusionloc_registry_problems",
+                "Registry problems found at start-up.",
+                None,
+                MetricType::Gauge,
+            )?;
+            m.encode_gauge(&(self.problems as i64))?;
+        }
         let mut m = enc.encode_descriptor(
-            "fusionloc_registry_problems",
-            "Registry problems found at start-up.",
+            "fusionloc_replies",
+            "Replies to robots by outcome: sent, dropped (the robot's reply queue was full: it does not read), slow (a send took over 100 ms).",
             None,
-            MetricType::Gauge,
+            MetricType::Counter,
         )?;
-        m.encode_gauge(&(self.problems as i64))?;
+        for (outcome, n) in ["sent", "dropped", "slow"].iter().zip(&self.replies) {
+            let l = [("outcome", outcome.to_string())];
+            m.encode_family(&l)?
+                .encode_counter::<NoLabelSet, _, u64>(n, None)?;
+        }
         Ok(())
     }
 }
 
 /// Every metric of the service and its registry, OpenMetrics text.
-pub fn render(stats: &[SiteStatsSnapshot], registry: &[RegistrySite], problems: usize) -> String {
+pub fn render(
+    stats: &[SiteStatsSnapshot],
+    registry: &[RegistrySite],
+    problems: usize,
+    replies: &OutboxCounters,
+) -> String {
+    use std::sync::atomic::Ordering::Relaxed;
     let mut reg = prometheus_client::registry::Registry::default();
     reg.register_collector(Box::new(Scrape {
         stats: stats.to_vec(),
         registry: registry.to_vec(),
         problems,
+        replies: [
+            replies.sent.load(Relaxed),
+            replies.dropped.load(Relaxed),
+            replies.slow.load(Relaxed),
+        ],
     }));
     let mut out = String::new();
     if let Err(e) = prometheus_client::encoding::text::encode(&mut out, &reg) {
@@ -196,7 +224,11 @@ mod tests {
             versions: 2,
             active_version: Some(7),
         }];
-        let m = render(&[snap], &reg, 0);
+        let replies = OutboxCounters::default();
+        replies
+            .dropped
+            .fetch_add(3, std::sync::atomic::Ordering::Relaxed);
+        let m = render(&[snap], &reg, 0, &replies);
         for line in [
             "# TYPE fusionloc_requests counter",
             "fusionloc_requests_total{site=\"cafe\",status=\"OK\"} 1",
@@ -211,6 +243,7 @@ mod tests {
             "fusionloc_registry_versions{site=\"cafe\"} 2",
             "fusionloc_active_version{site=\"cafe\"} 7",
             "fusionloc_registry_problems 0",
+            "fusionloc_replies_total{outcome=\"dropped\"} 3",
             "# EOF",
         ] {
             assert!(m.lines().any(|l| l == line), "{line:?} missing from\n{m}");

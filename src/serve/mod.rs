@@ -16,13 +16,17 @@ mod backend;
 mod batcher;
 mod config;
 mod endpoint;
+mod fair;
 mod fusionloc;
 mod metrics;
 mod models;
+mod outbox;
+mod rate;
 mod service;
 mod site;
 mod slot;
 mod stats;
+mod warn_limit;
 
 pub use backend::{
     ActiveModel, BackendError, Inferred, LoadedModel, ModelCodeError, ModelLoader, ModelSummary,
@@ -38,6 +42,7 @@ pub use models::{
     Activation, ModelManager, Models, ModelsError, Readiness, SiteModels, SitePolicy,
     UploadOptions, Uploaded,
 };
+pub use outbox::OutboxCounters;
 pub use service::{Reply, Service, ServiceError, UNROUTED};
 pub use site::{Site, SiteError};
 pub use slot::ModelSlot;

@@ -90,6 +90,11 @@ pub struct Uploaded {
     pub meta: VersionMeta,
     /// The site's active version after the upload.
     pub active_version: Option<u64>,
+    /// The bytes were stored already (same sha256) as `meta`: nothing new
+    /// was stored, and with `activate` that version was activated. A retry
+    /// of an upload whose reply was lost (or that died between storing and
+    /// activating) lands here.
+    pub repeated: bool,
 }
 
 /// A completed activation.
@@ -113,7 +118,8 @@ pub struct SiteModels {
 /// Whether every site serves its active version.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Readiness {
-    /// Sites whose active version is not (yet) the one being served.
+    /// Sites whose recorded active version is not (yet) the one being served
+    /// (not loaded yet, failed to load, missing or corrupt on disk).
     pub not_ready: Vec<String>,
     /// Registry problems found at start-up (corrupt files and the like).
     pub problems: Vec<String>,
@@ -130,7 +136,8 @@ pub trait Models: Send + Sync + 'static {
     /// The site's active version as recorded in the registry.
     fn active_version(&self, site: &str) -> Option<u64>;
     /// Validates `bytes` (once), stores them as a new version and, with
-    /// `options.activate`, serves them. Blocking.
+    /// `options.activate`, serves them. Bytes identical to a stored version
+    /// of the site are not stored again (see [`Uploaded::repeated`]). Blocking.
     fn upload(
         &self,
         site: &str,
@@ -146,6 +153,9 @@ pub trait Models: Send + Sync + 'static {
     /// A site's serving statistics (empty for a stored site not served yet).
     fn site_stats(&self, site: &str) -> Result<SiteStatsSnapshot, ModelsError>;
     fn readiness(&self) -> Readiness;
+    /// Where uploads are received before [`Models::upload`] (on the
+    /// registry's file system; emptied at start-up).
+    fn incoming_dir(&self) -> std::path::PathBuf;
     /// Service and registry metrics in the Prometheus text format.
     fn metrics(&self) -> String;
     /// A served site's uncertainty policy.
@@ -214,7 +224,21 @@ impl ModelManager {
             }
             let active = self.registry.lock().active(&site).map(|m| m.version);
             let Some(version) = active else {
-                tracing::warn!(site = %site, "site has no active model");
+                let recorded = self.registry.lock().recorded_active(&site);
+                match recorded {
+                    Some(v) => {
+                        tracing::error!(site = %site, version = v, "the active version is missing or corrupt; serving the site without a model");
+                        failed.push((
+                            site.clone(),
+                            ModelsError::Registry(RegistryError::Corrupt {
+                                site,
+                                version: v,
+                                detail: "the active version is missing or corrupt on disk".into(),
+                            }),
+                        ));
+                    }
+                    None => tracing::warn!(site = %site, "site has no active model"),
+                }
                 continue;
             };
             let res = self
@@ -354,6 +378,23 @@ impl Models for ModelManager {
         if bytes.is_empty() {
             return Err(ModelsError::EmptyUpload);
         }
+        let sha = sha256_hex(bytes);
+        let stored = self.registry.lock().find_by_sha256(site, &sha);
+        if let Some(meta) = stored {
+            tracing::info!(
+                site,
+                version = meta.version,
+                "upload repeats a stored version"
+            );
+            if options.activate && self.active_version(site) != Some(meta.version) {
+                self.activate(site, meta.version)?;
+            }
+            return Ok(Uploaded {
+                active_version: self.active_version(site),
+                meta,
+                repeated: true,
+            });
+        }
         let loaded = self.loader.load(bytes).map_err(ModelsError::InvalidModel)?;
         if let Some(model_site) = &loaded.summary.site_id {
             if model_site != site && !options.force {
@@ -377,6 +418,7 @@ impl Models for ModelManager {
         Ok(Uploaded {
             active_version: self.active_version(site),
             meta,
+            repeated: false,
         })
     }
 
@@ -429,9 +471,10 @@ impl Models for ModelManager {
             .sites()
             .into_iter()
             .filter(|s| {
-                reg.active(s).is_some_and(|m| {
-                    self.loaded_version(s) != Some(ModelVersion::Stored(m.version))
-                })
+                // The version site.json names, intact or not: a corrupt or
+                // missing active version is "not ready", not "no model".
+                reg.recorded_active(s)
+                    .is_some_and(|v| self.loaded_version(s) != Some(ModelVersion::Stored(v)))
             })
             .collect();
         let problems = reg
@@ -445,6 +488,10 @@ impl Models for ModelManager {
         }
     }
 
+    fn incoming_dir(&self) -> std::path::PathBuf {
+        self.registry.lock().incoming_dir()
+    }
+
     fn metrics(&self) -> String {
         let reg = self.registry.lock();
         let registry: Vec<metrics::RegistrySite> = reg
@@ -456,7 +503,12 @@ impl Models for ModelManager {
                 site,
             })
             .collect();
-        metrics::render(&self.service.stats(), &registry, reg.problems().len())
+        metrics::render(
+            &self.service.stats(),
+            &registry,
+            reg.problems().len(),
+            self.service.reply_counters(),
+        )
     }
 }
 

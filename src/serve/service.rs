@@ -5,6 +5,9 @@
 use super::backend::ActiveModel;
 use super::batcher::{BatchError, Job};
 use super::config::{BatchConfig, Limits};
+use super::fair::FairPool;
+use super::outbox::OutboxCounters;
+use super::rate::RobotRateLimiter;
 use super::site::{Site, SiteError};
 use super::stats::{SiteStats, SiteStatsSnapshot};
 use crate::model::preprocess::{Crop, Input, PrepareError, PreparedSample};
@@ -47,11 +50,20 @@ pub struct Service {
     sites: RwLock<BTreeMap<String, Arc<Site>>>,
     default_batching: BatchConfig,
     limits: Limits,
-    pool: rayon::ThreadPool,
+    /// Decoding and preprocessing, shared round robin between sites.
+    pool: FairPool,
     inflight: Arc<Semaphore>,
     accepting: AtomicBool,
     batch_ids: Arc<AtomicU64>,
     unrouted: SiteStats,
+    robot_rate: RobotRateLimiter,
+    /// Per site: its share of the preprocessing pool (see
+    /// [`Limits::max_site_preprocess`]).
+    preprocess_slots: parking_lot::Mutex<BTreeMap<String, Arc<Semaphore>>>,
+    /// Hard cap per site on top of the round robin; `None`: none.
+    site_preprocess: Option<usize>,
+    /// What happened to the replies the transport sent (its outbox counts).
+    reply_counters: Arc<OutboxCounters>,
 }
 
 struct Rejection {
@@ -78,7 +90,14 @@ impl Service {
             .thread_name(|i| format!("preprocess-{i}"))
             .build()
             .map_err(|e| ServiceError::Pool(e.to_string()))?;
+        let site_preprocess =
+            (limits.max_site_preprocess > 0).then_some(limits.max_site_preprocess);
+        let pool = FairPool::new(pool);
         Ok(Arc::new(Self {
+            robot_rate: RobotRateLimiter::new(limits.robot_rate, limits.robot_burst),
+            preprocess_slots: parking_lot::Mutex::new(BTreeMap::new()),
+            reply_counters: Arc::default(),
+            site_preprocess,
             sites: RwLock::new(BTreeMap::new()),
             default_batching,
             inflight: Arc::new(Semaphore::new(limits.max_inflight)),
@@ -136,6 +155,24 @@ impl Service {
         self.sites.read().keys().cloned().collect()
     }
 
+    /// The semaphore bounding how many of `site`'s requests are preprocessed
+    /// at once, when `limits.max_site_preprocess` sets a cap.
+    fn preprocess_slots(&self, site: &str) -> Option<Arc<Semaphore>> {
+        let n = self.site_preprocess?;
+        Some(
+            self.preprocess_slots
+                .lock()
+                .entry(site.to_string())
+                .or_insert_with(|| Arc::new(Semaphore::new(n)))
+                .clone(),
+        )
+    }
+
+    /// Replies sent, dropped and slow, as counted by the transport's outbox.
+    pub fn reply_counters(&self) -> &Arc<OutboxCounters> {
+        &self.reply_counters
+    }
+
     /// Counts a request that could not even be attributed to a robot (bad key).
     pub fn record_unrouted(&self, status: Status) {
         self.unrouted.record_reply(status, Duration::ZERO);
@@ -163,6 +200,14 @@ impl Service {
         let mut permit = None;
         let outcome = if !self.accepting.load(Ordering::Acquire) {
             Err(reject(Status::ShuttingDown, "server is shutting down"))
+        } else if !self.robot_rate.allow(key_site, key_robot) {
+            Err(reject(
+                Status::Overloaded,
+                format!(
+                    "robot {key_robot:?} sends more than {} requests/s (burst {})",
+                    self.limits.robot_rate, self.limits.robot_burst
+                ),
+            ))
         } else {
             match self.inflight.clone().try_acquire_owned() {
                 Ok(p) => {
@@ -245,6 +290,8 @@ impl Service {
             ("robot_id", &req.robot_id, key_robot),
         ] {
             if !body.is_empty() && body != key {
+                // (The body's id is untrusted and may be huge: echo only its start.)
+                let body = super::warn_limit::truncate_for_log(body, keys::MAX_ID_LEN);
                 return Err(reject(
                     Status::MalformedMessage,
                     format!("{field} {body:?} does not match the key's {key:?}"),
@@ -284,7 +331,29 @@ impl Service {
         };
         let deadline = (budget_ms > 0).then(|| received + Duration::from_millis(budget_ms as u64));
 
-        // Decode and preprocess on the pool, off the async runtime.
+        // An optional hard cap on the site's share of the pool.
+        let _slot = match self.preprocess_slots(key_site) {
+            None => None,
+            Some(slots) => {
+                let slot = match deadline {
+                    Some(d) => tokio::time::timeout_at(d.into(), slots.acquire_owned())
+                        .await
+                        .map_err(|_| {
+                            reject(
+                                Status::DeadlineExceeded,
+                                format!(
+                                    "deadline of {budget_ms} ms passed waiting to be preprocessed"
+                                ),
+                            )
+                        })?,
+                    None => slots.acquire_owned().await,
+                };
+                Some(slot.map_err(|_| reject(Status::Internal, "preprocessing closed"))?)
+            }
+        };
+        // Decode and preprocess on the pool, off the async runtime; the
+        // pool takes the sites' jobs in turn (one site's big images queue
+        // behind each other, not in front of another site's requests).
         let (tx, rx) = oneshot::channel();
         let limits = ImageLimits {
             max_bytes: self.limits.max_image_bytes,
@@ -292,7 +361,7 @@ impl Service {
             max_height: self.limits.max_image_height,
         };
         let prep_model = model.clone();
-        self.pool.spawn(move || {
+        self.pool.spawn(key_site, move || {
             let t0 = Instant::now();
             let r = prepare(&prep_model, image.as_ref(), scan.as_ref(), &limits);
             let _ = tx.send((r, t0.elapsed()));

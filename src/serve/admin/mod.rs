@@ -8,12 +8,15 @@
 mod auth;
 mod error;
 mod health;
+pub mod http;
 mod models;
 #[cfg(test)]
 mod tests;
+pub mod upload_body;
 
 pub use auth::{BindError, Tokens};
 pub use error::{ApiError, Problem};
+pub use http::{HttpCounters, HttpLimits};
 
 use axum::extract::DefaultBodyLimit;
 use axum::routing::{get, post};
@@ -90,6 +93,12 @@ impl SiteStats {
 pub struct AdminConfig {
     pub max_upload_bytes: usize,
     pub tokens: Tokens,
+    /// Uploads received or validated at once; more get 429.
+    pub max_concurrent_uploads: usize,
+    /// Longest pause between two chunks of an upload body; then 408.
+    pub body_idle_timeout: std::time::Duration,
+    /// Longest time a whole upload body may take; then 408.
+    pub upload_timeout: std::time::Duration,
 }
 
 impl Default for AdminConfig {
@@ -97,6 +106,33 @@ impl Default for AdminConfig {
         Self {
             max_upload_bytes: 512 * 1024 * 1024,
             tokens: Tokens::default(),
+            max_concurrent_uploads: 2,
+            body_idle_timeout: std::time::Duration::from_secs(30),
+            upload_timeout: std::time::Duration::from_secs(600),
+        }
+    }
+}
+
+impl AdminConfig {
+    /// The `[admin]` section of the config file as the router takes it.
+    pub fn from_settings(s: &super::config::AdminSettings, tokens: Tokens) -> Self {
+        Self {
+            max_upload_bytes: s.max_upload_bytes,
+            tokens,
+            max_concurrent_uploads: s.max_concurrent_uploads,
+            body_idle_timeout: std::time::Duration::from_millis(s.body_idle_timeout_ms),
+            upload_timeout: std::time::Duration::from_secs(s.upload_timeout_s),
+        }
+    }
+}
+
+impl HttpLimits {
+    /// The connection limits of the `[admin]` config section.
+    pub fn from_settings(s: &super::config::AdminSettings) -> Self {
+        Self {
+            header_read_timeout: std::time::Duration::from_millis(s.header_read_timeout_ms),
+            max_connections: s.max_connections,
+            ..Default::default()
         }
     }
 }
@@ -106,13 +142,22 @@ impl Default for AdminConfig {
 pub struct AdminState {
     pub models: Arc<dyn Models>,
     pub config: Arc<AdminConfig>,
+    /// One permit per upload being received or validated.
+    pub uploads: Arc<tokio::sync::Semaphore>,
+    /// Counters of the HTTP server in front of the router (give the same
+    /// `Arc` to [`http::serve`]), exported in `/metrics`.
+    pub http: Arc<HttpCounters>,
 }
 
 impl AdminState {
     pub fn new(models: Arc<dyn Models>, config: AdminConfig) -> Self {
         Self {
             models,
+            uploads: Arc::new(tokio::sync::Semaphore::new(
+                config.max_concurrent_uploads.max(1),
+            )),
             config: Arc::new(config),
+            http: Arc::default(),
         }
     }
 }
@@ -172,6 +217,8 @@ pub fn router(state: AdminState) -> Router {
         .route("/readyz", get(health::readyz))
         .route("/metrics", get(health::metrics))
         .route("/openapi.json", get(health::openapi_json))
+        .fallback(error::not_found)
         .layer(DefaultBodyLimit::max(limit))
+        .layer(axum::middleware::map_response(error::ensure_problem_json))
         .with_state(state)
 }

@@ -95,6 +95,7 @@ impl Models for FakeModels {
         Ok(Uploaded {
             meta,
             active_version: *self.active.lock(),
+            repeated: false,
         })
     }
 
@@ -134,6 +135,10 @@ impl Models for FakeModels {
         Readiness::default()
     }
 
+    fn incoming_dir(&self) -> std::path::PathBuf {
+        std::env::temp_dir().join("fusionloc-admin-tests")
+    }
+
     fn metrics(&self) -> String {
         "fake_metric 1\n# EOF\n".into()
     }
@@ -170,6 +175,7 @@ fn app(models: Arc<FakeModels>) -> Router {
             token: "s3cret".into(),
         }])
         .unwrap(),
+        ..Default::default()
     };
     router(AdminState::new(models, config))
 }
