@@ -11,6 +11,7 @@ pub mod fsutil;
 pub mod model;
 pub mod proto;
 pub mod registry;
+pub mod ros;
 pub mod sensor;
 pub mod serve;
 pub mod sim;

@@ -25,6 +25,8 @@ pub enum DataCommand {
         #[arg(long, default_value_t = 3)]
         examples: usize,
     },
+    /// Import ROS 2 bags (MCAP) as a dataset: images, scans and poses.
+    ImportMcap(super::data_mcap::ImportMcapArgs),
 }
 
 pub fn run(args: DataArgs) -> anyhow::Result<()> {
@@ -51,5 +53,6 @@ pub fn run(args: DataArgs) -> anyhow::Result<()> {
                 std::process::exit(2);
             }
         }
+        DataCommand::ImportMcap(a) => super::data_mcap::run(a),
     }
 }

@@ -4,6 +4,7 @@ use clap::{Parser, Subcommand};
 
 mod arch;
 mod data;
+mod data_mcap;
 mod demo;
 pub mod eval;
 pub mod model;

@@ -62,6 +62,9 @@ pub enum SimCommand {
         /// Replace a dataset already in the output folder.
         #[arg(long)]
         overwrite: bool,
+        /// Also write the run as ROS 2 bags: one <sequence>.mcap per sequence in this folder.
+        #[arg(long)]
+        mcap: Option<PathBuf>,
     },
     /// Draw the floor plan with trajectories and a strip of sample frames (PNG).
     Preview {
@@ -96,6 +99,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
             site,
             out,
             overwrite,
+            mcap,
         } => {
             let s = Site::load(&site.site)?;
             let opts = GenerateOptions {
@@ -112,7 +116,14 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
                 .progress_chars("=> "),
             );
             let start = std::time::Instant::now();
-            let summary = sim::generate_planned(&s, &opts, &planned, &out, &|n| pb.inc(n))?;
+            let summary = sim::generate_planned_with_bags(
+                &s,
+                &opts,
+                &planned,
+                &out,
+                mcap.as_deref(),
+                &|n| pb.inc(n),
+            )?;
             pb.finish();
             let secs = start.elapsed().as_secs_f64();
             println!(

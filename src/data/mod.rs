@@ -8,6 +8,7 @@ pub mod check;
 mod dataset;
 pub mod format;
 pub mod loader;
+pub mod mcap;
 
 pub use self::check::{check, CheckOptions, CheckReport};
 pub use self::dataset::{
@@ -17,6 +18,7 @@ pub use self::format::{
     parse_stamp, CameraInfo, LidarInfo, PoseRow, SequencePaths, SiteMeta, Splits,
 };
 pub use self::loader::{color_jitter, Batch, ColorJitter, EpochIter, Loader, LoaderConfig};
+pub use self::mcap::{import as import_mcap, ImportError, ImportOptions, ImportSummary, PoseSource};
 
 use std::path::PathBuf;
 

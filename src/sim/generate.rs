@@ -240,6 +240,20 @@ pub fn generate_planned(
     out: &Path,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<GenerateSummary, SimError> {
+    generate_planned_with_bags(site, opts, planned, out, None, progress)
+}
+
+/// [`generate_planned`], also writing the run as ROS 2 bags when `bags` is
+/// given: one `<sequence>.mcap` per sequence in that folder ([`super::bag`]),
+/// with the same image bytes, scans and poses as the dataset.
+pub fn generate_planned_with_bags(
+    site: &Site,
+    opts: &GenerateOptions,
+    planned: &[PlannedSequence],
+    out: &Path,
+    bags: Option<&Path>,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<GenerateSummary, SimError> {
     let mut sim = Simulator::with_sensors(site.clone(), opts.camera.clone(), opts.lidar.clone());
     sim.camera_noise = opts.camera_noise.clone();
     sim.lidar_noise = opts.lidar_noise.clone();
@@ -279,19 +293,53 @@ pub fn generate_planned(
             .map(|s| PoseRow::from_pose(s.stamp_ns, &s.pose))
             .collect();
         write_poses(&paths.poses(), &rows)?;
-        seq.samples
-            .par_iter()
-            .enumerate()
-            .try_for_each(|(i, s)| -> Result<(), SimError> {
-                let mut rng =
-                    ChaCha8Rng::seed_from_u64(mix_seed(opts.seed, 1000 + si as u64, i as u64));
-                let img = sim.render_camera_with(&s.pose, &s.people, Some(&mut rng));
-                let scan = sim.scan_with(&s.pose, &s.people, Some(&mut rng));
-                let jpeg = encode_jpeg(&img, opts.jpeg_quality)?;
-                paths.write_sample(s.stamp_ns, &jpeg, &scan)?;
-                progress(1);
-                Ok(())
-            })?;
+        let mut bag = match bags {
+            Some(dir) => {
+                std::fs::create_dir_all(dir).map_err(|e| SimError::Io {
+                    path: dir.to_path_buf(),
+                    source: e,
+                })?;
+                let path = dir.join(format!("{}.mcap", seq.name));
+                Some(super::bag::SimBag::create(
+                    &path,
+                    &site.spec.map_frame,
+                    &opts.camera,
+                    &opts.lidar,
+                )?)
+            }
+            None => None,
+        };
+        // Rendered in parallel a block at a time, so the bag gets the samples in order.
+        const BLOCK: usize = 64;
+        let keep = bag.is_some();
+        for (b, block) in seq.samples.chunks(BLOCK).enumerate() {
+            let rendered = block
+                .par_iter()
+                .enumerate()
+                .map(|(k, s)| -> Result<_, SimError> {
+                    let i = b * BLOCK + k;
+                    let mut rng =
+                        ChaCha8Rng::seed_from_u64(mix_seed(opts.seed, 1000 + si as u64, i as u64));
+                    let img = sim.render_camera_with(&s.pose, &s.people, Some(&mut rng));
+                    let scan = sim.scan_with(&s.pose, &s.people, Some(&mut rng));
+                    let jpeg = encode_jpeg(&img, opts.jpeg_quality)?;
+                    paths.write_sample(s.stamp_ns, &jpeg, &scan)?;
+                    progress(1);
+                    Ok(keep.then_some((jpeg, scan)))
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            if let Some(bag) = bag.as_mut() {
+                for (s, r) in block.iter().zip(rendered) {
+                    if let Some((jpeg, scan)) = r {
+                        bag.write_sample(s.stamp_ns, &s.pose, &jpeg, &scan)?;
+                    }
+                }
+            }
+        }
+        if let Some(bag) = bag {
+            let path = bag.finish()?;
+            tracing::info!(bag = %path.display(), "bag written");
+        }
         total += seq.samples.len();
     }
     tracing::info!(site = %site.spec.name, samples = total, out = %out.display(), "dataset written");

@@ -10,6 +10,7 @@
 //! seed, and each sample's sensor noise from `(seed, sequence, sample)`, so a
 //! seed gives identical bytes however many threads render.
 
+pub mod bag;
 mod builtin;
 pub mod camera;
 mod generate;
@@ -24,7 +25,7 @@ pub mod world;
 
 pub use self::camera::{Camera, CameraNoise, CameraSpec};
 pub use self::generate::{
-    encode_jpeg, generate, generate_planned, plan, site_meta, GenerateOptions, GenerateSummary,
+    encode_jpeg, generate, generate_planned, generate_planned_with_bags, plan, site_meta, GenerateOptions, GenerateSummary,
     PlannedSample, PlannedSequence,
 };
 pub use self::lidar::{LidarNoise, LidarSpec};
@@ -60,6 +61,8 @@ pub enum SimError {
     Encode(String),
     #[error(transparent)]
     Data(#[from] crate::data::DataError),
+    #[error("bag: {0}")]
+    Bag(#[from] crate::ros::bag::BagError),
 }
 
 /// Mixes a seed with stream indices (splitmix64), for independent generators.

@@ -1,0 +1,16 @@
+//! ROS 2 interop shared by the bag importer/writer and the ROS 2 transport:
+//! the message types ([`msg`]) with their ROS names and `.msg` definitions,
+//! the CDR wire format ([`cdr`]), conversions to and from the crate's own
+//! sensor types ([`convert`]) and an MCAP bag writer ([`bag`]).
+//!
+//! Frames follow REP 103/105: `map` (the site's map frame), `odom`,
+//! `base_link` (the robot frame of docs/DATASET.md: x forward, y left) and
+//! the sensors' frames below it.
+
+pub mod bag;
+pub mod cdr;
+pub mod convert;
+pub mod msg;
+
+pub use self::cdr::{decode, encode, CdrError};
+pub use self::msg::RosMessage;
