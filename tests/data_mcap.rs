@@ -137,7 +137,10 @@ fn broken_bags_fail_naming_the_offset_topic_or_frame_and_leave_nothing() {
         ..opts("x")
     };
     let m = import(&files, &out, &o, &|_| {}).unwrap_err().to_string();
-    assert!(m.contains("/base_scan") && m.contains("/scan [sensor_msgs/msg/LaserScan]"), "{m}");
+    assert!(
+        m.contains("/base_scan") && m.contains("/scan [sensor_msgs/msg/LaserScan]"),
+        "{m}"
+    );
     let o = ImportOptions {
         pose: PoseSource::Topic("/amcl_pose".into()),
         ..opts("x")
@@ -150,7 +153,10 @@ fn broken_bags_fail_naming_the_offset_topic_or_frame_and_leave_nothing() {
         ..opts("x")
     };
     let m = import(&files, &out, &o, &|_| {}).unwrap_err().to_string();
-    assert!(m.contains("topic /scan carries sensor_msgs/msg/LaserScan"), "{m}");
+    assert!(
+        m.contains("topic /scan carries sensor_msgs/msg/LaserScan"),
+        "{m}"
+    );
 
     // A TF tree without the chain.
     let o = ImportOptions {
@@ -175,11 +181,7 @@ fn broken_bags_fail_naming_the_offset_topic_or_frame_and_leave_nothing() {
         let f = std::io::BufWriter::new(std::fs::File::create(&json).unwrap());
         let mut w = mcap::Writer::new(f).unwrap();
         let schema = w
-            .add_schema(
-                "sensor_msgs/msg/LaserScan",
-                "jsonschema",
-                b"{}",
-            )
+            .add_schema("sensor_msgs/msg/LaserScan", "jsonschema", b"{}")
             .unwrap();
         let ch = w
             .add_channel(schema, "/scan", "json", &Default::default())
@@ -196,7 +198,9 @@ fn broken_bags_fail_naming_the_offset_topic_or_frame_and_leave_nothing() {
         .unwrap();
         w.finish().unwrap();
     }
-    let m = import(&[json], &out, &opts("x"), &|_| {}).unwrap_err().to_string();
+    let m = import(&[json], &out, &opts("x"), &|_| {})
+        .unwrap_err()
+        .to_string();
     assert!(m.contains("topic /scan has message encoding 'json'"), "{m}");
     assert!(leftovers().is_empty(), "{:?}", leftovers());
 
@@ -306,7 +310,11 @@ fn robot_bag_pairs_interpolates_moves_scans_and_counts_drops() {
     let img = image::open(&x.image).unwrap().to_rgb8();
     assert_eq!(img.dimensions(), (24, 16));
     let scan = LaserScan::read_file(&x.scan).unwrap();
-    assert!((scan.ranges[180] - 2.3).abs() < 0.02, "{}", scan.ranges[180]);
+    assert!(
+        (scan.ranges[180] - 2.3).abs() < 0.02,
+        "{}",
+        scan.ranges[180]
+    );
     let meta = format::SiteMeta::read(&out).unwrap();
     assert_eq!(meta.lidar.unwrap().height, Some(0.25));
 
@@ -327,7 +335,11 @@ fn cli_round_trip_passes_data_check() {
     let exe = env!("CARGO_BIN_EXE_fusionloc");
     let (ds, bags) = (d.path().join("ds"), d.path().join("bags"));
     let run = |args: &[&str]| {
-        let o = Command::new(exe).args(["--log", "warn"]).args(args).output().unwrap();
+        let o = Command::new(exe)
+            .args(["--log", "warn"])
+            .args(args)
+            .output()
+            .unwrap();
         assert!(
             o.status.success(),
             "{args:?}: {}{}",
@@ -349,11 +361,21 @@ fn cli_round_trip_passes_data_check() {
         .collect();
     assert_eq!(files.len(), 10);
     args.extend(files.iter().map(String::as_str));
-    args.extend(["--out", imported.to_str().unwrap(), "--site", "set01", "--eval-sequences", &eval]);
+    args.extend([
+        "--out",
+        imported.to_str().unwrap(),
+        "--site",
+        "set01",
+        "--eval-sequences",
+        &eval,
+    ]);
     let out = run(&args);
     let n = Dataset::open(&ds).unwrap().split("train").unwrap().len()
         + Dataset::open(&ds).unwrap().split("eval").unwrap().len();
-    assert!(out.contains(&format!("kept {n} of {n} frames in 10 sequences")), "{out}");
+    assert!(
+        out.contains(&format!("kept {n} of {n} frames in 10 sequences")),
+        "{out}"
+    );
     run(&["data", "check", imported.to_str().unwrap()]);
     assert_same_samples(&ds, &imported);
 }

@@ -14,7 +14,9 @@
 
 use super::format::{write_poses, PoseRow, SequencePaths};
 use super::{LidarInfo, SiteMeta, Splits};
-use crate::ros::convert::{image_to_rgb, iso_from_pose, iso_from_transform, scan_from_ros, scan_to_frame};
+use crate::ros::convert::{
+    image_to_rgb, iso_from_pose, iso_from_transform, scan_from_ros, scan_to_frame,
+};
 use crate::ros::msg::{self, HeaderOnly, RosMessage};
 use crate::ros::{cdr, CdrError};
 use crate::sensor::{decode_image, ImageLimits, LaserScan};
@@ -288,10 +290,18 @@ impl fmt::Display for ImportSummary {
                 s.name, s.images, s.scans, s.poses, s.kept, s.dropped
             )?;
             if s.bad_messages > 0 {
-                writeln!(f, "{:<16} {} undecodable scan/pose/TF messages skipped", "", s.bad_messages)?;
+                writeln!(
+                    f,
+                    "{:<16} {} undecodable scan/pose/TF messages skipped",
+                    "", s.bad_messages
+                )?;
             }
             if let Some(fr) = &s.scans_moved_from {
-                writeln!(f, "{:<16} scans moved from frame '{fr}' into the base frame", "")?;
+                writeln!(
+                    f,
+                    "{:<16} scans moved from frame '{fr}' into the base frame",
+                    ""
+                )?;
             }
         }
         write!(
@@ -565,7 +575,10 @@ impl TfTree {
         let known = |f: &str| self.parent.contains_key(f) || self.parent.values().any(|p| p == f);
         for f in [parent, child] {
             if !known(f) {
-                return Err(format!("frame '{f}' is not in the TF tree ({})", self.frames()));
+                return Err(format!(
+                    "frame '{f}' is not in the TF tree ({})",
+                    self.frames()
+                ));
             }
         }
         let up_c = self.ancestors(child);
@@ -739,7 +752,10 @@ fn first_pass(
                 cdr::decode::<msg::PoseWithCovarianceStamped>(data)
                     .map(|p| (p.header, None, p.pose.pose))
             };
-            match decoded.ok().and_then(|(h, c, p)| Some((h, c, iso_from_pose(&p)?))) {
+            match decoded
+                .ok()
+                .and_then(|(h, c, p)| Some((h, c, iso_from_pose(&p)?)))
+            {
                 Some((h, c, iso)) => {
                     let frame = h.frame_id.trim_start_matches('/').to_string();
                     if !frame.is_empty() && frame != opts.map_frame {
@@ -752,7 +768,8 @@ fn first_pass(
                     }
                     fp.pose_frame.get_or_insert(frame);
                     if let Some(c) = c {
-                        fp.pose_child.get_or_insert(c.trim_start_matches('/').to_string());
+                        fp.pose_child
+                            .get_or_insert(c.trim_start_matches('/').to_string());
                     }
                     fp.poses.items.push((stamp_of(&h, m.log_time), iso));
                 }
@@ -798,7 +815,11 @@ fn dataset_image(
         let m: msg::Image = cdr::decode(data).map_err(|e| e.to_string())?;
         let rgb = image_to_rgb(&m).map_err(|e| e.to_string())?;
         if rgb.width() < 8 || rgb.height() < 8 {
-            return Err(format!("image is {}x{}, under 8x8", rgb.width(), rgb.height()));
+            return Err(format!(
+                "image is {}x{}, under 8x8",
+                rgb.width(),
+                rgb.height()
+            ));
         }
         let mut jpeg = Vec::with_capacity(32 * 1024);
         let enc =
@@ -809,7 +830,11 @@ fn dataset_image(
         let m: msg::CompressedImage = cdr::decode(data).map_err(|e| e.to_string())?;
         let img = decode_image(&m.data, None, &limits).map_err(|e| e.to_string())?;
         if img.width() < 8 || img.height() < 8 {
-            return Err(format!("image is {}x{}, under 8x8", img.width(), img.height()));
+            return Err(format!(
+                "image is {}x{}, under 8x8",
+                img.width(),
+                img.height()
+            ));
         }
         let ext = if m.data.starts_with(&[0xFF, 0xD8]) {
             "jpg"
@@ -842,7 +867,9 @@ pub fn import(
         ("min rotation", opts.min_rotation_deg),
     ] {
         if !(v.is_finite() && v >= 0.0) {
-            return Err(ImportError::Options(format!("{name} {v} is not a non-negative number")));
+            return Err(ImportError::Options(format!(
+                "{name} {v} is not a non-negative number"
+            )));
         }
     }
     let inputs = bags
@@ -949,7 +976,9 @@ impl Staging {
         let name = out
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
-            .ok_or_else(|| ImportError::Options(format!("{} is not a folder path", out.display())))?;
+            .ok_or_else(|| {
+                ImportError::Options(format!("{} is not a folder path", out.display()))
+            })?;
         std::fs::create_dir_all(&parent).map_err(io_err(&parent))?;
         let dir = parent.join(format!(".{name}.import-{}", std::process::id()));
         if dir.exists() {
@@ -1032,12 +1061,15 @@ fn import_bag(
             if !fp.topics.contains_key("/tf") && !fp.topics.contains_key("/tf_static") {
                 return Err(missing("/tf", "TF for the pose"));
             }
-            let chain = fp.tf.chain(parent, child).map_err(|detail| ImportError::NoTfChain {
-                bag: bag.path.clone(),
-                parent: parent.clone(),
-                child: child.clone(),
-                detail,
-            })?;
+            let chain = fp
+                .tf
+                .chain(parent, child)
+                .map_err(|detail| ImportError::NoTfChain {
+                    bag: bag.path.clone(),
+                    parent: parent.clone(),
+                    child: child.clone(),
+                    detail,
+                })?;
             Some(chain)
         }
     };
@@ -1123,7 +1155,7 @@ fn import_bag(
                 }
             }
         }
-        let scan = match mount_of(frame) {
+        let scan = match mount_of(frame.as_str()) {
             Some(m) => {
                 scans_moved_from.get_or_insert_with(|| frame.clone());
                 laser_height.get_or_insert(m.translation.z);
@@ -1161,33 +1193,34 @@ fn import_bag(
     let mut ordinal = 0u64;
     let mut batch: Vec<(usize, Vec<u8>)> = Vec::new();
     const BATCH: usize = 64;
-    let flush = |batch: &mut Vec<(usize, Vec<u8>)>, ok: &mut Vec<bool>| -> Result<(), ImportError> {
-        let results: Vec<Result<Option<usize>, ImportError>> = batch
-            .par_iter()
-            .map(|(i, data)| {
-                let s = &selected[*i];
-                match dataset_image(raw, data, opts.jpeg_quality) {
-                    Ok((bytes, ext)) => {
-                        let name = format!("{}.{ext}", super::format::format_stamp(s.stamp));
-                        super::format::write_file(&paths.images().join(name), &bytes)?;
-                        super::format::write_file(&paths.scan(s.stamp), &s.scan.to_binary())?;
-                        Ok(Some(*i))
+    let flush =
+        |batch: &mut Vec<(usize, Vec<u8>)>, ok: &mut Vec<bool>| -> Result<(), ImportError> {
+            let results: Vec<Result<Option<usize>, ImportError>> = batch
+                .par_iter()
+                .map(|(i, data)| {
+                    let s = &selected[*i];
+                    match dataset_image(raw, data, opts.jpeg_quality) {
+                        Ok((bytes, ext)) => {
+                            let name = format!("{}.{ext}", super::format::format_stamp(s.stamp));
+                            super::format::write_file(&paths.images().join(name), &bytes)?;
+                            super::format::write_file(&paths.scan(s.stamp), &s.scan.to_binary())?;
+                            Ok(Some(*i))
+                        }
+                        Err(e) => {
+                            tracing::debug!(stamp = s.stamp, error = %e, "undecodable image");
+                            Ok(None)
+                        }
                     }
-                    Err(e) => {
-                        tracing::debug!(stamp = s.stamp, error = %e, "undecodable image");
-                        Ok(None)
-                    }
+                })
+                .collect();
+            for r in results {
+                if let Some(i) = r? {
+                    ok[i] = true;
                 }
-            })
-            .collect();
-        for r in results {
-            if let Some(i) = r? {
-                ok[i] = true;
             }
-        }
-        batch.clear();
-        Ok(())
-    };
+            batch.clear();
+            Ok(())
+        };
     if remaining > 0 {
         for_each_message(bag, progress, |_, m| {
             if m.channel.topic != opts.image_topic {
@@ -1252,13 +1285,20 @@ mod tests {
     use super::*;
 
     fn iso(x: f64, yaw: f64) -> Isometry3<f64> {
-        Isometry3::new(nalgebra::Vector3::new(x, 0.0, 0.0), nalgebra::Vector3::new(0.0, 0.0, yaw))
+        Isometry3::new(
+            nalgebra::Vector3::new(x, 0.0, 0.0),
+            nalgebra::Vector3::new(0.0, 0.0, yaw),
+        )
     }
 
     #[test]
     fn series_interpolates_within_the_gap_only() {
         let mut s = Series {
-            items: vec![(100, iso(1.0, 0.0)), (0, iso(0.0, 0.0)), (300, iso(3.0, 1.0))],
+            items: vec![
+                (100, iso(1.0, 0.0)),
+                (0, iso(0.0, 0.0)),
+                (300, iso(3.0, 1.0)),
+            ],
         };
         s.sort();
         assert_eq!(s.at(0, 10).unwrap().translation.x, 0.0);

@@ -18,7 +18,9 @@ pub use self::format::{
     parse_stamp, CameraInfo, LidarInfo, PoseRow, SequencePaths, SiteMeta, Splits,
 };
 pub use self::loader::{color_jitter, Batch, ColorJitter, EpochIter, Loader, LoaderConfig};
-pub use self::mcap::{import as import_mcap, ImportError, ImportOptions, ImportSummary, PoseSource};
+pub use self::mcap::{
+    import as import_mcap, ImportError, ImportOptions, ImportSummary, PoseSource,
+};
 
 use std::path::PathBuf;
 

@@ -127,7 +127,10 @@ mod tests {
 
     #[test]
     fn trigger_request_is_one_byte() {
-        assert_eq!(encode(&TriggerRequest::default()).unwrap(), vec![0, 1, 0, 0, 0]);
+        assert_eq!(
+            encode(&TriggerRequest::default()).unwrap(),
+            vec![0, 1, 0, 0, 0]
+        );
         let r = TriggerResponse {
             success: true,
             message: "ok".into(),

@@ -156,7 +156,8 @@ pub fn scan_to_frame(s: &sensor::LaserScan, base_t_laser: &Isometry3<f64>) -> se
         let range = (p.x * p.x + p.y * p.y).sqrt();
         // The beam index of the direction, taking the angle's turn nearest
         // the scan's centre; a full-turn scan wraps around.
-        let rel = crate::sensor::wrap_angle(p.y.atan2(p.x) - centre) + (centre - s.angle_min as f64);
+        let rel =
+            crate::sensor::wrap_angle(p.y.atan2(p.x) - centre) + (centre - s.angle_min as f64);
         let mut k = (rel / inc).round();
         if full {
             k = k.rem_euclid((2.0 * std::f64::consts::PI / inc.abs()).round());
@@ -218,7 +219,9 @@ pub fn image_to_rgb(m: &msg::Image) -> Result<RgbImage, ImageMsgError> {
         let r = &m.data[y * m.step as usize..y * m.step as usize + row];
         match m.encoding.as_str() {
             "rgb8" => px.extend_from_slice(r),
-            "bgr8" => r.chunks_exact(3).for_each(|c| px.extend_from_slice(&[c[2], c[1], c[0]])),
+            "bgr8" => r
+                .chunks_exact(3)
+                .for_each(|c| px.extend_from_slice(&[c[2], c[1], c[0]])),
             _ => r.iter().for_each(|&v| px.extend_from_slice(&[v, v, v])),
         }
     }
@@ -254,7 +257,10 @@ mod tests {
 
     #[test]
     fn offset_mount_moves_points_into_the_robot_frame() {
-        let s = scan();
+        let mut s = scan();
+        s.ranges = (0..360)
+            .map(|i| 2.0 + 0.3 * (i as f32).to_radians().sin())
+            .collect();
         let t = Isometry3::translation(0.3, 0.0, 0.2);
         let o = scan_to_frame(&s, &t);
         // A return straight ahead of the laser lies 0.3 m further ahead of the robot.
@@ -266,7 +272,11 @@ mod tests {
             let a = ly.atan2(lx);
             let i = ((a - s.angle_min as f64) / s.angle_increment as f64).round() as usize % 360;
             let r = (lx * lx + ly * ly).sqrt();
-            assert!((r - s.ranges[i] as f64).abs() < 0.1, "{r} vs {}", s.ranges[i]);
+            assert!(
+                (r - s.ranges[i] as f64).abs() < 0.02,
+                "{r} vs {}",
+                s.ranges[i]
+            );
         }
         assert!(o.valid_count() > 300);
     }
@@ -280,7 +290,10 @@ mod tests {
         let o = scan_to_frame(&s, &flip);
         let p = o.points();
         assert_eq!(p.len(), 1);
-        assert!(p[0][0].abs() < 0.05 && (p[0][1] + 3.0).abs() < 0.05, "{p:?}");
+        assert!(
+            p[0][0].abs() < 0.05 && (p[0][1] + 3.0).abs() < 0.05,
+            "{p:?}"
+        );
     }
 
     #[test]
@@ -301,16 +314,25 @@ mod tests {
             data: vec![9, 7],
             ..m.clone()
         };
-        assert_eq!(image_to_rgb(&mono).unwrap().into_raw(), vec![9, 9, 9, 7, 7, 7]);
+        assert_eq!(
+            image_to_rgb(&mono).unwrap().into_raw(),
+            vec![9, 9, 9, 7, 7, 7]
+        );
         let bad = msg::Image {
             encoding: "yuv422".into(),
             ..m.clone()
         };
-        assert!(matches!(image_to_rgb(&bad), Err(ImageMsgError::Encoding(_))));
+        assert!(matches!(
+            image_to_rgb(&bad),
+            Err(ImageMsgError::Encoding(_))
+        ));
         let short = msg::Image {
             data: vec![1, 2, 3],
             ..m
         };
-        assert!(matches!(image_to_rgb(&short), Err(ImageMsgError::Data { .. })));
+        assert!(matches!(
+            image_to_rgb(&short),
+            Err(ImageMsgError::Data { .. })
+        ));
     }
 }

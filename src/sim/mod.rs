@@ -25,8 +25,8 @@ pub mod world;
 
 pub use self::camera::{Camera, CameraNoise, CameraSpec};
 pub use self::generate::{
-    encode_jpeg, generate, generate_planned, generate_planned_with_bags, plan, site_meta, GenerateOptions, GenerateSummary,
-    PlannedSample, PlannedSequence,
+    encode_jpeg, generate, generate_planned, generate_planned_with_bags, plan, site_meta,
+    GenerateOptions, GenerateSummary, PlannedSample, PlannedSequence,
 };
 pub use self::lidar::{LidarNoise, LidarSpec};
 pub use self::motion::Trajectory;
