@@ -14,11 +14,11 @@
 
 use super::format::{write_poses, PoseRow, SequencePaths};
 use super::{LidarInfo, SiteMeta, Splits};
+use crate::ros::cdr::{self, CdrError};
 use crate::ros::convert::{
     image_to_rgb, iso_from_pose, iso_from_transform, scan_from_ros, scan_to_frame,
 };
 use crate::ros::msg::{self, HeaderOnly, RosMessage};
-use crate::ros::{cdr, CdrError};
 use crate::sensor::{decode_image, ImageLimits, LaserScan};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use rayon::prelude::*;

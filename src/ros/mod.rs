@@ -3,6 +3,8 @@
 //! the CDR wire format ([`cdr`]), conversions to and from the crate's own
 //! sensor types ([`convert`]) and an MCAP bag writer ([`bag`]).
 //!
+//! Each submodule is a namespace (nothing is re-exported here).
+//!
 //! Frames follow REP 103/105: `map` (the site's map frame), `odom`,
 //! `base_link` (the robot frame of docs/DATASET.md: x forward, y left) and
 //! the sensors' frames below it.
@@ -11,6 +13,3 @@ pub mod bag;
 pub mod cdr;
 pub mod convert;
 pub mod msg;
-
-pub use self::cdr::{decode, encode, CdrError};
-pub use self::msg::RosMessage;

@@ -12,14 +12,14 @@
 
 pub mod bag;
 mod builtin;
-pub mod camera;
+mod camera;
 mod generate;
-pub mod lidar;
-pub mod motion;
+mod lidar;
+mod motion;
 pub mod nav;
-pub mod people;
+mod people;
 pub mod preview;
-pub mod site;
+mod site;
 pub mod texture;
 pub mod world;
 

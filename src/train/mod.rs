@@ -11,7 +11,8 @@ pub mod log;
 pub mod metrics;
 pub mod optim;
 pub mod plots;
-pub mod trainer;
+mod tensorfile;
+mod trainer;
 
 pub use trainer::{
     evaluate_samples, evaluate_split, pose_stats, prepare_sample, train, train_until, TrainConfig,
