@@ -210,6 +210,21 @@ fn the_lower_layers_stay_lower() {
         &["crate::serve", "crate::train", "crate::client", "zenoh"],
     );
     forbid(
+        "ros (ROS 2 messages, CDR, bags) sits on sensor only, shared by data, sim and transport",
+        "ros",
+        &[],
+        &[
+            "crate::model",
+            "crate::serve",
+            "crate::data",
+            "crate::sim",
+            "crate::train",
+            "crate::client",
+            "crate::registry",
+            "zenoh",
+        ],
+    );
+    forbid(
         "data knows no training, serving or transport",
         "data",
         &[],

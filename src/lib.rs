@@ -26,7 +26,10 @@
 //! - data and training: [`sim`], [`data::Dataset`] / [`data::Loader`] /
 //!   [`data::read_sample`], [`train`] (with the namespaces
 //!   [`train::metrics`], [`train::optim`], [`train::checkpoint`],
-//!   [`train::log`], [`train::plots`]); measurements: [`sensor`].
+//!   [`train::log`], [`train::plots`]); measurements: [`sensor`];
+//! - ROS 2: [`ros`] (namespaces [`ros::msg`] message types, [`ros::cdr`]
+//!   wire format, [`ros::convert`] to the crate's types, [`ros::bag`] MCAP
+//!   writer), used by [`data::mcap`] (bag import) and [`sim::bag`].
 //!
 //! Every item has one path: a module's building blocks are private and
 //! their public items re-exported once at the module (`model::Predictor`,
@@ -41,6 +44,7 @@ pub mod fsutil;
 pub mod model;
 pub mod proto;
 pub mod registry;
+pub mod ros;
 pub mod sensor;
 pub mod serve;
 pub mod sim;

@@ -8,6 +8,7 @@ mod check;
 mod dataset;
 pub mod format;
 mod loader;
+pub mod mcap;
 
 pub use self::check::{check, CheckOptions, CheckReport, Counts, SequenceReport};
 pub use self::dataset::{
