@@ -1,12 +1,13 @@
 //! One benchmark per layer kind of the eval-mode CPU path, at the shapes
 //! FusionLoc runs (ResNet-34, 256x256 images, d_I = d_P = 256, N_h = 2):
 //!
-//! * `conv/<shape>/{packed,candle,conv2d_bn}`: every distinct backbone conv
-//!   at batch 1 (and the last stage's 3x3 at batch 8) through the packed
-//!   AVX-512 engine, the candle-matmul engine, and candle's own conv2d plus
-//!   batch norm (the training path). Throughput is in FLOP (2 per MAC), so
-//!   criterion's `elem/s` reads as FLOP/s.
-//! * `backbone/{packed,candle}/{1,8}`: the whole fused ResNet-34.
+//! * `conv/<shape>/{packed,amx_bf16,candle,conv2d_bn}`: every distinct
+//!   backbone conv at batch 1 (and the last stage's 3x3 at batch 8) through
+//!   the packed AVX-512 fp32 engine, the AMX bf16 engine (where the CPU has
+//!   AMX), the candle-matmul engine, and candle's own conv2d plus batch norm
+//!   (the training path). Throughput is in FLOP (2 per MAC), so criterion's
+//!   `elem/s` reads as FLOP/s.
+//! * `backbone/{packed,amx_bf16,candle}/{1,8}`: the whole fused ResNet-34.
 //! * `pool/max_3x3s2`, `fusion/block`, `heads/pose`: the rest of the network.
 //!
 //! Run: `cargo bench --bench layers` (`FUSIONLOC_BENCH_SECS` sets the
@@ -16,7 +17,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Module, VarBuilder, VarMap};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use fusionloc::model::backbone::{conv_layers, ConvLayerShape, ResNet};
-use fusionloc::model::fast::{gemm, ConvEngine, FusedConv, Nhwc};
+use fusionloc::model::fast::{amx, gemm, ConvEngine, FusedConv, Nhwc};
 use fusionloc::model::fusion::FusionBlock;
 use fusionloc::model::heads::PoseHeads;
 use fusionloc::model::layers::BatchNorm;
@@ -33,16 +34,21 @@ fn secs() -> Duration {
 }
 
 fn engines() -> Vec<ConvEngine> {
+    let mut e = Vec::new();
     if gemm::available() {
-        vec![ConvEngine::Packed, ConvEngine::Candle]
-    } else {
-        vec![ConvEngine::Candle]
+        e.push(ConvEngine::Packed);
     }
+    if amx::available() {
+        e.push(ConvEngine::Amx);
+    }
+    e.push(ConvEngine::Candle);
+    e
 }
 
 fn engine_name(e: ConvEngine) -> &'static str {
     match e {
         ConvEngine::Packed => "packed",
+        ConvEngine::Amx => "amx_bf16",
         ConvEngine::Candle => "candle",
     }
 }
@@ -99,7 +105,7 @@ fn convs(c: &mut Criterion) {
         for e in engines() {
             let f = FusedConv::with_engine(&conv, &bn, e).expect("fuse");
             match e {
-                ConvEngine::Packed => {
+                ConvEngine::Packed | ConvEngine::Amx => {
                     let xa = Nhwc::from_nhwc(&x_nhwc).expect("nhwc");
                     g.bench_function(BenchmarkId::new(&id, engine_name(e)), |bn| {
                         bn.iter(|| f.forward_nhwc(&xa, None, true).expect("conv"))

@@ -179,6 +179,43 @@ fn batch_equals_single_calls_and_is_deterministic() {
     }
 }
 
+/// Issue 17: a bf16 predictor (where the CPU has AMX) answers batches
+/// exactly like single calls, and close to the fp32 predictor of the same
+/// weights; where AMX is missing, asking for bf16 serves fp32.
+#[test]
+fn bf16_predictor_batches_like_single_calls_and_stays_near_fp32() {
+    use fusionloc::model::fast::{amx, Precision};
+    let mut cfg = ModelConfig::tiny(Variant::FusionLoc, 64, N);
+    cfg.backbone = fusionloc::model::Backbone::Resnet18;
+    let (fp32, _) = predictor_for(&cfg, 5);
+    let (p, _) = predictor_for(&cfg, 5);
+    let p = p.with_precision(Precision::Bf16).unwrap();
+    let bf16_here = amx::available() && std::env::var("FUSIONLOC_NO_AMX").is_err();
+    let want = if bf16_here {
+        Precision::Bf16
+    } else {
+        Precision::Fp32
+    };
+    assert_eq!(p.precision(), want);
+    assert_eq!(fp32.precision(), Precision::Fp32);
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let batch: Vec<PreparedSample> = (0..5).map(|_| sample(&mut rng, &cfg)).collect();
+    let together = p.predict(&batch).unwrap();
+    let reference = fp32.predict(&batch).unwrap();
+    for (i, s) in batch.iter().enumerate() {
+        assert_eq!(
+            together[i],
+            p.predict(std::slice::from_ref(s)).unwrap()[0],
+            "sample {i}"
+        );
+        let (a, b) = (&together[i], &reference[i]);
+        // untrained weights and pose stats (0, 1): positions are O(1)
+        let d = (a.x - b.x).hypot(a.y - b.y);
+        let dq = fusionloc::sensor::angle_diff(a.theta, b.theta).abs();
+        assert!(d < 0.05 && dq < 0.05, "sample {i}: {a:?} vs fp32 {b:?}");
+    }
+}
+
 #[test]
 fn predict_denormalises_and_rejects_bad_inputs() {
     let mut cfg = ModelConfig::tiny(Variant::FusionLoc, S, N);

@@ -36,6 +36,43 @@ pub struct EvalArgs {
     /// cpu | cuda:N
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Backbone precision on the CPU: fp32 | bf16 (AMX; else fp32 with a warning).
+    #[arg(long, default_value = "fp32")]
+    pub precision: fusionloc::model::fast::Precision,
+    /// Also evaluate at fp32 and report how far this precision's poses are
+    /// from the fp32 ones (max and 99th percentile over the split).
+    #[arg(long)]
+    pub compare_fp32: bool,
+}
+
+/// Max and 99th percentile (nearest rank) of `v`; `v` is not empty.
+fn max_p99(v: &mut [f64]) -> (f64, f64) {
+    v.sort_by(f64::total_cmp);
+    let i = ((0.99 * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
+    (v[v.len() - 1], v[i])
+}
+
+/// Per-sample deviation of `errors` from `base` (the same samples, in
+/// order): position in centimetres, heading in degrees.
+fn deviation(errors: &[SampleError], base: &[SampleError]) -> serde_json::Value {
+    let mut dp: Vec<f64> = Vec::with_capacity(errors.len());
+    let mut dq: Vec<f64> = Vec::with_capacity(errors.len());
+    for (a, b) in errors.iter().zip(base) {
+        let (p, q) = (&a.predicted, &b.predicted);
+        dp.push(((p.x - q.x).powi(2) + (p.y - q.y).powi(2)).sqrt() * 100.0);
+        dq.push(
+            fusionloc::sensor::angle_diff(p.theta, q.theta)
+                .abs()
+                .to_degrees(),
+        );
+    }
+    let (pmax, p99) = max_p99(&mut dp);
+    let (qmax, q99) = max_p99(&mut dq);
+    serde_json::json!({
+        "samples": errors.len(),
+        "position_cm_max": pmax, "position_cm_p99": p99,
+        "heading_deg_max": qmax, "heading_deg_p99": q99,
+    })
 }
 
 fn file_stem(s: &str) -> String {
@@ -53,6 +90,7 @@ fn file_stem(s: &str) -> String {
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     let device = super::train::parse_device(&a.device)?;
     let predictor = Predictor::load(&a.model, &device)
+        .and_then(|p| p.with_precision(a.precision))
         .with_context(|| format!("loading model {}", a.model.display()))?;
     let dataset =
         Dataset::open(&a.data).with_context(|| format!("opening dataset {}", a.data.display()))?;
@@ -64,15 +102,26 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     }
     let errors = evaluate_split(&predictor, &dataset, &a.split, a.batch)?;
     let report = EvalReport::from_samples(&errors)?;
-    let json = serde_json::json!({
+    let mut json = serde_json::json!({
         "model": a.model.display().to_string(),
         "data": a.data.display().to_string(),
         "split": a.split,
         "variant": cfg.variant,
         "norm": cfg.norm,
         "site_id": cfg.site_id,
+        "precision": predictor.precision(),
         "report": report,
     });
+    let mut fp32_table = None;
+    if a.compare_fp32 {
+        let base = Predictor::load(&a.model, &device)
+            .with_context(|| format!("loading model {}", a.model.display()))?;
+        let base_errors = evaluate_split(&base, &dataset, &a.split, a.batch)?;
+        let base_report = EvalReport::from_samples(&base_errors)?;
+        json["vs_fp32"] = deviation(&errors, &base_errors);
+        fp32_table = Some(base_report.table());
+        json["fp32_report"] = serde_json::to_value(&base_report)?;
+    }
     if let Some(p) = &a.json_out {
         std::fs::write(p, serde_json::to_string_pretty(&json)?)
             .with_context(|| format!("writing {}", p.display()))?;
@@ -92,7 +141,22 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
             dataset.meta.name,
             a.split
         );
+        println!("precision {}", predictor.precision());
         print!("{}", report.table());
+        if let Some(t) = &fp32_table {
+            println!("\nprecision fp32");
+            print!("{t}");
+            let d = &json["vs_fp32"];
+            println!(
+                "\n{} vs fp32 over {} samples: position max {:.4} cm, p99 {:.4} cm; heading max {:.4} deg, p99 {:.4} deg",
+                predictor.precision(),
+                d["samples"],
+                d["position_cm_max"].as_f64().unwrap_or(f64::NAN),
+                d["position_cm_p99"].as_f64().unwrap_or(f64::NAN),
+                d["heading_deg_max"].as_f64().unwrap_or(f64::NAN),
+                d["heading_deg_p99"].as_f64().unwrap_or(f64::NAN),
+            );
+        }
     }
     if let Some(dir) = &a.plots {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;

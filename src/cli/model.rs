@@ -73,6 +73,9 @@ pub struct BenchArgs {
     /// Run on CUDA device 0 (needs the `cuda` feature).
     #[arg(long)]
     pub cuda: bool,
+    /// Backbone precision on the CPU: fp32 | bf16 (AMX; else fp32 with a warning).
+    #[arg(long, default_value = "fp32")]
+    pub precision: fusionloc::model::fast::Precision,
 }
 
 pub fn device(cuda: bool) -> anyhow::Result<Device> {
@@ -208,11 +211,12 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
         bail!("--batch sizes and --iters must be positive");
     }
     let dev = device(a.cuda)?;
-    let p = Predictor::load(&a.model, &dev)?;
+    let p = Predictor::load(&a.model, &dev)?.with_precision(a.precision)?;
     let cfg = p.config().clone();
     let engine = match p.net().conv_engine() {
-        Some(ConvEngine::Packed) => "packed AVX-512 GEMM",
-        Some(ConvEngine::Candle) => "im2col + candle matmul",
+        Some(ConvEngine::Packed) => "packed AVX-512 GEMM, fp32",
+        Some(ConvEngine::Candle) => "im2col + candle matmul, fp32",
+        Some(ConvEngine::Amx) => "AMX tiles, bf16 (fp32 sums)",
         None if cfg.uses_image() => "candle conv2d",
         None => "none (no image branch)",
     };

@@ -21,11 +21,15 @@ pub struct PredictArgs {
     /// Run on CUDA device 0 (needs the `cuda` feature).
     #[arg(long)]
     pub cuda: bool,
+    /// Backbone precision on the CPU: fp32 | bf16 (AMX; else fp32 with a warning).
+    #[arg(long, default_value = "fp32")]
+    pub precision: fusionloc::model::fast::Precision,
 }
 
 pub fn run(a: PredictArgs) -> anyhow::Result<()> {
     let dev = super::model::device(a.cuda)?;
     let p = Predictor::load(&a.model, &dev)
+        .and_then(|p| p.with_precision(a.precision))
         .with_context(|| format!("loading {}", a.model.display()))?;
     let cfg = p.config();
     let pp = &cfg.preprocess;

@@ -72,6 +72,10 @@ pub struct ServeArgs {
     /// One request per forward pass (same as --max-batch 1 --max-queue-delay-ms 0).
     #[arg(long)]
     pub no_batching: bool,
+    /// Backbone precision of sites without their own `precision` (overrides
+    /// the config's top-level one): fp32 | bf16 (AMX; else fp32).
+    #[arg(long)]
+    pub precision: Option<fusionloc::model::fast::Precision>,
     /// Seconds between per-site stats log lines (0: never).
     #[arg(long, default_value_t = 30)]
     pub stats_interval: u64,
@@ -117,6 +121,9 @@ fn config_from(a: &ServeArgs) -> anyhow::Result<ServeConfig> {
     if let Some(id) = &a.server_id {
         cfg.server_id = Some(id.clone());
     }
+    if let Some(p) = a.precision {
+        cfg.precision = p;
+    }
     let b = &mut cfg.batching;
     if let Some(v) = a.max_batch {
         b.max_batch_size = v;
@@ -149,7 +156,10 @@ fn config_from(a: &ServeArgs) -> anyhow::Result<ServeConfig> {
 pub fn run(a: ServeArgs) -> anyhow::Result<()> {
     let cfg = config_from(&a)?;
     let device = super::model::device(a.cuda)?;
-    let loader = PredictorLoader { device };
+    let loader = PredictorLoader {
+        device,
+        precision: cfg.precision_policy(),
+    };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_name("serve-io")

@@ -6,7 +6,7 @@
 use super::attention::SelfAttention;
 use super::backbone::{backbone_macs, ResNet};
 use super::config::{ModelConfig, Variant};
-use super::fast::FusedResNet;
+use super::fast::{FusedResNet, Precision};
 use super::fusion::FusionBlock;
 use super::heads::{Branch, PoseHeads};
 use super::layers::{dropout, linear};
@@ -56,7 +56,12 @@ impl ImageBranch {
             (_, Some(b), _) => b.forward(images, train)?,
             _ => candle_core::bail!("this network was frozen for inference and cannot train"),
         };
-        let x = self.fc.forward(&g)?.relu()?;
+        self.head(&g, train)
+    }
+
+    /// What follows the backbone: pooled `(B, C)` -> `(B, d_img)`.
+    fn head(&self, g: &Tensor, train: bool) -> Result<Tensor> {
+        let x = self.fc.forward(g)?.relu()?;
         &x + self.attention.forward(&x, train)?
     }
 }
@@ -131,6 +136,67 @@ impl PoseNet {
         Ok(())
     }
 
+    /// Switches the frozen CPU backbone to an already resolved precision
+    /// ([`Precision::resolve`]); see [`FusedResNet::into_precision`]. No-op
+    /// without a frozen backbone (other devices, scan-only variants).
+    pub fn set_backbone_precision(&mut self, p: Precision) -> Result<()> {
+        if let Some(b) = self.image.as_mut() {
+            if let Some(f) = b.fused.take() {
+                b.fused = Some(f.into_precision(p)?);
+            }
+        }
+        Ok(())
+    }
+
+    /// Eval-mode forward, one [`PoseOutput`] (`(1, 2)` each) per sample:
+    /// a frozen NHWC backbone (packed fp32 or AMX bf16) runs the whole batch
+    /// in one pass, as its convs sum every output row in the same order
+    /// wherever the row lies (so this equals per-sample passes bit for bit);
+    /// everything after it runs one sample at a time, because candle's
+    /// matmuls round differently with the row count.
+    pub fn forward_eval_rows(
+        &self,
+        images: Option<&Tensor>,
+        points: Option<&Tensor>,
+    ) -> Result<Vec<PoseOutput>> {
+        let n = match (images, points) {
+            (Some(x), _) => x.dim(0)?,
+            (None, Some(p)) => p.dim(0)?,
+            (None, None) => candle_core::bail!("no input"),
+        };
+        let pooled = match (&self.image, images) {
+            (Some(b), Some(x)) => match &b.fused {
+                Some(f) if f.engine().is_nhwc() => {
+                    let s = self.cfg.preprocess.image_size;
+                    let (_, c, h, w) = x.dims4()?;
+                    if (c, h, w) != (3, s, s) {
+                        candle_core::bail!("images must be (B, 3, {s}, {s}), got {:?}", x.dims());
+                    }
+                    Some(f.forward(x)?)
+                }
+                _ => None,
+            },
+            _ => None,
+        };
+        (0..n)
+            .map(|i| {
+                let fi = match (&self.image, images, &pooled) {
+                    (Some(b), Some(_), Some(g)) => Some(b.head(&g.narrow(0, i, 1)?, false)?),
+                    (Some(b), Some(x), None) => {
+                        Some(self.image_features_of(b, &x.narrow(0, i, 1)?, false)?)
+                    }
+                    (Some(_), None, _) => {
+                        candle_core::bail!("variant {} needs images", self.cfg.variant)
+                    }
+                    (None, _, _) => None,
+                };
+                let pts = points.map(|p| p.narrow(0, i, 1)).transpose()?;
+                let f = self.features_with(fi, pts.as_ref(), false)?;
+                self.heads_of(&f)
+            })
+            .collect()
+    }
+
     /// The CPU conv engine of the frozen image backbone, if there is one.
     pub fn conv_engine(&self) -> Option<super::fast::ConvEngine> {
         self.image
@@ -203,6 +269,16 @@ impl PoseNet {
             (Some(_), None) => candle_core::bail!("variant {} needs images", self.cfg.variant),
             (None, _) => None,
         };
+        self.features_with(fi, points, train)
+    }
+
+    /// [`PoseNet::features`] from the image branch's output.
+    fn features_with(
+        &self,
+        fi: Option<Tensor>,
+        points: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
         let fp = match (&self.scan, points) {
             (Some(b), Some(p)) => Some(self.scan_features_of(b, p, train)?),
             (Some(_), None) => candle_core::bail!("variant {} needs scan points", self.cfg.variant),

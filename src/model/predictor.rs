@@ -2,6 +2,7 @@
 
 use super::config::ModelConfig;
 use super::error::ModelError;
+use super::fast::Precision;
 use super::io::load_model_bytes;
 use super::net::PoseNet;
 use super::preprocess::PreparedSample;
@@ -85,6 +86,26 @@ impl Predictor {
         })
     }
 
+    /// This predictor with its CPU backbone at `requested` precision, as
+    /// far as the machine allows ([`Precision::resolve`]: bf16 needs AMX,
+    /// else fp32 with a warning logged once). No-op on other devices or
+    /// without an image branch; see [`Predictor::precision`] for the result.
+    /// Call it on a freshly loaded (fp32) predictor: going back from bf16
+    /// is an error.
+    pub fn with_precision(mut self, requested: Precision) -> Result<Self, ModelError> {
+        if self.device.is_cpu() && self.net.conv_engine().is_some() {
+            self.net.set_backbone_precision(requested.resolve())?;
+        }
+        Ok(self)
+    }
+
+    /// The precision the backbone's convolutions run at.
+    pub fn precision(&self) -> Precision {
+        self.net
+            .conv_engine()
+            .map_or(Precision::Fp32, |e| e.precision())
+    }
+
     pub fn config(&self) -> &ModelConfig {
         &self.cfg
     }
@@ -163,15 +184,16 @@ impl Predictor {
             Vec::with_capacity(batch.len()),
         );
         if self.device.is_cpu() {
-            // One sample at a time: every GEMM has the same shape whatever the
-            // batch size, so a batch is bit-identical to single calls (with
-            // batched GEMMs the rounding depends on the row count and the
-            // FusionLoc blocks amplify it to ~1e-5). On 2 cores this is also
-            // no slower than batching.
-            for i in 0..batch.len() {
-                let img = images.as_ref().map(|t| t.narrow(0, i, 1)).transpose()?;
-                let pts = points.as_ref().map(|t| t.narrow(0, i, 1)).transpose()?;
-                let out = self.net.forward(img.as_ref(), pts.as_ref(), false)?;
+            // The packed backbones run the batch in one pass (their sums do
+            // not depend on the row's place), the rest one sample at a time:
+            // every candle GEMM has the same shape whatever the batch size,
+            // so a batch is bit-identical to single calls (with batched
+            // GEMMs the rounding depends on the row count and the FusionLoc
+            // blocks amplify it to ~1e-5).
+            for out in self
+                .net
+                .forward_eval_rows(images.as_ref(), points.as_ref())?
+            {
                 p.extend(out.position.to_dtype(DType::F32)?.to_vec2::<f32>()?);
                 q.extend(out.orientation.to_dtype(DType::F32)?.to_vec2::<f32>()?);
             }

@@ -1,5 +1,7 @@
 //! `fusionloc.toml`: the service's configuration (every field has a default).
 
+pub use super::predictor::PrecisionPolicy;
+pub use crate::model::fast::Precision;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -130,6 +132,8 @@ impl Default for ZenohSettings {
 pub struct SiteSettings {
     /// Overrides `[batching]` for this site.
     pub batching: Option<BatchConfig>,
+    /// Overrides the top-level `precision` for this site's models.
+    pub precision: Option<Precision>,
 }
 
 /// The operator REST admin API (docs/API.md).
@@ -169,6 +173,10 @@ pub struct ServeConfig {
     pub limits: Limits,
     /// Default batching of every site.
     pub batching: BatchConfig,
+    /// Default arithmetic of every site's image backbone on the CPU:
+    /// `"fp32"` (default) or `"bf16"` (AMX; where the CPU or OS lacks it the
+    /// server logs once and serves fp32).
+    pub precision: Precision,
     /// Sites served even before they have a model (NO_ACTIVE_MODEL until
     /// then), with optional per-site settings. Sites found in the registry are
     /// served too.
@@ -185,6 +193,7 @@ impl Default for ServeConfig {
             zenoh: ZenohSettings::default(),
             limits: Limits::default(),
             batching: BatchConfig::default(),
+            precision: Precision::Fp32,
             sites: BTreeMap::new(),
             admin: AdminSettings::default(),
         }
@@ -256,6 +265,18 @@ impl ServeConfig {
         Ok(())
     }
 
+    /// The precision asked for each site (see [`PrecisionPolicy`]).
+    pub fn precision_policy(&self) -> PrecisionPolicy {
+        PrecisionPolicy {
+            default: self.precision,
+            sites: self
+                .sites
+                .iter()
+                .filter_map(|(s, v)| v.precision.map(|p| (s.clone(), p)))
+                .collect(),
+        }
+    }
+
     /// The batching of `site`: its own section, else the default.
     pub fn batching_for(&self, site: &str) -> BatchConfig {
         self.sites
@@ -299,6 +320,26 @@ mod tests {
         let mut bad = cfg;
         bad.sites.insert("a/b".into(), SiteSettings::default());
         assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn precision_is_fp32_unless_set_and_per_site() {
+        let cfg: ServeConfig = toml::from_str("").unwrap();
+        assert_eq!(cfg.precision_policy().for_site("x"), Precision::Fp32);
+        let cfg: ServeConfig = toml::from_str(
+            r#"
+            precision = "bf16"
+            [sites.cafe]
+            precision = "fp32"
+            [sites.deli]
+            "#,
+        )
+        .unwrap();
+        let p = cfg.precision_policy();
+        assert_eq!(p.for_site("cafe"), Precision::Fp32);
+        assert_eq!(p.for_site("deli"), Precision::Bf16);
+        assert_eq!(p.for_site("unlisted"), Precision::Bf16);
+        assert!(toml::from_str::<ServeConfig>(r#"precision = "fp16""#).is_err());
     }
 
     #[test]

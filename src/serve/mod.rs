@@ -23,7 +23,7 @@ pub mod store;
 pub use backend::{ActiveModel, BackendError, ModelLoader, PoseBackend};
 pub use config::{BatchConfig, Limits, ServeConfig, ZenohSettings};
 pub use endpoint::{Server, ServerError, ServerOptions};
-pub use predictor::PredictorLoader;
+pub use predictor::{PrecisionPolicy, PredictorLoader};
 pub use service::{Reply, Service, ServiceError};
 pub use site::{ModelSlot, Site};
 pub use stats::{SiteStats, SiteStatsSnapshot};

@@ -175,6 +175,20 @@ impl PackedB {
         Self { data, k, n }
     }
 
+    /// The `(k, n)` row-major weights back.
+    pub fn unpack(&self) -> Vec<f32> {
+        let d = self.data.as_slice();
+        let mut w = vec![0f32; self.k * self.n];
+        for j in 0..self.panels() {
+            let cols = NR.min(self.n - j * NR);
+            for kk in 0..self.k {
+                w[kk * self.n + j * NR..][..cols]
+                    .copy_from_slice(&d[(j * self.k + kk) * NR..][..cols]);
+            }
+        }
+        w
+    }
+
     pub fn k(&self) -> usize {
         self.k
     }
@@ -249,6 +263,51 @@ impl ImageRows<'_> {
             (self.w + 2 * self.pad - self.k) / self.stride + 1,
         )
     }
+
+    /// Columns `k0..k0 + len` of row `m` as runs, in order: `f(offset from
+    /// k0, Some(index into x) or None for zero padding, run length)`.
+    pub fn runs(
+        &self,
+        m: usize,
+        k0: usize,
+        len: usize,
+        mut f: impl FnMut(usize, Option<usize>, usize),
+    ) {
+        let (ho, wo) = self.out_hw();
+        let (c, k) = (self.c, self.k);
+        let bi = m / (ho * wo);
+        let oy = (m / wo) % ho;
+        let ox = m % wo;
+        let iy0 = (oy * self.stride) as isize - self.pad as isize;
+        let ix0 = (ox * self.stride) as isize - self.pad as isize;
+        let end = k0 + len;
+        let mut kk = k0;
+        while kk < end {
+            let t = kk / c;
+            let c0 = kk % c;
+            let (kh, kw) = (t / k, t % k);
+            let iy = iy0 + kh as isize;
+            let ix = ix0 + kw as isize;
+            let len = if iy < 0 || iy >= self.h as isize {
+                // the rest of this kernel row is padding
+                let len = ((k - kw) * c - c0).min(end - kk);
+                f(kk - k0, None, len);
+                len
+            } else if ix < 0 || ix >= self.w as isize {
+                let len = (c - c0).min(end - kk);
+                f(kk - k0, None, len);
+                len
+            } else {
+                // kernel columns kw.. that stay inside the image are contiguous in NHWC
+                let kw_end = k.min((self.w as isize - ix0) as usize);
+                let len = ((kw_end - kw) * c - c0).min(end - kk);
+                let src = ((bi * self.h + iy as usize) * self.w + ix as usize) * c + c0;
+                f(kk - k0, Some(src), len);
+                len
+            };
+            kk += len;
+        }
+    }
 }
 
 impl RowSource for ImageRows<'_> {
@@ -262,41 +321,13 @@ impl RowSource for ImageRows<'_> {
     }
 
     fn gather(&self, m: usize, k0: usize, dst: &mut [f32]) {
-        let (ho, wo) = self.out_hw();
-        let (c, k) = (self.c, self.k);
-        let bi = m / (ho * wo);
-        let oy = (m / wo) % ho;
-        let ox = m % wo;
-        let iy0 = (oy * self.stride) as isize - self.pad as isize;
-        let ix0 = (ox * self.stride) as isize - self.pad as isize;
-        let end = k0 + dst.len();
-        let mut kk = k0;
-        while kk < end {
-            let t = kk / c;
-            let c0 = kk % c;
-            let (kh, kw) = (t / k, t % k);
-            let iy = iy0 + kh as isize;
-            let ix = ix0 + kw as isize;
-            let out = &mut dst[kk - k0..];
-            let len = if iy < 0 || iy >= self.h as isize {
-                // the rest of this kernel row is padding
-                let len = ((k - kw) * c - c0).min(end - kk);
-                out[..len].fill(0.0);
-                len
-            } else if ix < 0 || ix >= self.w as isize {
-                let len = (c - c0).min(end - kk);
-                out[..len].fill(0.0);
-                len
-            } else {
-                // kernel columns kw.. that stay inside the image are contiguous in NHWC
-                let kw_end = k.min((self.w as isize - ix0) as usize);
-                let len = ((kw_end - kw) * c - c0).min(end - kk);
-                let src = ((bi * self.h + iy as usize) * self.w + ix as usize) * c + c0;
-                out[..len].copy_from_slice(&self.x[src..src + len]);
-                len
-            };
-            kk += len;
-        }
+        self.runs(m, k0, dst.len(), |off, src, len| {
+            let out = &mut dst[off..off + len];
+            match src {
+                Some(s) => out.copy_from_slice(&self.x[s..s + len]),
+                None => out.fill(0.0),
+            }
+        });
     }
 }
 

@@ -8,12 +8,16 @@
 //! The result equals the reference path up to float summation order
 //! (checked in the tests). Training never uses this path.
 
+pub mod amx;
 pub mod gemm;
+pub mod precision;
 
 use super::layers::BatchNorm;
+use amx::PackedBf16;
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use candle_nn::Conv2d;
 use gemm::{AlignedBuf, Epilogue, ImageRows, PackedB, RowSource};
+pub use precision::Precision;
 use rayon::prelude::*;
 
 /// im2col of a contiguous NHWC `(B, H, W, C)` f32 tensor: rows
@@ -235,16 +239,42 @@ pub enum ConvEngine {
     Packed,
     /// One im2col pass and candle's matmul (the `gemm` crate); any CPU.
     Candle,
+    /// bf16 weights packed for the AMX tile unit, activations rounded to
+    /// bf16 as they are gathered, fp32 sums, the same fused epilogue
+    /// (`amx.rs`). x86-64 Linux with AMX-BF16 only.
+    Amx,
 }
 
 impl ConvEngine {
-    /// The fastest engine this CPU runs.
+    /// The fastest fp32 engine this CPU runs.
     pub fn best() -> Self {
         if gemm::available() {
             Self::Packed
         } else {
             Self::Candle
         }
+    }
+
+    /// The engine for an already resolved precision
+    /// ([`Precision::resolve`]).
+    pub fn for_precision(p: Precision) -> Self {
+        match p {
+            Precision::Fp32 => Self::best(),
+            Precision::Bf16 => Self::Amx,
+        }
+    }
+
+    /// The arithmetic this engine does.
+    pub fn precision(self) -> Precision {
+        match self {
+            Self::Packed | Self::Candle => Precision::Fp32,
+            Self::Amx => Precision::Bf16,
+        }
+    }
+
+    /// Whether it works on [`Nhwc`] buffers (`forward_nhwc`).
+    pub fn is_nhwc(self) -> bool {
+        matches!(self, Self::Packed | Self::Amx)
     }
 }
 
@@ -265,6 +295,11 @@ enum ConvWeights {
         out_major: bool,
         /// `(C_out,)`.
         b: Tensor,
+    },
+    Amx {
+        w: PackedBf16,
+        /// `(C_out,)`.
+        b: Vec<f32>,
     },
 }
 
@@ -336,6 +371,31 @@ impl Nhwc {
         Tensor::from_vec(out, (self.b, c), device)
     }
 
+    /// Stacks same-shaped `(b_i, h, w, c)` maps along the batch.
+    pub fn concat(parts: Vec<Self>) -> Result<Self> {
+        let mut it = parts.into_iter();
+        let Some(first) = it.next() else {
+            candle_core::bail!("concat of no feature maps");
+        };
+        let rest: Vec<Self> = it.collect();
+        if rest.is_empty() {
+            return Ok(first);
+        }
+        let (h, w, c) = (first.h, first.w, first.c);
+        if rest.iter().any(|p| (p.h, p.w, p.c) != (h, w, c)) {
+            candle_core::bail!("concat: feature maps differ in shape");
+        }
+        let b = first.b + rest.iter().map(|p| p.b).sum::<usize>();
+        let mut data = AlignedBuf::recycled(b * h * w * c);
+        let mut off = 0;
+        for p in std::iter::once(&first).chain(&rest) {
+            let v = p.data.as_slice();
+            data.as_mut_slice()[off..off + v.len()].copy_from_slice(v);
+            off += v.len();
+        }
+        Ok(Self { data, b, h, w, c })
+    }
+
     /// torch `MaxPool2d(3, 2, padding=1)`.
     pub fn max_pool_3x3_s2(&self) -> Self {
         let (ho, wo) = pool_hw(self.h, self.w);
@@ -354,6 +414,10 @@ impl Nhwc {
         }
     }
 }
+
+/// Feature maps of at most this many pixels per image go through the packed
+/// engines as one batch (see [`FusedResNet::forward`]).
+pub const BATCH_MAX_PIXELS: usize = 32 * 32;
 
 /// A conv with its batch norm folded in, on NHWC activations.
 #[derive(Debug, Clone)]
@@ -386,15 +450,9 @@ impl FusedConv {
             .reshape((cout, k * k * cin))?
             .broadcast_mul(&scale.reshape((cout, 1))?)?;
         let weights = match engine {
-            ConvEngine::Packed => {
-                if !gemm::available() {
-                    candle_core::bail!("the packed conv engine needs AVX-512F");
-                }
+            ConvEngine::Packed | ConvEngine::Amx => {
                 let kn = w.t()?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-                ConvWeights::Packed {
-                    w: PackedB::new(&kn, k * k * cin, cout),
-                    b: shift.to_vec1::<f32>()?,
-                }
+                Self::pack(engine, &kn, k * k * cin, cout, shift.to_vec1::<f32>()?)?
             }
             ConvEngine::Candle => {
                 let out_major = cout >= 512;
@@ -421,17 +479,71 @@ impl FusedConv {
         })
     }
 
+    /// Packed weights of an NHWC engine from the folded `(k, n)` row-major
+    /// weight and the bias.
+    fn pack(
+        engine: ConvEngine,
+        kn: &[f32],
+        k: usize,
+        n: usize,
+        b: Vec<f32>,
+    ) -> Result<ConvWeights> {
+        Ok(match engine {
+            ConvEngine::Packed => {
+                if !gemm::available() {
+                    candle_core::bail!("the packed conv engine needs AVX-512F");
+                }
+                ConvWeights::Packed {
+                    w: PackedB::new(kn, k, n),
+                    b,
+                }
+            }
+            ConvEngine::Amx => {
+                if let Err(e) = amx::hw_support() {
+                    candle_core::bail!("the AMX conv engine is not available: {e}");
+                }
+                ConvWeights::Amx {
+                    w: PackedBf16::new(kn, k, n),
+                    b,
+                }
+            }
+            ConvEngine::Candle => candle_core::bail!("pack: the candle engine is not packed"),
+        })
+    }
+
+    /// The same conv on the bf16 AMX engine (weights rounded from this
+    /// conv's folded fp32 weights). Errors where AMX is unavailable.
+    pub fn to_bf16(&self) -> Result<Self> {
+        let (k, n) = (self.k * self.k * self.cin, self.cout);
+        let (kn, b) = match &self.weights {
+            ConvWeights::Amx { .. } => return Ok(self.clone()),
+            ConvWeights::Packed { w, b } => (w.unpack(), b.clone()),
+            ConvWeights::Candle { w, out_major, b } => {
+                let w = if *out_major { w.t()? } else { w.clone() };
+                (
+                    w.contiguous()?.flatten_all()?.to_vec1::<f32>()?,
+                    b.to_vec1::<f32>()?,
+                )
+            }
+        };
+        Ok(Self {
+            weights: Self::pack(ConvEngine::Amx, &kn, k, n, b)?,
+            ..*self
+        })
+    }
+
     pub fn engine(&self) -> ConvEngine {
         match self.weights {
             ConvWeights::Packed { .. } => ConvEngine::Packed,
             ConvWeights::Candle { .. } => ConvEngine::Candle,
+            ConvWeights::Amx { .. } => ConvEngine::Amx,
         }
     }
 
-    /// Candle engine: `(B, H, W, C_in)` -> `(B, H', W', C_out)`.
+    /// `(B, H, W, C_in)` -> `(B, H', W', C_out)` with any engine.
     pub fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
         let ConvWeights::Candle { w, out_major, b } = &self.weights else {
-            // the packed engine works on `Nhwc` buffers
+            // the packed engines work on `Nhwc` buffers
             return self
                 .forward_nhwc(&Nhwc::from_nhwc(x)?, None, relu)?
                 .to_tensor(x.device());
@@ -459,11 +571,14 @@ impl FusedConv {
         y.reshape((bsz, ho, wo, self.cout))
     }
 
-    /// Packed engine: `x (B, H, W, C_in)` -> `(B, H', W', C_out)`, with
-    /// `residual (B, H', W', C_out)` added before the optional ReLU.
+    /// Packed or AMX engine: `x (B, H, W, C_in)` -> `(B, H', W', C_out)`,
+    /// with `residual (B, H', W', C_out)` added before the optional ReLU.
     pub fn forward_nhwc(&self, x: &Nhwc, residual: Option<&Nhwc>, relu: bool) -> Result<Nhwc> {
-        let ConvWeights::Packed { w, b } = &self.weights else {
-            candle_core::bail!("forward_nhwc needs the packed conv engine");
+        let b = match &self.weights {
+            ConvWeights::Packed { b, .. } | ConvWeights::Amx { b, .. } => b,
+            ConvWeights::Candle { .. } => {
+                candle_core::bail!("forward_nhwc needs the packed or AMX conv engine")
+            }
         };
         if x.c != self.cin {
             candle_core::bail!("conv: input has {} channels, expected {}", x.c, self.cin);
@@ -493,7 +608,13 @@ impl FusedConv {
             residual: residual.map(|r| r.data.as_slice()),
             relu,
         };
-        gemm::gemm(&rows, w, &epi, data.as_mut_slice(), self.cout);
+        match &self.weights {
+            ConvWeights::Packed { w, .. } => {
+                gemm::gemm(&rows, w, &epi, data.as_mut_slice(), self.cout)
+            }
+            ConvWeights::Amx { w, .. } => amx::gemm(&rows, w, &epi, data.as_mut_slice(), self.cout),
+            ConvWeights::Candle { .. } => unreachable!("checked above"),
+        }
         Ok(Nhwc {
             data,
             b: x.b,
@@ -546,18 +667,71 @@ impl FusedResNet {
         self.stem.engine()
     }
 
+    /// This backbone at an already resolved precision ([`Precision::resolve`]):
+    /// bf16 re-packs every conv for the AMX engine from the folded fp32
+    /// weights. A bf16 backbone cannot go back to fp32 (its weights were
+    /// rounded): that is an error; load the model again instead.
+    pub fn into_precision(self, p: Precision) -> Result<Self> {
+        match (p, self.engine().precision()) {
+            (a, b) if a == b => Ok(self),
+            (Precision::Fp32, _) => {
+                candle_core::bail!("a bf16 backbone cannot be made fp32 again: reload the model")
+            }
+            (Precision::Bf16, _) => Ok(Self {
+                stem: self.stem.to_bf16()?,
+                blocks: self
+                    .blocks
+                    .iter()
+                    .map(|b| {
+                        Ok(FusedBlock {
+                            conv1: b.conv1.to_bf16()?,
+                            conv2: b.conv2.to_bf16()?,
+                            downsample: b
+                                .downsample
+                                .as_ref()
+                                .map(FusedConv::to_bf16)
+                                .transpose()?,
+                        })
+                    })
+                    .collect::<Result<_>>()?,
+            }),
+        }
+    }
+
     /// `(B, 3, S, S)` NCHW -> `(B, C)` global average pool.
     ///
     /// Either way a batch gives bit-identical features to single calls (the
-    /// server's batching relies on it). The packed engine runs the batch as
-    /// one GEMM per conv (its sums do not depend on the row's place). The
-    /// candle engine runs the samples one at a time, so that every GEMM has
-    /// the same shape whatever the batch size.
+    /// server's batching relies on it). The packed and AMX engines sum every
+    /// output in the same order wherever its row lies, so they may run
+    /// several images in one GEMM: they run the large early feature maps
+    /// image by image (one image's activations stay in the cache) and the
+    /// whole batch in one GEMM per conv from the first block whose input has
+    /// at most [`BATCH_MAX_PIXELS`] pixels (there a batch amortises the
+    /// weights, which are larger than the activations). The candle engine
+    /// runs the samples one at a time, so that every GEMM has the same shape
+    /// whatever the batch size.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if self.engine() == ConvEngine::Packed {
-            let mut h = Nhwc::from_nchw(x)?;
-            h = self.stem.forward_nhwc(&h, None, true)?.max_pool_3x3_s2();
-            for b in &self.blocks {
+        if self.engine().is_nhwc() {
+            let n = x.dim(0)?;
+            let mut parts = Vec::with_capacity(n);
+            let mut next = 0;
+            for i in 0..n {
+                let xi = if n == 1 {
+                    x.clone()
+                } else {
+                    x.narrow(0, i, 1)?
+                };
+                let mut h = Nhwc::from_nchw(&xi)?;
+                h = self.stem.forward_nhwc(&h, None, true)?.max_pool_3x3_s2();
+                next = 0;
+                while next < self.blocks.len() && (n == 1 || h.h * h.w > BATCH_MAX_PIXELS) {
+                    h = self.blocks[next].forward_nhwc(&h)?;
+                    next += 1;
+                }
+                parts.push(h);
+            }
+            let mut h = Nhwc::concat(parts)?;
+            for b in &self.blocks[next..] {
                 h = b.forward_nhwc(&h)?;
             }
             return h.mean_hw(x.device());
@@ -710,6 +884,124 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    /// Max |a - b| over max |b|, and RMS(a - b) over RMS(b).
+    fn rel_dev(a: &[f32], b: &[f32]) -> (f32, f32) {
+        assert_eq!(a.len(), b.len());
+        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-12);
+        let max = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+        let (mut e2, mut b2) = (0f64, 0f64);
+        for (x, y) in a.iter().zip(b) {
+            e2 += ((x - y) as f64).powi(2);
+            b2 += (*y as f64).powi(2);
+        }
+        (max / scale, (e2 / b2.max(1e-30)).sqrt() as f32)
+    }
+
+    /// Issue 17: the bf16 AMX engine against the fp32 packed engine for
+    /// every conv shape of ResNet-18/34 at 256x256, random weights and BN
+    /// statistics, with and without residual + ReLU. bf16 keeps 8 bits of
+    /// mantissa (relative rounding <= 2^-9 per factor), so over these sums
+    /// the RMS error is ~2e-3 of the output's RMS: allowed 5e-3, and 2e-2 of
+    /// the output's largest value for any single output.
+    #[test]
+    fn bf16_convs_match_fp32_for_every_resnet18_and_34_conv_shape() {
+        if let Err(e) = amx::hw_support() {
+            eprintln!("no AMX here ({e}): the bf16 engine is not tested");
+            return;
+        }
+        let mut shapes: Vec<ConvLayerShape> = Vec::new();
+        for kind in [Backbone::Resnet18, Backbone::Resnet34] {
+            for l in conv_layers(kind, 256) {
+                if !shapes.contains(&l) {
+                    shapes.push(l);
+                }
+            }
+        }
+        assert_eq!(shapes.len(), 11);
+        for (i, l) in shapes.iter().enumerate() {
+            let (conv, bn) = random_conv_bn(l, 40 + 10 * i as u64);
+            let x = uniform(l.cin * l.size_in * l.size_in, 3 + i as u64, -1.0, 1.0);
+            let x = Nhwc {
+                data: AlignedBuf::from_slice(&x),
+                b: 1,
+                h: l.size_in,
+                w: l.size_in,
+                c: l.cin,
+            };
+            let fp32 = FusedConv::with_engine(&conv, &bn, ConvEngine::Packed).unwrap();
+            let bf16 = FusedConv::with_engine(&conv, &bn, ConvEngine::Amx).unwrap();
+            assert_eq!(bf16.engine(), ConvEngine::Amx);
+            // converting a loaded fp32 conv gives the same weights
+            let converted = fp32.to_bf16().unwrap();
+            let want = fp32.forward_nhwc(&x, None, false).unwrap();
+            let got = bf16.forward_nhwc(&x, None, false).unwrap();
+            let got2 = converted.forward_nhwc(&x, None, false).unwrap();
+            assert_eq!(got.data.as_slice(), got2.data.as_slice(), "{l:?}");
+            let (max, rms) = rel_dev(got.data.as_slice(), want.data.as_slice());
+            assert!(max <= 2e-2 && rms <= 5e-3, "{l:?}: max {max}, rms {rms}");
+            // residual + ReLU in the store
+            let res = Nhwc {
+                data: AlignedBuf::from_slice(&uniform(want.data.len(), 99, -1.0, 1.0)),
+                ..want.clone()
+            };
+            let want = fp32.forward_nhwc(&x, Some(&res), true).unwrap();
+            let got = bf16.forward_nhwc(&x, Some(&res), true).unwrap();
+            let (max, rms) = rel_dev(got.data.as_slice(), want.data.as_slice());
+            assert!(
+                max <= 2e-2 && rms <= 5e-3,
+                "{l:?} +res relu: max {max}, rms {rms}"
+            );
+        }
+    }
+
+    /// The whole bf16 backbone (ResNet-18, random weights, trained-like BN
+    /// statistics) against fp32, and a bf16 batch against single images bit
+    /// for bit.
+    #[test]
+    fn bf16_backbone_matches_fp32_and_batches_like_single_images() {
+        if amx::hw_support().is_err() {
+            return;
+        }
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let net = crate::model::backbone::ResNet::new(
+            Backbone::Resnet18,
+            VarBuilder::from_varmap(&vm, DType::F32, &dev),
+        )
+        .unwrap();
+        let x = Tensor::from_vec(
+            uniform(3 * 3 * 64 * 64, 11, -2.0, 2.0),
+            (3, 3, 64, 64),
+            &dev,
+        )
+        .unwrap();
+        // move the running statistics off (0, 1)
+        net.forward(&x, true).unwrap();
+        let fp32 = net.fuse_with(ConvEngine::Packed).unwrap();
+        let bf16 = fp32.clone().into_precision(Precision::Bf16).unwrap();
+        assert_eq!(bf16.engine(), ConvEngine::Amx);
+        assert!(bf16.clone().into_precision(Precision::Fp32).is_err());
+        let want = fp32
+            .forward(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let got = bf16.forward(&x).unwrap();
+        let all = got.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let (max, rms) = rel_dev(&all, &want);
+        assert!(max <= 3e-2 && rms <= 2e-2, "backbone: max {max}, rms {rms}");
+        for i in 0..3 {
+            let one = bf16.forward(&x.narrow(0, i, 1).unwrap()).unwrap();
+            assert_eq!(
+                one.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                got.get(i).unwrap().to_vec1::<f32>().unwrap(),
+                "image {i}"
+            );
         }
     }
 
