@@ -53,7 +53,27 @@ pub enum Command {
     Eval(eval::EvalArgs),
 }
 
+/// Inference commands turn candle's own element-wise thread pool off (unless
+/// `CANDLE_NUM_THREADS` is set): its worker spins for a while after every
+/// op, and between the many small per-sample ops of the model's tail it
+/// competes with the conv engines' rayon threads for the two cores (model
+/// bench measured 25 ms instead of 94-114 ms per sample on a loaded host,
+/// docs/PERFORMANCE.md). candle's matmuls keep their rayon threads.
+fn single_threaded_candle_elementwise() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // Before any candle op: the pool is sized once, on first use. No
+        // other thread of ours exists yet.
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
 pub fn run(cli: Cli) -> anyhow::Result<()> {
+    if matches!(
+        cli.command,
+        Command::Predict(_) | Command::Serve(_) | Command::Eval(_) | Command::Model(_)
+    ) {
+        single_threaded_candle_elementwise();
+    }
     match cli.command {
         Command::Demo(a) => demo::run(a),
         Command::Models(a) => models::run(a),

@@ -6,7 +6,7 @@
 use super::attention::SelfAttention;
 use super::backbone::{backbone_macs, ResNet};
 use super::config::{ModelConfig, Variant};
-use super::fast::{FusedResNet, Precision};
+use super::fast::{ConvEngine, FusedResNet, Precision};
 use super::fusion::FusionBlock;
 use super::heads::{Branch, PoseHeads};
 use super::layers::{dropout, linear};
@@ -149,11 +149,11 @@ impl PoseNet {
     }
 
     /// Eval-mode forward, one [`PoseOutput`] (`(1, 2)` each) per sample:
-    /// a frozen NHWC backbone (packed fp32 or AMX bf16) runs the whole batch
-    /// in one pass, as its convs sum every output row in the same order
-    /// wherever the row lies (so this equals per-sample passes bit for bit);
-    /// everything after it runs one sample at a time, because candle's
-    /// matmuls round differently with the row count.
+    /// a frozen AMX (bf16) backbone runs the whole batch in one pass, as its
+    /// convs sum every output row in the same order wherever the row lies
+    /// (so this equals per-sample passes bit for bit); everything else runs
+    /// one sample at a time, because candle's matmuls round differently
+    /// with the row count.
     pub fn forward_eval_rows(
         &self,
         images: Option<&Tensor>,
@@ -166,7 +166,9 @@ impl PoseNet {
         };
         let pooled = match (&self.image, images) {
             (Some(b), Some(x)) => match &b.fused {
-                Some(f) if f.engine().is_nhwc() => {
+                // (fp32 keeps one sample per pass: batching its backbone was
+                // measured no faster, docs/PERFORMANCE.md)
+                Some(f) if f.engine() == ConvEngine::Amx => {
                     let s = self.cfg.preprocess.image_size;
                     let (_, c, h, w) = x.dims4()?;
                     if (c, h, w) != (3, s, s) {

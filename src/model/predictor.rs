@@ -184,7 +184,7 @@ impl Predictor {
             Vec::with_capacity(batch.len()),
         );
         if self.device.is_cpu() {
-            // The packed backbones run the batch in one pass (their sums do
+            // The bf16 backbone runs the batch in one pass (its sums do
             // not depend on the row's place), the rest one sample at a time:
             // every candle GEMM has the same shape whatever the batch size,
             // so a batch is bit-identical to single calls (with batched
