@@ -88,7 +88,7 @@ fn file_stem(s: &str) -> String {
 }
 
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
-    let device = super::train::parse_device(&a.device)?;
+    let device = super::parse_device(&a.device)?;
     let predictor = Predictor::load(&a.model, &device)
         .and_then(|p| p.with_precision(a.precision))
         .with_context(|| format!("loading model {}", a.model.display()))?;
@@ -127,9 +127,9 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
             .with_context(|| format!("writing {}", p.display()))?;
     }
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&json)?);
+        outln!("{}", serde_json::to_string_pretty(&json)?);
     } else {
-        println!(
+        outln!(
             "{} ({}{}) on {} split '{}':\n",
             a.model.display(),
             cfg.variant,
@@ -141,13 +141,13 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
             dataset.meta.name,
             a.split
         );
-        println!("precision {}", predictor.precision());
-        print!("{}", report.table());
+        outln!("precision {}", predictor.precision());
+        out!("{}", report.table());
         if let Some(t) = &fp32_table {
-            println!("\nprecision fp32");
-            print!("{t}");
+            outln!("\nprecision fp32");
+            out!("{t}");
             let d = &json["vs_fp32"];
-            println!(
+            outln!(
                 "\n{} vs fp32 over {} samples: position max {:.4} cm, p99 {:.4} cm; heading max {:.4} deg, p99 {:.4} deg",
                 predictor.precision(),
                 d["samples"],

@@ -1,7 +1,6 @@
 //! `fusionloc.toml`: the service's configuration (every field has a default).
 
-pub use super::predictor::PrecisionPolicy;
-pub use crate::model::fast::Precision;
+pub use super::fusionloc::{Precision, PrecisionPolicy};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -136,6 +135,22 @@ pub struct SiteSettings {
     pub precision: Option<Precision>,
 }
 
+/// A named bearer token from the config file or the environment.
+#[derive(Clone, Deserialize)]
+pub struct Token {
+    pub name: String,
+    pub token: String,
+}
+
+impl std::fmt::Debug for Token {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Token")
+            .field("name", &self.name)
+            .field("token", &"<redacted>")
+            .finish()
+    }
+}
+
 /// The operator REST admin API (docs/API.md).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -146,7 +161,7 @@ pub struct AdminSettings {
     pub max_upload_bytes: usize,
     /// Bearer tokens for the mutating endpoints (`[[admin.tokens]]` with
     /// `name` and `token`); `FUSIONLOC_ADMIN_TOKEN` adds one named `env`.
-    pub tokens: Vec<super::admin::Token>,
+    pub tokens: Vec<Token>,
 }
 
 impl Default for AdminSettings {
@@ -250,12 +265,12 @@ impl ServeConfig {
             }
         }
         for s in self.sites.keys() {
-            if let Err(e) = super::keys::validate_id(s) {
+            if let Err(e) = crate::proto::keys::validate_id(s) {
                 return bad(format!("site {s:?}: {e}"));
             }
         }
         if let Some(id) = &self.server_id {
-            if let Err(e) = super::keys::validate_id(id) {
+            if let Err(e) = crate::proto::keys::validate_id(id) {
                 return bad(format!("server_id {id:?}: {e}"));
             }
         }
