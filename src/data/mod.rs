@@ -4,19 +4,22 @@
 //! This module does not depend on candle: batches are plain `Vec<f32>`s that
 //! the trainer turns into tensors.
 
-pub mod check;
+mod check;
 mod dataset;
 pub mod format;
-pub mod loader;
+mod loader;
 
-pub use self::check::{check, CheckOptions, CheckReport};
+pub use self::check::{check, CheckOptions, CheckReport, Counts, SequenceReport};
 pub use self::dataset::{
     index_sequence, list_sequences, Dataset, MatchIssue, Sample, Sequence, SequenceIndex,
 };
 pub use self::format::{
     parse_stamp, CameraInfo, LidarInfo, PoseRow, SequencePaths, SiteMeta, Splits,
 };
-pub use self::loader::{color_jitter, Batch, ColorJitter, EpochIter, Loader, LoaderConfig};
+pub use self::loader::{
+    color_jitter, hsv_to_rgb, read_sample, rgb_to_hsv, Batch, ColorJitter, EpochIter, Loader,
+    LoaderConfig,
+};
 
 use std::path::PathBuf;
 

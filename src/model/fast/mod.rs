@@ -10,14 +10,14 @@
 
 pub mod amx;
 pub mod gemm;
-pub mod precision;
+mod precision;
 
 use super::layers::BatchNorm;
 use amx::PackedBf16;
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use candle_nn::Conv2d;
 use gemm::{AlignedBuf, Epilogue, ImageRows, PackedB, RowSource};
-pub use precision::Precision;
+pub use precision::{bf16_unavailable, ParsePrecisionError, Precision, NO_AMX_ENV};
 use rayon::prelude::*;
 
 /// im2col of a contiguous NHWC `(B, H, W, C)` f32 tensor: rows
