@@ -192,4 +192,12 @@ pub struct LoadedModel {
 /// small deterministic ones.
 pub trait ModelLoader: Send + Sync + 'static {
     fn load(&self, bytes: &[u8]) -> Result<LoadedModel, BackendError>;
+
+    /// [`ModelLoader::load`] for a model that is to serve `site` (what the
+    /// model manager calls): loaders with per-site settings, such as the
+    /// FusionLoc loader's precision, override it.
+    fn load_for_site(&self, site: &str, bytes: &[u8]) -> Result<LoadedModel, BackendError> {
+        let _ = site;
+        self.load(bytes)
+    }
 }

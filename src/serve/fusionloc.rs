@@ -6,10 +6,14 @@
 use super::backend::{
     BackendError, Inferred, LoadedModel, ModelLoader, ModelSummary, PoseBackend, PoseSpread,
 };
+/// The backbone arithmetic a site's model runs at (`precision` in the serve
+/// config).
+pub use crate::model::fast::Precision;
 use crate::model::preprocess::{InputSpec, PreparedSample};
 use crate::model::{validate_model_bytes, Predictor};
 use crate::sensor::Pose2;
 use candle_core::Device;
+use std::collections::BTreeMap;
 use std::sync::Arc;
 
 /// A FusionLoc [`Predictor`] serving a site.
@@ -69,26 +73,44 @@ impl PoseBackend for FusionLocBackend {
     }
 }
 
-/// Loads model files (the model issue's safetensors format) as FusionLoc
-/// backends on one device, after the model code's full validation (parse,
-/// config, every tensor, a dummy forward pass with finite output). The file
-/// is parsed once: the validated predictor is the one that serves.
-#[derive(Debug, Clone)]
-pub struct PredictorLoader {
-    pub device: Device,
+/// The backbone precision asked for each site: its own, else `default`.
+/// What is served is [`Precision::resolve`]d on the machine (bf16 only with
+/// AMX, else fp32 with one warning).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct PrecisionPolicy {
+    pub default: Precision,
+    pub sites: BTreeMap<String, Precision>,
 }
 
-impl PredictorLoader {
-    pub fn cpu() -> Self {
-        Self {
-            device: Device::Cpu,
-        }
+impl PrecisionPolicy {
+    pub fn for_site(&self, site: &str) -> Precision {
+        self.sites.get(site).copied().unwrap_or(self.default)
     }
 }
 
-impl ModelLoader for PredictorLoader {
-    fn load(&self, bytes: &[u8]) -> Result<LoadedModel, BackendError> {
+/// Loads model files (the model issue's safetensors format) as FusionLoc
+/// backends on one device, after the model code's full validation (parse,
+/// config, every tensor, a dummy forward pass with finite output), at each
+/// site's precision. The file is parsed once: the validated predictor is
+/// the one that serves.
+#[derive(Debug, Clone)]
+pub struct PredictorLoader {
+    pub device: Device,
+    pub precision: PrecisionPolicy,
+}
+
+impl PredictorLoader {
+    /// CPU, fp32 everywhere.
+    pub fn cpu() -> Self {
+        Self {
+            device: Device::Cpu,
+            precision: PrecisionPolicy::default(),
+        }
+    }
+
+    fn load_at(&self, bytes: &[u8], precision: Precision) -> Result<LoadedModel, BackendError> {
         let p = validate_model_bytes(bytes, &self.device)
+            .and_then(|p| p.with_precision(precision))
             .map_err(|e| BackendError::Invalid(Box::new(e)))?;
         let cfg = p.config();
         let summary = ModelSummary {
@@ -96,10 +118,21 @@ impl ModelLoader for PredictorLoader {
             training: cfg.training.clone(),
             site_id: cfg.site_id.clone(),
         };
-        tracing::debug!(variant = %cfg.variant, "model file loaded");
+        tracing::debug!(variant = %cfg.variant, requested = %precision, precision = %p.precision(), "model file loaded");
         Ok(LoadedModel {
             backend: Arc::new(FusionLocBackend::new(p)),
             summary,
         })
+    }
+}
+
+impl ModelLoader for PredictorLoader {
+    /// At the default precision.
+    fn load(&self, bytes: &[u8]) -> Result<LoadedModel, BackendError> {
+        self.load_at(bytes, self.precision.default)
+    }
+
+    fn load_for_site(&self, site: &str, bytes: &[u8]) -> Result<LoadedModel, BackendError> {
+        self.load_at(bytes, self.precision.for_site(site))
     }
 }

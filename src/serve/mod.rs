@@ -37,7 +37,7 @@ pub use config::{
     ServeConfig, SiteSettings, Token, ZenohSettings,
 };
 pub use endpoint::{server_zenoh_config, Server, ServerError, ServerOptions};
-pub use fusionloc::{FusionLocBackend, PredictorLoader};
+pub use fusionloc::{FusionLocBackend, PrecisionPolicy, PredictorLoader};
 pub use models::{
     Activation, ModelManager, Models, ModelsError, Readiness, SiteModels, SitePolicy,
     UploadOptions, Uploaded,

@@ -259,13 +259,13 @@ impl ModelManager {
     /// named by its checksum; returns that version.
     pub fn serve_file(&self, site: &str, bytes: &[u8]) -> Result<ModelVersion, ModelsError> {
         let version = ModelVersion::of_file(&sha256_hex(bytes));
-        let loaded = self
-            .loader
-            .load(bytes)
-            .map_err(|source| ModelsError::Load {
-                version: version.clone(),
-                source,
-            })?;
+        let loaded =
+            self.loader
+                .load_for_site(site, bytes)
+                .map_err(|source| ModelsError::Load {
+                    version: version.clone(),
+                    source,
+                })?;
         let _g = self.lifecycle.lock();
         self.install(site, version.clone(), loaded)?;
         Ok(version)
@@ -287,7 +287,7 @@ impl ModelManager {
     fn load_stored(&self, site: &str, version: u64) -> Result<LoadedModel, ModelsError> {
         let bytes = self.registry.lock().read_model(site, version)?;
         self.loader
-            .load(&bytes)
+            .load_for_site(site, &bytes)
             .map_err(|source| ModelsError::Load {
                 version: ModelVersion::Stored(version),
                 source,
@@ -395,7 +395,10 @@ impl Models for ModelManager {
                 repeated: true,
             });
         }
-        let loaded = self.loader.load(bytes).map_err(ModelsError::InvalidModel)?;
+        let loaded = self
+            .loader
+            .load_for_site(site, bytes)
+            .map_err(ModelsError::InvalidModel)?;
         if let Some(model_site) = &loaded.summary.site_id {
             if model_site != site && !options.force {
                 return Err(ModelsError::WrongSite {
