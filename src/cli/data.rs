@@ -26,7 +26,7 @@ pub enum DataCommand {
         examples: usize,
     },
     /// Import ROS 2 bags (MCAP) as a dataset: images, scans and poses.
-    ImportMcap(super::data_mcap::ImportMcapArgs),
+    ImportMcap(Box<super::data_mcap::ImportMcapArgs>),
 }
 
 pub fn run(args: DataArgs) -> anyhow::Result<()> {
@@ -53,6 +53,6 @@ pub fn run(args: DataArgs) -> anyhow::Result<()> {
                 std::process::exit(2);
             }
         }
-        DataCommand::ImportMcap(a) => super::data_mcap::run(a),
+        DataCommand::ImportMcap(a) => super::data_mcap::run(*a),
     }
 }
