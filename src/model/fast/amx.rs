@@ -572,46 +572,11 @@ mod kernel {
 #[cfg(test)]
 mod tests {
     use super::super::gemm::ImageRows;
+    use super::super::test_support::{check_cases, pseudo, RAGGED};
     use super::*;
-
-    fn pseudo(len: usize, seed: u32) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(2654435761).wrapping_add(1);
-        (0..len)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 17;
-                s ^= s << 5;
-                (s % 2000) as f32 / 1000.0 - 1.0
-            })
-            .collect()
-    }
 
     fn round(v: &[f32]) -> Vec<f32> {
         v.iter().map(|x| from_bf16(to_bf16(*x))).collect()
-    }
-
-    /// Scalar reference: inputs rounded to bf16, products summed in f64.
-    fn reference(a: &impl RowSource, w: &[f32], n: usize, epi: &Epilogue<'_>) -> Vec<f32> {
-        let (m, k) = (a.rows(), a.depth());
-        let w = round(w);
-        let mut row = vec![0f32; k];
-        let mut out = vec![0f32; m * n];
-        for i in 0..m {
-            a.gather(i, 0, &mut row);
-            let row = round(&row);
-            for j in 0..n {
-                let s: f64 = (0..k).map(|kk| row[kk] as f64 * w[kk * n + j] as f64).sum();
-                let mut v = s as f32 + epi.bias[j];
-                if let Some(r) = epi.residual {
-                    v += r[i * n + j];
-                }
-                if epi.relu {
-                    v = v.max(0.0);
-                }
-                out[i * n + j] = v;
-            }
-        }
-        out
     }
 
     #[test]
@@ -639,51 +604,15 @@ mod tests {
             eprintln!("AMX GEMM not tested on this machine: {e}");
             return;
         }
-        for (i, &(b, h, w, c, k, stride, pad, n)) in [
-            (1, 9, 7, 3, 7, 2, 3, 20),
-            (2, 11, 13, 37, 3, 1, 1, 48),
-            (1, 12, 12, 5, 3, 2, 1, 7),
-            (3, 6, 5, 130, 1, 2, 0, 64),
-            (1, 17, 15, 64, 3, 1, 1, 70),
-            (1, 5, 5, 200, 3, 1, 1, 33),
-        ]
-        .iter()
-        .enumerate()
-        {
-            let x = pseudo(b * h * w * c, i as u32);
-            let a = ImageRows {
-                x: &x,
-                b,
-                h,
-                w,
-                c,
-                k,
-                stride,
-                pad,
-            };
-            let kdim = a.depth();
-            let wt = pseudo(kdim * n, 100 + i as u32);
-            let bias = pseudo(n, 200 + i as u32);
-            let res = pseudo(a.rows() * n, 300 + i as u32);
-            let pb = PackedBf16::new(&wt, kdim, n);
-            for (residual, relu) in [(None, false), (Some(&res[..]), true)] {
-                let epi = Epilogue {
-                    bias: &bias,
-                    residual,
-                    relu,
-                };
-                let want = reference(&a, &wt, n, &epi);
-                let mut got = vec![f32::NAN; a.rows() * n];
-                gemm(&a, &pb, &epi, &mut got, n);
-                for (g, r) in got.iter().zip(&want) {
-                    // only the fp32 summation order differs from the reference
-                    assert!(
-                        (g - r).abs() <= 1e-5 * (kdim as f32).sqrt() * (1.0 + r.abs()),
-                        "case {i}: {g} vs {r}"
-                    );
-                }
-            }
-        }
+        let mut cases = RAGGED.to_vec();
+        cases.push((1, 5, 5, 200, 3, 1, 1, 33));
+        check_cases(&cases, PackedBf16::new, gemm, round, |i, kdim, g, r| {
+            // only the fp32 summation order differs from the reference
+            assert!(
+                (g - r).abs() <= 1e-5 * (kdim as f32).sqrt() * (1.0 + r.abs()),
+                "case {i}: {g} vs {r}"
+            );
+        });
     }
 
     /// A batch of images gives bit-identical rows to each image alone.

@@ -543,44 +543,8 @@ mod kernel {
 
 #[cfg(test)]
 mod tests {
+    use super::super::test_support::{check_cases, RAGGED};
     use super::*;
-
-    /// Plain triple loop in f64.
-    fn reference(a: &impl RowSource, w: &[f32], n: usize, epi: &Epilogue<'_>) -> Vec<f32> {
-        let (m, k) = (a.rows(), a.depth());
-        let mut row = vec![0f32; k];
-        let mut out = vec![0f32; m * n];
-        for i in 0..m {
-            a.gather(i, 0, &mut row);
-            for j in 0..n {
-                let mut s = 0f64;
-                for kk in 0..k {
-                    s += row[kk] as f64 * w[kk * n + j] as f64;
-                }
-                let mut v = s as f32 + epi.bias[j];
-                if let Some(r) = epi.residual {
-                    v += r[i * n + j];
-                }
-                if epi.relu {
-                    v = v.max(0.0);
-                }
-                out[i * n + j] = v;
-            }
-        }
-        out
-    }
-
-    fn pseudo(len: usize, seed: u32) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(2654435761).wrapping_add(1);
-        (0..len)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 17;
-                s ^= s << 5;
-                (s % 2000) as f32 / 1000.0 - 1.0
-            })
-            .collect()
-    }
 
     #[test]
     fn packed_gemm_matches_a_triple_loop_on_ragged_shapes() {
@@ -588,51 +552,17 @@ mod tests {
             eprintln!("no AVX-512F: packed GEMM not tested on this CPU");
             return;
         }
-        // (b, h, w, c, k, stride, pad, n): ragged M (not a multiple of 14 or
-        // 112), K over several slices and not a multiple of 256, N with a
-        // partial panel and a partial half-panel.
-        for (i, &(b, h, w, c, k, stride, pad, n)) in [
-            (1, 9, 7, 3, 7, 2, 3, 20),
-            (2, 11, 13, 37, 3, 1, 1, 48),
-            (1, 12, 12, 5, 3, 2, 1, 7),
-            (3, 6, 5, 130, 1, 2, 0, 64),
-            (1, 17, 15, 64, 3, 1, 1, 70),
-        ]
-        .iter()
-        .enumerate()
-        {
-            let x = pseudo(b * h * w * c, i as u32);
-            let a = ImageRows {
-                x: &x,
-                b,
-                h,
-                w,
-                c,
-                k,
-                stride,
-                pad,
-            };
-            let kdim = a.depth();
-            let wt = pseudo(kdim * n, 100 + i as u32);
-            let bias = pseudo(n, 200 + i as u32);
-            let res = pseudo(a.rows() * n, 300 + i as u32);
-            let pb = PackedB::new(&wt, kdim, n);
-            for (residual, relu) in [(None, false), (Some(&res[..]), true)] {
-                let epi = Epilogue {
-                    bias: &bias,
-                    residual,
-                    relu,
-                };
-                let want = reference(&a, &wt, n, &epi);
-                let mut got = vec![f32::NAN; a.rows() * n];
-                gemm(&a, &pb, &epi, &mut got, n);
-                for (g, r) in got.iter().zip(&want) {
-                    assert!(
-                        (g - r).abs() <= 1e-4 * (1.0 + r.abs()),
-                        "case {i}: {g} vs {r}"
-                    );
-                }
-            }
-        }
+        check_cases(
+            &RAGGED,
+            PackedB::new,
+            |a, b, epi, out, ldc| gemm(a, b, epi, out, ldc),
+            <[f32]>::to_vec,
+            |i, _, g, r| {
+                assert!(
+                    (g - r).abs() <= 1e-4 * (1.0 + r.abs()),
+                    "case {i}: {g} vs {r}"
+                );
+            },
+        );
     }
 }

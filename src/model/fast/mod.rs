@@ -11,6 +11,8 @@
 pub mod amx;
 pub mod gemm;
 mod precision;
+#[cfg(test)]
+mod test_support;
 
 use super::layers::BatchNorm;
 use amx::PackedBf16;
