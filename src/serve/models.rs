@@ -590,14 +590,17 @@ mod tests {
         m.loaded_version(site)
     }
 
+    /// Store and activate, refusing a model trained for another site.
+    const ACTIVATE: UploadOptions = UploadOptions {
+        activate: true,
+        force: false,
+    };
+
     #[test]
     fn upload_parses_once_stores_and_activates() {
         let dir = tempfile::tempdir().unwrap();
         let (m, loader) = manager(dir.path());
-        let opts = UploadOptions {
-            activate: true,
-            force: false,
-        };
+        let opts = ACTIVATE;
         let up = m.upload("cafe", b"M-one", "ops", opts).unwrap();
         assert_eq!(up.meta.version, 1);
         assert_eq!(up.active_version, Some(1));
@@ -657,10 +660,7 @@ mod tests {
     fn a_version_that_fails_to_load_leaves_the_previous_one_serving() {
         let dir = tempfile::tempdir().unwrap();
         let (m, _) = manager(dir.path());
-        let act = UploadOptions {
-            activate: true,
-            force: false,
-        };
+        let act = ACTIVATE;
         m.upload("cafe", b"M-good", "ops", act).unwrap();
         // Store a version the loader rejects, behind the manager's back.
         m.registry
@@ -677,10 +677,7 @@ mod tests {
     fn a_failed_record_rolls_the_slot_back() {
         let dir = tempfile::tempdir().unwrap();
         let (m, _) = manager(dir.path());
-        let act = UploadOptions {
-            activate: true,
-            force: false,
-        };
+        let act = ACTIVATE;
         m.upload("cafe", b"M-good", "ops", act).unwrap();
         m.upload("cafe", b"M-next", "ops", UploadOptions::default())
             .unwrap();
