@@ -6,7 +6,6 @@ mod serve_common;
 use fusionloc::client::fleet::{run_fleet, FleetConfig, FleetFrame};
 use fusionloc::client::{RequestOptions, Transport};
 use fusionloc::sensor::{ImageFormat, Pose2};
-use fusionloc::serve::{BatchConfig, Limits, PoseBackend};
 use serve_common::*;
 use std::sync::Arc;
 use std::time::Duration;
@@ -14,13 +13,7 @@ use std::time::Duration;
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn fleet_reports_latency_errors_and_pose_error() {
     bounded(async {
-        let b: Arc<dyn PoseBackend> = TestBackend::new(0.0);
-        let srv = start_server(
-            vec![("cafe", Some(b))],
-            BatchConfig::default(),
-            Limits::default(),
-        )
-        .await;
+        let srv = start_cafe().await;
         // Two sequences; truth of the first frame is off by (3, 4) m, others exact.
         let mut sequences = Vec::new();
         for q in 0..2u32 {

@@ -3,9 +3,8 @@
 
 mod serve_common;
 
-use fusionloc::proto::{self, RangeEncoding, RelocalizeRequest, Status};
+use fusionloc::proto::{self, Status};
 use fusionloc::registry::Registry;
-use fusionloc::sensor::LaserScan;
 use fusionloc::serve::admin::{self, AdminConfig, AdminState, HttpLimits};
 use fusionloc::serve::{
     ActiveModel, BackendError, BatchConfig, Limits, LoadedModel, ModelLoader, ModelManager,
@@ -17,19 +16,6 @@ use serve_common::*;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
-
-fn request(image: Vec<u8>, fmt: proto::ImageFormat, scan: &LaserScan) -> Vec<u8> {
-    RelocalizeRequest {
-        request_id: 7,
-        image: Some(proto::Image {
-            format: fmt as i32,
-            data: image,
-        }),
-        scan: Some(proto::LaserScan::from_sensor(scan, RangeEncoding::Metres)),
-        ..Default::default()
-    }
-    .encode_to_vec()
-}
 
 /// Loads any bytes as a [`TestBackend`] (the registry tests store no real models).
 struct TestLoader;
@@ -56,6 +42,11 @@ fn manager(dir: &std::path::Path, loader: Arc<dyn ModelLoader>) -> Arc<ModelMana
         loader,
         Box::new(|_: &str| BatchConfig::default()),
     ))
+}
+
+/// Admin state over a [`manager`] in `dir` that loads real models on the CPU.
+fn cpu_admin(dir: &std::path::Path, config: AdminConfig) -> AdminState {
+    AdminState::new(manager(dir, Arc::new(PredictorLoader::cpu())), config)
 }
 
 /// Serves `state` with the admin server on a free loopback port; returns the
@@ -105,7 +96,7 @@ async fn truncated_jpeg_is_undecodable_image() {
         let s = scan(1);
         let ok = service
             .relocalize(
-                &request(full.clone(), proto::ImageFormat::Jpeg, &s),
+                &request(full.clone(), proto::ImageFormat::Jpeg, &s).encode_to_vec(),
                 "cafe",
                 "r1",
             )
@@ -114,7 +105,7 @@ async fn truncated_jpeg_is_undecodable_image() {
         for cut in [data, data + (full.len() - data) / 2] {
             let r = service
                 .relocalize(
-                    &request(full[..cut].to_vec(), proto::ImageFormat::Jpeg, &s),
+                    &request(full[..cut].to_vec(), proto::ImageFormat::Jpeg, &s).encode_to_vec(),
                     "cafe",
                     "r1",
                 )
@@ -150,7 +141,7 @@ async fn corrupt_or_missing_active_version_is_no_active_model_and_not_ready() {
         let failed = m.load_active();
         assert!(failed.iter().any(|(s, _)| s == "bad"), "{failed:?}");
         let service = m.service().clone();
-        let payload = request(png(20, 20, 1), proto::ImageFormat::Png, &scan(1));
+        let payload = request(png(20, 20, 1), proto::ImageFormat::Png, &scan(1)).encode_to_vec();
         for (site, want) in [
             ("bad", Status::NoActiveModel),
             ("idle", Status::NoActiveModel),
@@ -176,10 +167,7 @@ async fn corrupt_or_missing_active_version_is_no_active_model_and_not_ready() {
 async fn every_admin_error_is_problem_json() {
     bounded(async {
         let dir = tempfile::tempdir().unwrap();
-        let state = AdminState::new(
-            manager(dir.path(), Arc::new(PredictorLoader::cpu())),
-            AdminConfig::default(),
-        );
+        let state = cpu_admin(dir.path(), AdminConfig::default());
         let (url, _) = start_admin(state, HttpLimits::default()).await;
         let http = reqwest::Client::new();
         let cases = [
@@ -227,10 +215,7 @@ async fn closed_within(s: &mut tokio::net::TcpStream, within: Duration) -> (bool
 async fn idle_and_slow_connections_are_closed_and_the_limit_holds() {
     bounded(async {
         let dir = tempfile::tempdir().unwrap();
-        let state = AdminState::new(
-            manager(dir.path(), Arc::new(PredictorLoader::cpu())),
-            AdminConfig::default(),
-        );
+        let state = cpu_admin(dir.path(), AdminConfig::default());
         let limits = HttpLimits {
             header_read_timeout: Duration::from_millis(400),
             max_connections: 4,
@@ -277,8 +262,8 @@ async fn idle_and_slow_connections_are_closed_and_the_limit_holds() {
 async fn stalled_upload_times_out_and_concurrent_uploads_are_capped() {
     bounded(async {
         let dir = tempfile::tempdir().unwrap();
-                let state = AdminState::new(
-            manager(dir.path(), Arc::new(PredictorLoader::cpu())),
+        let state = cpu_admin(
+            dir.path(),
             AdminConfig {
                 max_concurrent_uploads: 1,
                 body_idle_timeout: Duration::from_millis(500),
@@ -404,10 +389,7 @@ async fn crafted_model_gets_422_with_a_reason() {
         .unwrap();
 
         let dir = tempfile::tempdir().unwrap();
-        let state = AdminState::new(
-            manager(dir.path(), Arc::new(PredictorLoader::cpu())),
-            AdminConfig::default(),
-        );
+        let state = cpu_admin(dir.path(), AdminConfig::default());
         let (url, _) = start_admin(state, HttpLimits::default()).await;
         let r = reqwest::Client::new()
             .post(format!("{url}/v1/sites/cafe/models"))
@@ -439,7 +421,7 @@ async fn a_flooding_robot_is_rate_limited_and_others_are_served() {
             .add_site("cafe", None)
             .unwrap()
             .activate(ActiveModel::new("v1", b));
-        let payload = request(png(20, 20, 1), proto::ImageFormat::Png, &scan(1));
+        let payload = request(png(20, 20, 1), proto::ImageFormat::Png, &scan(1)).encode_to_vec();
         let mut limited = 0;
         for _ in 0..30 {
             let r = service.relocalize(&payload, "cafe", "flood").await;
@@ -472,11 +454,9 @@ async fn one_sites_big_images_do_not_starve_another_site() {
                 .unwrap()
                 .activate(ActiveModel::new("v1", b));
         }
-        let big = Arc::new(request(
-            png(1024, 1024, 5),
-            proto::ImageFormat::Png,
-            &scan(2),
-        ));
+        let big = Arc::new(
+            request(png(1024, 1024, 5), proto::ImageFormat::Png, &scan(2)).encode_to_vec(),
+        );
         let done = Arc::new(std::sync::atomic::AtomicUsize::new(0));
         let n = 24;
         let mut flood = Vec::new();
@@ -489,7 +469,7 @@ async fn one_sites_big_images_do_not_starve_another_site() {
             }));
         }
         tokio::time::sleep(Duration::from_millis(30)).await;
-        let small = request(png(32, 32, 1), proto::ImageFormat::Png, &scan(1));
+        let small = request(png(32, 32, 1), proto::ImageFormat::Png, &scan(1)).encode_to_vec();
         let r = service.relocalize(&small, "quiet", "q1").await;
         let busy_done = done.load(std::sync::atomic::Ordering::SeqCst);
         assert_eq!(r.response.status(), Status::Ok);
@@ -642,13 +622,7 @@ impl std::io::Write for Capture {
 async fn oversized_ids_are_truncated_and_repeated_warnings_limited() {
     bounded(async {
         let log = captured_log();
-        let b: Arc<dyn PoseBackend> = TestBackend::new(0.0);
-        let srv = start_server(
-            vec![("cafe", Some(b))],
-            BatchConfig::default(),
-            Limits::default(),
-        )
-        .await;
+        let srv = start_cafe().await;
         let c = robot(&srv.endpoint, "cafe", "r1").await;
         let long = "x".repeat(10_000);
         let key = format!("fusionloc/cafe/{long}/request");

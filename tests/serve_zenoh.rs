@@ -5,7 +5,7 @@ mod serve_common;
 
 use fusionloc::client::{ClientError, RequestOptions, Transport};
 use fusionloc::proto::{self, RangeEncoding, RelocalizeRequest, Status};
-use fusionloc::sensor::{ImageFormat, LaserScan};
+use fusionloc::sensor::ImageFormat;
 use fusionloc::serve::{ActiveModel, BatchConfig, Limits, PoseBackend};
 use prost::Message;
 use serve_common::*;
@@ -18,13 +18,7 @@ const T: Duration = Duration::from_secs(20);
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn robots_get_the_backend_pose_over_query_and_pubsub() {
     bounded(async {
-        let b: Arc<dyn PoseBackend> = TestBackend::new(0.0);
-        let srv = start_server(
-            vec![("cafe", Some(b))],
-            BatchConfig::default(),
-            Limits::default(),
-        )
-        .await;
+        let srv = start_cafe().await;
         let c = robot(&srv.endpoint, "cafe", "r1").await;
         assert_eq!(c.servers(T).await.unwrap(), vec!["test-server".to_string()]);
         for (i, transport) in [Transport::Query, Transport::PubSub, Transport::Query]
@@ -151,18 +145,6 @@ async fn concurrent_load_forms_batches_and_sites_never_share_one() {
         assert!(srv.server.shutdown(T).await);
     })
     .await;
-}
-
-fn request(image: Vec<u8>, fmt: proto::ImageFormat, scan: &LaserScan) -> RelocalizeRequest {
-    RelocalizeRequest {
-        request_id: 7,
-        image: Some(proto::Image {
-            format: fmt as i32,
-            data: image,
-        }),
-        scan: Some(proto::LaserScan::from_sensor(scan, RangeEncoding::Metres)),
-        ..Default::default()
-    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -3,6 +3,7 @@
 #![allow(dead_code)]
 
 use fusionloc::model::preprocess::{InputSpec, PreparedSample, PreprocessConfig};
+use fusionloc::proto::{self, RangeEncoding, RelocalizeRequest};
 use fusionloc::sensor::{LaserScan, Pose2};
 use fusionloc::serve::{
     ActiveModel, BackendError, BatchConfig, Limits, PoseBackend, Server, Service, ZenohSettings,
@@ -11,6 +12,20 @@ use parking_lot::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
+
+/// A request for `image` (encoded as `fmt`) and `scan` (ranges in metres),
+/// request id 7.
+pub fn request(image: Vec<u8>, fmt: proto::ImageFormat, scan: &LaserScan) -> RelocalizeRequest {
+    RelocalizeRequest {
+        request_id: 7,
+        image: Some(proto::Image {
+            format: fmt as i32,
+            data: image,
+        }),
+        scan: Some(proto::LaserScan::from_sensor(scan, RangeEncoding::Metres)),
+        ..Default::default()
+    }
+}
 
 /// Picks a free loopback TCP port (bind to :0, read it, drop the listener).
 pub fn free_endpoint() -> String {
@@ -183,6 +198,18 @@ pub async fn start_server(
         }
     }
     panic!("cannot start a server");
+}
+
+/// A server with the one site `cafe`, served by `TestBackend::new(0.0)`, with
+/// default batching and limits.
+pub async fn start_cafe() -> TestServer {
+    let b: Arc<dyn PoseBackend> = TestBackend::new(0.0);
+    start_server(
+        vec![("cafe", Some(b))],
+        BatchConfig::default(),
+        Limits::default(),
+    )
+    .await
 }
 
 /// A client connected to `endpoint` that has seen the server's token.
