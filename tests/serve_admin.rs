@@ -113,14 +113,7 @@ async fn upload_activate_and_hot_swap_through_the_admin_api() {
             "the swapped-in model answers differently"
         );
 
-        let st: serde_json::Value = http
-            .get(format!("{url}/v1/sites/cafe/stats"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let st = get_json(&http, format!("{url}/v1/sites/cafe/stats")).await;
         assert_eq!(st["requests"], 3, "{st}");
         assert_eq!(st["ok"], 2, "{st}");
         assert_eq!(st["errors"]["NO_ACTIVE_MODEL"], 1, "{st}");
@@ -128,14 +121,7 @@ async fn upload_activate_and_hot_swap_through_the_admin_api() {
             st["loaded_version"].as_u64().unwrap().to_string(),
             versions[1].0
         );
-        let metrics = http
-            .get(format!("{url}/metrics"))
-            .send()
-            .await
-            .unwrap()
-            .text()
-            .await
-            .unwrap();
+        let metrics = get_text(&http, format!("{url}/metrics")).await;
         assert!(
             metrics.contains("fusionloc_requests_total{site=\"cafe\",status=\"OK\"} 2"),
             "{metrics}"

@@ -346,24 +346,10 @@ async fn policy_is_settable_over_the_admin_api_and_counted() {
         // counted in the site's stats and the metrics.
         let r = ask(&service, 2).await;
         assert_eq!(r.status(), Status::LowConfidence);
-        let st: serde_json::Value = http
-            .get(format!("http://{addr}/v1/sites/cafe/stats"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let st = get_json(&http, format!("http://{addr}/v1/sites/cafe/stats")).await;
         assert_eq!(st["low_confidence"], 1);
         assert_eq!(st["ok"], 0);
-        let m = http
-            .get(format!("http://{addr}/metrics"))
-            .send()
-            .await
-            .unwrap()
-            .text()
-            .await
-            .unwrap();
+        let m = get_text(&http, format!("http://{addr}/metrics")).await;
         assert!(
             m.contains("fusionloc_requests_total{site=\"cafe\",status=\"LOW_CONFIDENCE\"} 1"),
             "{m}"

@@ -221,6 +221,16 @@ pub async fn robot(endpoint: &str, site: &str, robot: &str) -> fusionloc::client
     c
 }
 
+/// The body of a GET of `url` as text (panics on a transport error).
+pub async fn get_text(http: &reqwest::Client, url: impl reqwest::IntoUrl) -> String {
+    http.get(url).send().await.unwrap().text().await.unwrap()
+}
+
+/// The body of a GET of `url` as JSON (panics on a transport or parse error).
+pub async fn get_json(http: &reqwest::Client, url: impl reqwest::IntoUrl) -> serde_json::Value {
+    http.get(url).send().await.unwrap().json().await.unwrap()
+}
+
 /// Runs a test body with an overall time bound.
 pub async fn bounded<F: std::future::Future<Output = ()>>(f: F) {
     tokio::time::timeout(Duration::from_secs(120), f)
