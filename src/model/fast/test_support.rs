@@ -17,10 +17,13 @@ pub fn pseudo(len: usize, seed: u32) -> Vec<f32> {
         .collect()
 }
 
-/// `(b, h, w, c, k, stride, pad, n)`: ragged M (not a multiple of 14 or
-/// 112), K over several slices and not a multiple of 256, N with a partial
-/// panel and a partial half-panel.
-pub const RAGGED: [(usize, usize, usize, usize, usize, usize, usize, usize); 5] = [
+/// `(b, h, w, c, k, stride, pad, n)`: an NHWC image batch, a square `k x k`
+/// conv over it, and `N` output columns.
+pub type Case = (usize, usize, usize, usize, usize, usize, usize, usize);
+
+/// Ragged M (not a multiple of 14 or 112), K over several slices and not a
+/// multiple of 256, N with a partial panel and a partial half-panel.
+pub const RAGGED: [Case; 5] = [
     (1, 9, 7, 3, 7, 2, 3, 20),
     (2, 11, 13, 37, 3, 1, 1, 48),
     (1, 12, 12, 5, 3, 2, 1, 7),
@@ -28,8 +31,9 @@ pub const RAGGED: [(usize, usize, usize, usize, usize, usize, usize, usize); 5] 
     (1, 17, 15, 64, 3, 1, 1, 70),
 ];
 
-/// Scalar reference for `C = A . B + bias [+ R] [ReLU]`: `row` maps each
-/// gathered row of `A` (and `B`, once) before the products are summed in f64.
+/// Scalar reference for `C = A . B + bias [+ R] [ReLU]`: `map` is applied
+/// to `B` and to each gathered row of `A` before the products are summed in
+/// f64.
 pub fn reference(
     a: &impl RowSource,
     w: &[f32],
@@ -66,7 +70,7 @@ pub fn reference(
 /// then with residual and ReLU, and calls `check(case, kdim, got, want)` for
 /// every output against [`reference`] (inputs mapped by `map`).
 pub fn check_cases<P>(
-    cases: &[(usize, usize, usize, usize, usize, usize, usize, usize)],
+    cases: &[Case],
     pack: impl Fn(&[f32], usize, usize) -> P,
     run: impl Fn(&ImageRows<'_>, &P, &Epilogue<'_>, &mut [f32], usize),
     map: impl Fn(&[f32]) -> Vec<f32> + Copy,
