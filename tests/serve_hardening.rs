@@ -44,6 +44,17 @@ fn manager(dir: &std::path::Path, loader: Arc<dyn ModelLoader>) -> Arc<ModelMana
     ))
 }
 
+/// A one-worker service whose site `cafe` is served by `TestBackend::new(0.0)`.
+fn cafe_service(limits: Limits) -> Arc<Service> {
+    let service = Service::new(BatchConfig::default(), limits, 1).unwrap();
+    let b: Arc<dyn PoseBackend> = TestBackend::new(0.0);
+    service
+        .add_site("cafe", None)
+        .unwrap()
+        .activate(ActiveModel::new("v1", b));
+    service
+}
+
 /// Admin state over a [`manager`] in `dir` that loads real models on the CPU.
 fn cpu_admin(dir: &std::path::Path, config: AdminConfig) -> AdminState {
     AdminState::new(manager(dir, Arc::new(PredictorLoader::cpu())), config)
@@ -84,12 +95,7 @@ fn is_problem(r: &reqwest::Response) -> bool {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn truncated_jpeg_is_undecodable_image() {
     bounded(async {
-        let service = Service::new(BatchConfig::default(), Limits::default(), 1).unwrap();
-        let b: Arc<dyn PoseBackend> = TestBackend::new(0.0);
-        service
-            .add_site("cafe", None)
-            .unwrap()
-            .activate(ActiveModel::new("v1", b));
+        let service = cafe_service(Limits::default());
         let full = jpeg(64, 64, 1);
         let sos = full.windows(2).position(|w| w == [0xFF, 0xDA]).unwrap();
         let data = sos + 2 + u16::from_be_bytes([full[sos + 2], full[sos + 3]]) as usize;
@@ -415,12 +421,7 @@ async fn a_flooding_robot_is_rate_limited_and_others_are_served() {
             robot_burst: 3,
             ..Default::default()
         };
-        let service = Service::new(BatchConfig::default(), limits, 1).unwrap();
-        let b: Arc<dyn PoseBackend> = TestBackend::new(0.0);
-        service
-            .add_site("cafe", None)
-            .unwrap()
-            .activate(ActiveModel::new("v1", b));
+        let service = cafe_service(limits);
         let payload = request(png(20, 20, 1), proto::ImageFormat::Png, &scan(1)).encode_to_vec();
         let mut limited = 0;
         for _ in 0..30 {
@@ -511,12 +512,7 @@ async fn a_robot_that_does_not_read_does_not_block_the_others() {
             max_queued_replies_per_robot: 4,
             ..Default::default()
         };
-        let service = Service::new(BatchConfig::default(), limits, 1).unwrap();
-        let b: Arc<dyn PoseBackend> = TestBackend::new(0.0);
-        service
-            .add_site("cafe", None)
-            .unwrap()
-            .activate(ActiveModel::new("v1", b));
+        let service = cafe_service(limits);
         let (server, endpoint) = start_small_buffer_server(service.clone()).await;
 
         // The stuck robot: its pose callback blocks (until the test ends).
