@@ -304,7 +304,14 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    let client = reqwest::Client::new();
+    // The server closes keep-alive connections idle for 10 s
+    // (`[admin] header_read_timeout_ms`); this runtime does not run between
+    // steps, so the pool would not notice and would reuse a closed one for
+    // the stats request after the robots' run. Idle connections are
+    // retired before that.
+    let client = reqwest::Client::builder()
+        .pool_idle_timeout(Duration::from_secs(5))
+        .build()?;
     rt.block_on(async {
         wait_http(
             &client,
