@@ -307,3 +307,44 @@ fn calibration_is_stored_and_served() {
     plain.uncertainty = None;
     assert!(with_calibration(&bytes_of(&plain), Some(r.calibration)).is_err());
 }
+
+#[test]
+fn host_mc_passes_equal_the_candle_passes() {
+    let cfg = tiny(Variant::FusionLoc, true);
+    let bytes = bytes_of(&cfg);
+    let (_, tensors) = fusionloc::model::load_model_bytes(&bytes, &Device::Cpu).unwrap();
+    let net = PoseNet::new(
+        VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu),
+        &cfg,
+    )
+    .unwrap();
+    let p = Predictor::from_bytes(&bytes, &Device::Cpu).unwrap();
+    let batch: Vec<_> = (0..2).map(|k| synthetic_sample(&cfg, k)).collect();
+    let (img, pts) = p.batch_tensors(&batch).unwrap();
+    let full = net.forward_uncertain(img.as_ref(), pts.as_ref()).unwrap();
+    let (_, hp, hq) = net
+        .forward_uncertain_hidden(img.as_ref(), pts.as_ref())
+        .unwrap();
+    let [mp, mq] = net.mc_host().unwrap().unwrap();
+    for (host, h, t) in [
+        (&mp, &hp, &full.mc_position),
+        (&mq, &hq, &full.mc_orientation),
+    ] {
+        let h = h.to_vec2::<f32>().unwrap();
+        let t = t.to_vec3::<f32>().unwrap();
+        for (i, hi) in h.iter().enumerate() {
+            let got = host.passes(hi);
+            assert_eq!(got.len(), 8);
+            for (k, g) in got.iter().enumerate() {
+                for o in 0..2 {
+                    assert!(
+                        (g[o] - t[k][i][o]).abs() < 1e-5,
+                        "{} vs {}",
+                        g[o],
+                        t[k][i][o]
+                    );
+                }
+            }
+        }
+    }
+}

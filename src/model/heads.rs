@@ -63,6 +63,11 @@ impl Branch {
         }
     }
 
+    /// The last linear layer (weight `(out, in)`, bias `(out,)`).
+    pub fn last_linear(&self) -> Option<&Linear> {
+        self.layers.last()
+    }
+
     pub fn macs(d: usize, hidden: &[usize]) -> u64 {
         Self::macs_out(d, hidden, 2)
     }

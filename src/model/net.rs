@@ -11,7 +11,7 @@ use super::fusion::FusionBlock;
 use super::heads::{Branch, PoseHeads, LOG_SCALE_OFFSETS};
 use super::layers::{dropout, linear};
 use super::scan::ScanBranch;
-use candle_core::{Result, Tensor, D};
+use candle_core::{DType, Result, Tensor, D};
 use candle_nn::{Linear, Module, VarBuilder};
 
 /// Prefix of the image backbone's tensors in a model file.
@@ -38,6 +38,42 @@ pub struct UncertainOutput {
     pub mc_position: Tensor,
     /// `(T, B, 2)` `(cos, sin)` of the T passes.
     pub mc_orientation: Tensor,
+}
+
+/// A head branch's last `Linear(H, 2)` and the T fixed masks on its input,
+/// on the host (see [`PoseNet::mc_host`]).
+#[derive(Debug, Clone)]
+pub struct HostLastLayer {
+    /// `(2, H)` row-major.
+    pub weight: Vec<f32>,
+    pub bias: [f32; 2],
+    /// `(T, H)` row-major, already scaled by `1 / (1 - p)`.
+    pub masks: Vec<f32>,
+    pub passes: usize,
+    pub width: usize,
+}
+
+impl HostLastLayer {
+    /// The T passes for one sample's last-layer input `h` (`H` values):
+    /// `y_t = W (h * m_t) + b`.
+    pub fn passes(&self, h: &[f32]) -> Vec<[f32; 2]> {
+        let w = self.width;
+        (0..self.passes)
+            .map(|t| {
+                let m = &self.masks[t * w..(t + 1) * w];
+                let mut y = self.bias;
+                for (o, yo) in y.iter_mut().enumerate() {
+                    let row = &self.weight[o * w..(o + 1) * w];
+                    let mut acc = 0f32;
+                    for k in 0..w.min(h.len()) {
+                        acc += (h[k] * m[k]) * row[k];
+                    }
+                    *yo += acc;
+                }
+                y
+            })
+            .collect()
+    }
 }
 
 /// The T fixed serving masks (already scaled by `1 / (1 - p)`), `(T, H)`
@@ -248,6 +284,66 @@ impl PoseNet {
     ) -> Result<PoseOutput> {
         let f = self.features(images, points, false)?;
         self.heads_of(&f, HiddenDrop::Off, false)
+    }
+
+    /// Like [`PoseNet::forward_uncertain`] without the T passes: the
+    /// deterministic output (with `log_scale`) and the last-layer inputs
+    /// `(B, H)` of the position and orientation branches, for a caller that
+    /// runs the T passes itself (with [`PoseNet::mc_host`]).
+    pub fn forward_uncertain_hidden(
+        &self,
+        images: Option<&Tensor>,
+        points: Option<&Tensor>,
+    ) -> Result<(PoseOutput, Tensor, Tensor)> {
+        if self.mc.is_none() {
+            candle_core::bail!("this model has no uncertainty head");
+        }
+        let f = self.features(images, points, false)?;
+        let hp = self.heads.position.hidden(&f)?;
+        let hq = self.heads.orientation.hidden(&f)?;
+        let out = PoseOutput {
+            position: self.heads.position.last(&hp)?,
+            orientation: self.heads.orientation.last(&hq)?,
+            log_scale: self.log_scale_of(&f)?,
+        };
+        Ok((out, hp, hq))
+    }
+
+    /// Host copies of what the T passes need, `[position, orientation]`:
+    /// the last layer's weights and bias and the fixed masks. `None`
+    /// without the head. A snapshot: later weight updates are not seen.
+    pub fn mc_host(&self) -> Result<Option<[HostLastLayer; 2]>> {
+        let Some(mc) = &self.mc else {
+            return Ok(None);
+        };
+        let one = |b: &Branch, masks: &Tensor| -> Result<HostLastLayer> {
+            let Some(l) = b.last_linear() else {
+                candle_core::bail!("head branch without layers");
+            };
+            let (out, h) = l.weight().dims2()?;
+            if out != 2 {
+                candle_core::bail!("last layer has {out} outputs, expected 2");
+            }
+            let bias = match l.bias() {
+                Some(b) => b.to_dtype(DType::F32)?.to_vec1::<f32>()?,
+                None => vec![0.0; 2],
+            };
+            let (t, mh) = masks.dims2()?;
+            if mh != h {
+                candle_core::bail!("masks of width {mh} for a layer of width {h}");
+            }
+            Ok(HostLastLayer {
+                weight: l.weight().to_dtype(DType::F32)?.flatten_all()?.to_vec1()?,
+                bias: [bias[0], bias[1]],
+                masks: masks.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?,
+                passes: t,
+                width: h,
+            })
+        };
+        Ok(Some([
+            one(&self.heads.position, &mc.position)?,
+            one(&self.heads.orientation, &mc.orientation)?,
+        ]))
     }
 
     /// Eval mode with the uncertainty head: one backbone + fusion pass, the

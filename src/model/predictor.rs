@@ -3,7 +3,7 @@
 use super::config::ModelConfig;
 use super::error::ModelError;
 use super::io::load_model_bytes;
-use super::net::{PoseNet, UncertainOutput};
+use super::net::{HostLastLayer, PoseNet, UncertainOutput};
 use super::preprocess::PreparedSample;
 use super::uncertainty::{combined_score, scale_cov, PoseUncertainty};
 use crate::sensor::{wrap_angle, Pose2};
@@ -18,6 +18,8 @@ pub struct Predictor {
     cfg: ModelConfig,
     net: PoseNet,
     device: Device,
+    /// The uncertainty head's T passes, run on the host on the CPU.
+    mc_host: Option<[HostLastLayer; 2]>,
 }
 
 impl Predictor {
@@ -79,10 +81,16 @@ impl Predictor {
         let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
         let mut net = PoseNet::new(vb, &cfg)?;
         net.freeze_for_inference(device)?;
+        let mc_host = if device.is_cpu() {
+            net.mc_host()?
+        } else {
+            None
+        };
         Ok(Self {
             cfg,
             net,
             device: device.clone(),
+            mc_host,
         })
     }
 
@@ -253,8 +261,34 @@ impl Predictor {
                 })
                 .collect())
         };
-        if self.device.is_cpu() {
-            // One sample at a time, as `predict` (bit-identical batches).
+        if let (true, Some([mp, mq])) = (self.device.is_cpu(), &self.mc_host) {
+            // One sample at a time, as `predict` (bit-identical batches); the
+            // T passes of the last layers run here on the host: a few
+            // thousand multiply-adds, cheaper than the candle ops they replace.
+            for i in 0..batch.len() {
+                let img = images.as_ref().map(|t| t.narrow(0, i, 1)).transpose()?;
+                let pts = points.as_ref().map(|t| t.narrow(0, i, 1)).transpose()?;
+                let (out, hp, hq) = self
+                    .net
+                    .forward_uncertain_hidden(img.as_ref(), pts.as_ref())?;
+                let row = |t: &Tensor| -> Result<Vec<f32>, ModelError> {
+                    Ok(t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
+                };
+                let (p, q) = (row(&out.position)?, row(&out.orientation)?);
+                let s = match &out.log_scale {
+                    Some(s) => row(s)?,
+                    None => return Err(ModelError::Input("no log-scales".into())),
+                };
+                let (hp, hq) = (row(&hp)?, row(&hq)?);
+                raw.push(RawUncertain {
+                    p: [p[0], p[1]],
+                    q: [q[0], q[1]],
+                    s: [s[0], s[1], s[2]],
+                    mc_p: mp.passes(&hp),
+                    mc_q: mq.passes(&hq),
+                });
+            }
+        } else if self.device.is_cpu() {
             for i in 0..batch.len() {
                 let img = images.as_ref().map(|t| t.narrow(0, i, 1)).transpose()?;
                 let pts = points.as_ref().map(|t| t.narrow(0, i, 1)).transpose()?;
