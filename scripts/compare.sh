@@ -6,7 +6,8 @@
 #   models/<site>-<method>.safetensors (+ .metrics.csv, .ckpt.safetensors)
 #   results/<site>-<method>.json    `fusionloc eval --json` of the eval split
 #   plots/<site>-<method>/          error maps per eval sequence + training curves
-#   summary.md                      one table per site (average median / mean)
+#   results/<site>-baselines.json   `fusionloc eval --baselines` (mean pose, nearest scan / image)
+#   summary.md                      one table per site (average median / mean), baselines included
 #
 # Every setting can be overridden from the environment, e.g.
 #   EPOCHS=2 SCALE01=0.02 SCALE02=0.005 scripts/compare.sh          (smoke test)
@@ -62,6 +63,8 @@ for site in $SITES; do
   if [[ ! -f "$data/site.toml" ]]; then
     "$BIN" sim generate --site "$site" --seed "$SEED" --scale "$scale" --stride "$stride" --out "$data"
   fi
+  baselines="$OUT/results/$site-baselines.json"
+  [[ -f "$baselines" ]] || "$BIN" eval --data "$data" --baselines --json-out "$baselines" > /dev/null
   for method in $METHODS; do
     case $method in
       atloc)        args=(--variant atloc) ;;
@@ -107,6 +110,11 @@ done
       jq -r '.report.average | "\(.median_position_m) \(.median_orientation_deg) \(.mean_position_m) \(.mean_orientation_deg)"' "$f" |
         awk -v m="$method" '{ printf "| %s | %.2f m, %.2f° | %.2f m, %.2f° |\n", m, $1, $2, $3, $4 }' 
     done
+    f="$OUT/results/$site-baselines.json"
+    if [[ -f "$f" ]]; then
+      jq -r '.baselines | to_entries[] | "\(.key) \(.value.average.median_position_m) \(.value.average.median_orientation_deg) \(.value.average.mean_position_m) \(.value.average.mean_orientation_deg)"' "$f" |
+        awk '{ printf "| baseline: %s | %.2f m, %.2f° | %.2f m, %.2f° |\n", $1, $2, $3, $4, $5 }'
+    fi
     if [[ "$UNCERTAINTY" == 1 ]]; then
       echo
       echo "Keeping the most certain predictions (pooled mean / median errors; reduction of the mean vs keeping all):"

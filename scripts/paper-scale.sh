@@ -3,16 +3,38 @@
 # set01 and set02, ResNet-34 (ImageNet weights if given), 256 x 256 crops,
 # 1024 scan points, d_I = d_P = 256, batch 256, Adam lr = wd = 1e-4,
 # 1000 epochs, evaluation every 100 epochs (Fig. 7's points).
-# N_h = 2, N_l = 6 on set01 (Table IV's best median) and N_h = N_l = 2 on set02 (Fig. 7).
+# N_h = 2, N_l = 6 on set01 (the highlighted (256, 256) setting of Table V,
+# the paper's N_h / N_l grid) and N_h = N_l = 2 on set02 (Fig. 7).
 #
 #   RESNET34=resnet34.safetensors scripts/paper-scale.sh
 #
 # RESNET34: torchvision's resnet34 state_dict saved with safetensors, e.g.
 #   python -c "import torchvision, safetensors.torch as st; \
 #     st.save_file(torchvision.models.resnet34(weights='IMAGENET1K_V1').state_dict(), 'resnet34.safetensors')"
-# Without it the backbone starts from random weights (not the paper's setting).
+# The paper starts from ImageNet weights, so the script refuses to run
+# without RESNET34 unless told `--from-scratch` (random backbone weights:
+# not the paper's setting, and its numbers are not comparable to Tables III-V).
 # Output layout as scripts/compare.sh (under $OUT, default runs/paper).
 set -euo pipefail
+
+from_scratch=0
+for arg in "$@"; do
+  case $arg in
+    --from-scratch) from_scratch=1 ;;
+    -h|--help) sed -n '2,/^set -euo/p' "$0" | sed '$d'; exit 0 ;;
+    *) echo "paper-scale.sh: unknown argument '$arg' (only --from-scratch)" >&2; exit 2 ;;
+  esac
+done
+if [[ -z "${RESNET34:-}" && $from_scratch -eq 0 ]]; then
+  echo "paper-scale.sh: RESNET34 is not set. The paper's backbone starts from ImageNet weights;" >&2
+  echo "  set RESNET34=resnet34.safetensors (see the header of this script), or pass" >&2
+  echo "  --from-scratch to train from random weights (not the paper's setting)." >&2
+  exit 2
+fi
+if [[ -n "${RESNET34:-}" && ! -f "$RESNET34" ]]; then
+  echo "paper-scale.sh: RESNET34=$RESNET34 is not a file" >&2
+  exit 2
+fi
 
 OUT=${OUT:-runs/paper}
 DEVICE=${DEVICE:-cuda:0}

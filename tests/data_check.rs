@@ -169,3 +169,27 @@ fn csv_scans_and_decimal_second_stamps_are_accepted() {
     assert!(s.samples[0].scan.extension().unwrap() == "csv");
     assert_eq!(s.samples[0].stamp_ns, rows[0].stamp_ns);
 }
+
+#[test]
+fn a_sequence_in_both_splits_is_refused_by_check_and_open() {
+    let d = tempfile::tempdir().unwrap();
+    make(d.path());
+    assert!(Dataset::open(d.path()).is_ok());
+    std::fs::write(
+        d.path().join("splits.toml"),
+        "train = [\"seq-01\", \"seq-02\"]\neval = [\"seq-02\"]\n",
+    )
+    .unwrap();
+    let r = check(d.path(), &CheckOptions::default());
+    assert!(
+        r.errors
+            .iter()
+            .any(|e| e.contains("'seq-02' is in both train and eval")),
+        "{r}"
+    );
+    let err = Dataset::open(d.path()).unwrap_err();
+    assert!(
+        matches!(err, fusionloc::data::DataError::OverlappingSplits(ref s) if s == "'seq-02'"),
+        "{err}"
+    );
+}

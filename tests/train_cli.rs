@@ -336,3 +336,55 @@ fn uncertainty_head_trains_evaluates_calibrates_and_benches() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stdout).contains("with uncertainty"));
 }
+
+/// `eval --baselines` without a model: the three training-free answers, as
+/// a user runs them to see what a learned model adds.
+#[test]
+fn eval_baselines_need_no_model_and_the_scan_neighbour_beats_the_mean_pose() {
+    let out = exe()
+        .args(["eval", "--data"])
+        .arg(site_dir())
+        .args(["--baselines", "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let b = &json["baselines"];
+    for name in ["mean-pose", "scan-neighbour", "image-neighbour"] {
+        assert!(
+            b[name]["average"]["median_position_m"].as_f64().is_some(),
+            "{name} missing in {b}"
+        );
+    }
+    // The eval sequences drive through the rooms the training sequences
+    // cover, so the nearest training scan lands near the truth while the
+    // mean pose sits in the middle of the site.
+    let scan = b["scan-neighbour"]["pooled"]["mean_position_m"]
+        .as_f64()
+        .unwrap();
+    let mean = b["mean-pose"]["pooled"]["mean_position_m"]
+        .as_f64()
+        .unwrap();
+    assert!(scan < mean, "scan neighbour {scan} m vs mean pose {mean} m");
+
+    // Without --baselines a model is required; on the train split the
+    // baselines would look up their own answers.
+    let no_model = exe()
+        .args(["eval", "--data"])
+        .arg(site_dir())
+        .output()
+        .unwrap();
+    assert!(!no_model.status.success());
+    let on_train = exe()
+        .args(["eval", "--data"])
+        .arg(site_dir())
+        .args(["--baselines", "--split", "train"])
+        .output()
+        .unwrap();
+    assert!(!on_train.status.success());
+    assert!(String::from_utf8_lossy(&on_train.stderr).contains("remember the train split"));
+}

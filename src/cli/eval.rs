@@ -5,6 +5,7 @@ use clap::Args;
 use fusionloc::data::Dataset;
 use fusionloc::model::with_calibration;
 use fusionloc::model::Predictor;
+use fusionloc::train::baselines::{evaluate_baseline, Baseline};
 use fusionloc::train::log::{metrics_csv_path, read_records};
 use fusionloc::train::metrics::{EvalReport, SampleError};
 use fusionloc::train::uncertainty::UncertaintyReport;
@@ -16,9 +17,9 @@ pub struct EvalArgs {
     /// Dataset folder.
     #[arg(long)]
     pub data: PathBuf,
-    /// Model file.
-    #[arg(long)]
-    pub model: PathBuf,
+    /// Model file. May be left out with `--baselines` (baselines only).
+    #[arg(long, required_unless_present = "baselines")]
+    pub model: Option<PathBuf>,
     /// Split to evaluate: train | eval.
     #[arg(long, default_value = "eval")]
     pub split: String,
@@ -49,6 +50,37 @@ pub struct EvalArgs {
     /// from the fp32 ones (max and 99th percentile over the split).
     #[arg(long)]
     pub compare_fp32: bool,
+    /// Also evaluate the training-free baselines on the split (the mean
+    /// training pose, the nearest training scan, the nearest training image;
+    /// see docs/RESULTS.md): what a learned model adds over remembering
+    /// the training split.
+    #[arg(long)]
+    pub baselines: bool,
+}
+
+/// The baselines' reports, as JSON (name → report) and as printed tables.
+fn run_baselines(dataset: &Dataset, split: &str) -> anyhow::Result<(serde_json::Value, String)> {
+    if split == "train" {
+        anyhow::bail!("the baselines remember the train split; evaluate them on 'eval'");
+    }
+    let mut json = serde_json::Map::new();
+    let mut text = String::new();
+    for b in Baseline::ALL {
+        let errors = evaluate_baseline(b, dataset, "train", split)
+            .with_context(|| format!("baseline {b}"))?;
+        let report = EvalReport::from_samples(&errors)?;
+        text.push_str(&format!("\nbaseline {b}:\n{}", report.table()));
+        json.insert(b.name().to_string(), serde_json::to_value(&report)?);
+    }
+    Ok((serde_json::Value::Object(json), text))
+}
+
+fn write_json(a: &EvalArgs, json: &serde_json::Value) -> anyhow::Result<()> {
+    if let Some(p) = &a.json_out {
+        std::fs::write(p, serde_json::to_string_pretty(json)?)
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
 }
 
 /// Max and 99th percentile (nearest rank) of `v`; `v` is not empty.
@@ -94,19 +126,50 @@ fn file_stem(s: &str) -> String {
 }
 
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
-    let device = super::parse_device(&a.device)?;
-    let predictor = Predictor::load(&a.model, &device)
-        .and_then(|p| p.with_precision(a.precision))
-        .with_context(|| format!("loading model {}", a.model.display()))?;
     let dataset =
         Dataset::open(&a.data).with_context(|| format!("opening dataset {}", a.data.display()))?;
+    let baselines = if a.baselines {
+        Some(run_baselines(&dataset, &a.split)?)
+    } else {
+        None
+    };
+    let Some(model) = a.model.clone() else {
+        // Baselines only (`--model` is required without `--baselines`).
+        let (json, text) = baselines.unwrap_or_default();
+        let json = serde_json::json!({
+            "data": a.data.display().to_string(),
+            "split": a.split,
+            "baselines": json,
+        });
+        write_json(&a, &json)?;
+        if a.json {
+            outln!("{}", serde_json::to_string_pretty(&json)?);
+        } else {
+            outln!("baselines on {} split '{}':", dataset.meta.name, a.split);
+            out!("{text}");
+        }
+        return Ok(());
+    };
+    run_model(&a, &model, &dataset, baselines)
+}
+
+fn run_model(
+    a: &EvalArgs,
+    model: &std::path::Path,
+    dataset: &Dataset,
+    baselines: Option<(serde_json::Value, String)>,
+) -> anyhow::Result<()> {
+    let device = super::parse_device(&a.device)?;
+    let predictor = Predictor::load(model, &device)
+        .and_then(|p| p.with_precision(a.precision))
+        .with_context(|| format!("loading model {}", model.display()))?;
     let cfg = predictor.config();
     if let Some(site) = &cfg.site_id {
         if site != &dataset.meta.name {
             tracing::warn!(model_site = %site, dataset_site = %dataset.meta.name, "model was trained on another site");
         }
     }
-    let errors = evaluate_split(&predictor, &dataset, &a.split, a.batch)?;
+    let errors = evaluate_split(&predictor, dataset, &a.split, a.batch)?;
     let report = EvalReport::from_samples(&errors)?;
     let uncertainty = if predictor.has_uncertainty() {
         Some(UncertaintyReport::from_samples(
@@ -119,7 +182,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         None
     };
     let mut json = serde_json::json!({
-        "model": a.model.display().to_string(),
+        "model": model.display().to_string(),
         "data": a.data.display().to_string(),
         "split": a.split,
         "variant": cfg.variant,
@@ -131,26 +194,26 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     if let Some(u) = &uncertainty {
         json["uncertainty"] = serde_json::to_value(u)?;
     }
+    if let Some((b, _)) = &baselines {
+        json["baselines"] = b.clone();
+    }
     let mut fp32_table = None;
     if a.compare_fp32 {
-        let base = Predictor::load(&a.model, &device)
-            .with_context(|| format!("loading model {}", a.model.display()))?;
-        let base_errors = evaluate_split(&base, &dataset, &a.split, a.batch)?;
+        let base = Predictor::load(model, &device)
+            .with_context(|| format!("loading model {}", model.display()))?;
+        let base_errors = evaluate_split(&base, dataset, &a.split, a.batch)?;
         let base_report = EvalReport::from_samples(&base_errors)?;
         json["vs_fp32"] = deviation(&errors, &base_errors);
         fp32_table = Some(base_report.table());
         json["fp32_report"] = serde_json::to_value(&base_report)?;
     }
-    if let Some(p) = &a.json_out {
-        std::fs::write(p, serde_json::to_string_pretty(&json)?)
-            .with_context(|| format!("writing {}", p.display()))?;
-    }
+    write_json(a, &json)?;
     if a.json {
         outln!("{}", serde_json::to_string_pretty(&json)?);
     } else {
         outln!(
             "{} ({}{}) on {} split '{}':\n",
-            a.model.display(),
+            model.display(),
             cfg.variant,
             if cfg.variant == fusionloc::model::Variant::FusionLoc {
                 format!("-{:?}", cfg.norm).to_lowercase()
@@ -167,6 +230,9 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
                 "\nkeeping the most certain predictions (combined score, all samples pooled):\n"
             );
             out!("{}", u.table());
+        }
+        if let Some((_, text)) = &baselines {
+            out!("{text}");
         }
         if let Some(t) = &fp32_table {
             outln!("\nprecision fp32");
@@ -189,21 +255,19 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
                 "calibrating on the train split: percentiles and σ scales will be optimistic"
             );
         }
-        let bytes =
-            std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
+        let bytes = std::fs::read(model).with_context(|| format!("reading {}", model.display()))?;
         let bytes = with_calibration(&bytes, Some(u.calibration.clone()))?;
-        fusionloc::model::write_atomic(&a.model, &bytes)?;
+        fusionloc::model::write_atomic(model, &bytes)?;
         eprintln!(
             "stored the calibration ({} samples of split '{}') in {}",
             u.calibration.samples,
             a.split,
-            a.model.display()
+            model.display()
         );
     }
     if let Some(dir) = &a.plots {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let name = a
-            .model
+        let name = model
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
@@ -224,7 +288,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
             plots::sparsification(u, &title, &path)?;
             eprintln!("wrote {}", path.display());
         }
-        let csv = metrics_csv_path(&a.model);
+        let csv = metrics_csv_path(model);
         if csv.exists() {
             let recs = read_records(&csv)?;
             if !recs.is_empty() {

@@ -168,12 +168,10 @@ pub fn check(root: &Path, opts: &CheckOptions) -> CheckReport {
                     errors.push(format!("splits.toml: sequence '{n}' does not exist"));
                 }
             }
-            for n in &s.train {
-                if s.eval.contains(n) {
-                    errors.push(format!(
-                        "splits.toml: sequence '{n}' is in both train and eval"
-                    ));
-                }
+            for n in s.overlap() {
+                errors.push(format!(
+                    "splits.toml: sequence '{n}' is in both train and eval"
+                ));
             }
         }
         Err(e) => errors.push(format!("splits.toml: {e}")),

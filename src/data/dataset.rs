@@ -320,6 +320,16 @@ impl Dataset {
                 return Err(DataError::UnknownSequence(s.clone()));
             }
         }
+        let overlap = splits.overlap();
+        if !overlap.is_empty() {
+            return Err(DataError::OverlappingSplits(
+                overlap
+                    .iter()
+                    .map(|n| format!("'{n}'"))
+                    .collect::<Vec<_>>()
+                    .join(", "),
+            ));
+        }
         let mut sequences = Vec::new();
         for n in names {
             let idx = index_sequence(&root, &n, meta.tolerance_ns())?;

@@ -146,6 +146,18 @@ impl Splits {
         write_file(&root.join(SPLITS_FILE), text.as_bytes())
     }
 
+    /// Sequences named in both `train` and `eval`, in `train` order. A model
+    /// evaluated on sequences it trained on reports errors that mean nothing,
+    /// so [`super::Dataset::open`] refuses such splits and `data check`
+    /// reports them.
+    pub fn overlap(&self) -> Vec<&str> {
+        self.train
+            .iter()
+            .filter(|n| self.eval.contains(n))
+            .map(String::as_str)
+            .collect()
+    }
+
     /// Sequence names of a split (`train` or `eval`).
     pub fn get(&self, split: &str) -> Result<&[String], DataError> {
         match split {

@@ -40,6 +40,8 @@ pub enum DataError {
     UnknownSplit(String),
     #[error("splits.toml names sequence '{0}', which is not in sequences/")]
     UnknownSequence(String),
+    #[error("splits.toml puts sequence(s) {0} in both train and eval: an evaluation on training data means nothing (run `fusionloc data check`)")]
+    OverlappingSplits(String),
     #[error("{path}: {message}")]
     Sample { path: PathBuf, message: String },
     #[error("loader: {0}")]

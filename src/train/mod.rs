@@ -1,11 +1,13 @@
 //! Training and evaluation: the paper's recipe (Sec. IV-B) on candle.
 //!
 //! - [`optim`]: Adam with torch's L2 weight-decay semantics, resumable state;
+//! - [`baselines`]: training-free answers (mean pose, nearest scan, nearest image) that calibrate a model's errors;
 //! - [`metrics`]: median / mean position (m) and orientation (deg) errors in the paper's table form;
 //! - [`plots`]: error maps (Fig. 6/8) and error curves over epochs (Fig. 7) as PNG;
 //! - [`checkpoint`]: model weights + optimizer + epoch + RNG in one safetensors file;
 //! - [`log`]: the per-epoch metrics CSV written beside the model.
 
+pub mod baselines;
 pub mod checkpoint;
 pub mod log;
 pub mod metrics;
