@@ -1,7 +1,9 @@
 //! ROS 2 interop shared by the bag importer/writer and the ROS 2 transport:
 //! the message types ([`msg`]) with their ROS names and `.msg` definitions,
 //! the CDR wire format ([`cdr`]), conversions to and from the crate's own
-//! sensor types ([`convert`]) and an MCAP bag writer ([`bag`]).
+//! sensor types ([`convert`]), an MCAP bag writer ([`bag`]), REP-2011 type
+//! hashes ([`typehash`]) and rmw_zenoh's key, attachment and liveliness
+//! conventions ([`rmw`]; no Zenoh here, the transports declare them).
 //!
 //! Each submodule is a namespace (nothing is re-exported here).
 //!
@@ -13,3 +15,5 @@ pub mod bag;
 pub mod cdr;
 pub mod convert;
 pub mod msg;
+pub mod rmw;
+pub mod typehash;

@@ -380,7 +380,43 @@ pub const DEFINITIONS: &[(&str, &str)] = &[
         "std_srvs/srv/Trigger_Response",
         "bool success\nstring message\n",
     ),
+    // The service event message every ROS 2 service type carries (Iron on);
+    // only its type description matters here (the Trigger type hash).
+    (
+        "service_msgs/msg/ServiceEventInfo",
+        "uint8 event_type\nbuiltin_interfaces/Time stamp\nchar[16] client_gid\nint64 sequence_number\n",
+    ),
+    (
+        "std_srvs/srv/Trigger_Event",
+        "service_msgs/ServiceEventInfo info\nstd_srvs/srv/Trigger_Request[<=1] request\nstd_srvs/srv/Trigger_Response[<=1] response\n",
+    ),
 ];
+
+/// ROS 2 service types: full name -> (request, response, event) message types.
+pub const SERVICES: &[(&str, [&str; 3])] = &[(
+    "std_srvs/srv/Trigger",
+    [
+        "std_srvs/srv/Trigger_Request",
+        "std_srvs/srv/Trigger_Response",
+        "std_srvs/srv/Trigger_Event",
+    ],
+)];
+
+/// `pkg/msg/Type` (or `pkg/srv/Type`) as the DDS type name rmw_zenoh puts in
+/// its key expressions and liveliness tokens: `pkg::msg::dds_::Type_`.
+pub fn dds_type_name(type_name: &str) -> String {
+    let mut parts: Vec<&str> = type_name.split('/').collect();
+    let last = parts.pop().unwrap_or_default();
+    let mut out = String::new();
+    for p in parts {
+        out.push_str(p);
+        out.push_str("::");
+    }
+    out.push_str("dds_::");
+    out.push_str(last);
+    out.push('_');
+    out
+}
 
 /// The `.msg` definition of one type (without its dependencies).
 pub fn definition(type_name: &str) -> Option<&'static str> {
