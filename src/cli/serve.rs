@@ -84,6 +84,13 @@ pub struct ServeArgs {
     /// Run models on CUDA device 0 (needs the `cuda` feature).
     #[arg(long)]
     pub cuda: bool,
+    /// Serve a ROS 2 robot over rmw_zenoh, `NAMESPACE=SITE` (repeatable;
+    /// docs/ROS2.md); the config's `[[ros2.robots]]` has every setting.
+    #[arg(long = "ros2-robot", value_name = "NAMESPACE=SITE")]
+    pub ros2_robots: Vec<String>,
+    /// ROS_DOMAIN_ID of the --ros2-robot robots.
+    #[arg(long = "ros2-domain", default_value_t = 0)]
+    pub ros2_domain: u32,
 }
 
 fn config_from(a: &ServeArgs) -> anyhow::Result<ServeConfig> {
@@ -147,6 +154,16 @@ fn config_from(a: &ServeArgs) -> anyhow::Result<ServeConfig> {
     }
     for s in &a.sites {
         cfg.sites.entry(s.clone()).or_default();
+    }
+    for spec in &a.ros2_robots {
+        let r = fusionloc::serve::ros2::Ros2Robot::from_flag(spec, a.ros2_domain)
+            .map_err(anyhow::Error::msg)?;
+        cfg.ros2.robots.push(r);
+    }
+    // A ROS 2 robot's site is served (NO_ACTIVE_MODEL until it has a model).
+    let ros_sites: Vec<String> = cfg.ros2.robots.iter().map(|r| r.site.clone()).collect();
+    for s in ros_sites {
+        cfg.sites.entry(s).or_default();
     }
     cfg.validate()?;
     Ok(cfg)
@@ -221,6 +238,18 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
             }
         });
     });
+    let ros2 = if cfg.ros2.robots.is_empty() {
+        None
+    } else {
+        let b = fusionloc::serve::ros2::Ros2Bridge::start(
+            service.clone(),
+            server.session().clone(),
+            &cfg.ros2,
+        )
+        .await?;
+        eprintln!("fusionloc serve: ROS 2 (rmw_zenoh) robots {:?}", b.robots());
+        Some(b)
+    };
     let (admin_stop, admin_task) = if admin_enabled {
         let (stop, task) = start_admin(&cfg, manager.clone()).await?;
         (Some(stop), Some(task))
@@ -272,6 +301,10 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
     }
     if let Some(t) = admin_task {
         let _ = t.await;
+    }
+    if let Some(b) = &ros2 {
+        b.shutdown().await;
+        tracing::info!(counts = ?b.counters().snapshot(), "ROS 2 side stopped");
     }
     let drained = server.shutdown(Duration::from_secs(a.drain_timeout)).await;
     log_stats(&service);

@@ -1,6 +1,7 @@
 //! `fusionloc.toml`: the service's configuration (every field has a default).
 
 pub use super::fusionloc::{Precision, PrecisionPolicy};
+use super::ros2::Ros2Settings;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -249,6 +250,8 @@ pub struct ServeConfig {
     /// served too.
     pub sites: BTreeMap<String, SiteSettings>,
     pub admin: AdminSettings,
+    /// ROS 2 robots served over rmw_zenoh (`[[ros2.robots]]`, docs/ROS2.md).
+    pub ros2: Ros2Settings,
 }
 
 impl Default for ServeConfig {
@@ -263,6 +266,7 @@ impl Default for ServeConfig {
             precision: Precision::Fp32,
             sites: BTreeMap::new(),
             admin: AdminSettings::default(),
+            ros2: Ros2Settings::default(),
         }
     }
 }
@@ -350,6 +354,7 @@ impl ServeConfig {
         if self.limits.max_inflight == 0 || self.limits.max_message_bytes == 0 {
             return bad("limits.max_inflight and limits.max_message_bytes must be >= 1".into());
         }
+        self.ros2.validate().map_err(ConfigError::Invalid)?;
         Ok(())
     }
 

@@ -22,6 +22,7 @@ mod metrics;
 mod models;
 mod outbox;
 mod rate;
+pub mod ros2;
 mod service;
 mod site;
 mod slot;

@@ -66,6 +66,13 @@ pub struct Service {
     reply_counters: Arc<OutboxCounters>,
 }
 
+/// A request as a transport hands it over: protobuf bytes, or already
+/// decoded (with the size of the messages it came in).
+enum Incoming<'a> {
+    Bytes(&'a [u8]),
+    Decoded(Box<RelocalizeRequest>, usize),
+}
+
 struct Rejection {
     status: Status,
     message: String,
@@ -188,8 +195,41 @@ impl Service {
     /// Handles one request received on the key of `(key_site, key_robot)`
     /// (already validated ids). Every call yields exactly one response.
     pub async fn relocalize(&self, payload: &[u8], key_site: &str, key_robot: &str) -> Reply {
-        let received = Instant::now();
         let request_id = proto::peek_request_id(payload).unwrap_or(0);
+        self.handle(Incoming::Bytes(payload), request_id, key_site, key_robot)
+            .await
+    }
+
+    /// The same for a transport that decodes its own wire format (the ROS 2
+    /// side): `request` is already decoded, `wire_bytes` is the size of the
+    /// messages it came in (checked against `limits.max_message_bytes` as a
+    /// protobuf payload would be). Same limits, batching, stats and exactly
+    /// one response.
+    pub async fn relocalize_request(
+        &self,
+        request: RelocalizeRequest,
+        wire_bytes: usize,
+        key_site: &str,
+        key_robot: &str,
+    ) -> Reply {
+        let request_id = request.request_id;
+        self.handle(
+            Incoming::Decoded(Box::new(request), wire_bytes),
+            request_id,
+            key_site,
+            key_robot,
+        )
+        .await
+    }
+
+    async fn handle(
+        &self,
+        incoming: Incoming<'_>,
+        request_id: u64,
+        key_site: &str,
+        key_robot: &str,
+    ) -> Reply {
+        let received = Instant::now();
         let site = self.site(key_site);
         let mut response = RelocalizeResponse {
             request_id,
@@ -213,7 +253,7 @@ impl Service {
                 Ok(p) => {
                     permit = Some(p);
                     self.process(
-                        payload,
+                        incoming,
                         key_site,
                         key_robot,
                         site.as_deref(),
@@ -260,29 +300,35 @@ impl Service {
 
     async fn process(
         &self,
-        payload: &[u8],
+        incoming: Incoming<'_>,
         key_site: &str,
         key_robot: &str,
         site: Option<&Site>,
         received: Instant,
         response: &mut RelocalizeResponse,
     ) -> Result<Status, Rejection> {
-        if payload.len() > self.limits.max_message_bytes {
+        let size = match &incoming {
+            Incoming::Bytes(p) => p.len(),
+            Incoming::Decoded(_, n) => *n,
+        };
+        if size > self.limits.max_message_bytes {
             return Err(reject(
                 Status::PayloadTooLarge,
                 format!(
-                    "message is {} bytes, more than the {} allowed",
-                    payload.len(),
+                    "message is {size} bytes, more than the {} allowed",
                     self.limits.max_message_bytes
                 ),
             ));
         }
-        let req = RelocalizeRequest::decode(payload).map_err(|e| {
-            reject(
-                Status::MalformedMessage,
-                format!("not a RelocalizeRequest: {e}"),
-            )
-        })?;
+        let req = match incoming {
+            Incoming::Bytes(payload) => RelocalizeRequest::decode(payload).map_err(|e| {
+                reject(
+                    Status::MalformedMessage,
+                    format!("not a RelocalizeRequest: {e}"),
+                )
+            })?,
+            Incoming::Decoded(req, _) => *req,
+        };
         response.request_id = req.request_id;
         response.stamp_ns = req.stamp_ns;
         for (field, body, key) in [
