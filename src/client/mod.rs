@@ -14,6 +14,7 @@
 //! ```
 
 pub mod fleet;
+pub mod ros2;
 
 use crate::proto::keys::{self, RobotId, SiteId};
 use crate::proto::{self, RangeEncoding, RelocalizeRequest, RelocalizeResponse, Status};
