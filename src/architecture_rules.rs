@@ -85,7 +85,31 @@ fn model_knows_nothing_of_transport_files_on_a_site_or_the_service() {
             "crate::registry",
             "crate::client",
             "crate::proto",
+            "crate::ros",
         ],
+    );
+}
+
+#[test]
+fn the_ros2_transport_enters_through_the_service() {
+    forbid(
+        "serve::ros2 is a transport: it reaches models only through Service (no model, batcher or site internals)",
+        "serve/ros2",
+        &[],
+        &[
+            "crate::model",
+            "batcher",
+            "super::super::site",
+            "Job",
+            "ModelSlot",
+            "ActiveModel",
+        ],
+    );
+    forbid(
+        "the ROS 2 settings are plain data",
+        "serve/ros2/settings.rs",
+        &[],
+        &["zenoh", "super::super::service", "tokio"],
     );
 }
 

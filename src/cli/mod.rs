@@ -11,6 +11,7 @@ pub mod model;
 mod models;
 pub mod predict;
 mod robots;
+mod robots_ros2;
 pub mod serve;
 mod sim;
 pub mod train;

@@ -75,6 +75,11 @@ pub struct RobotsArgs {
     /// succeeded.
     #[arg(long, value_name = "FRACTION")]
     pub max_error_rate: Option<f64>,
+    /// Behave as ROS 2 robots on rmw_zenoh instead (docs/ROS2.md): publish
+    /// CompressedImage + LaserScan, call <ns>/fusionloc/relocalize, read
+    /// <ns>/initialpose. The server needs --ros2-robot <ns>=<site> for each.
+    #[command(flatten)]
+    pub ros2: super::robots_ros2::Ros2FleetArgs,
 }
 
 /// Why a finished run counts as failed: no pose at all, or more errors than
@@ -152,6 +157,10 @@ pub fn run(a: RobotsArgs) -> anyhow::Result<()> {
     let ds = Dataset::open(&a.data).with_context(|| format!("opening {}", a.data.display()))?;
     let site = a.site.clone().unwrap_or_else(|| ds.meta.name.clone());
     let sequences = load_frames(&a, &ds)?;
+    if a.ros2.ros2 {
+        let verdict = |requests, ok| run_verdict(requests, ok, a.max_error_rate);
+        return super::robots_ros2::run(&a, &sequences, verdict);
+    }
     let cfg = FleetConfig {
         endpoints: a.zenoh_connect.clone(),
         site,

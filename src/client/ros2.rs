@@ -244,13 +244,16 @@ impl SimRobot {
                 .timeout(Duration::from_secs(2))
                 .await
                 .map_err(terr)?;
+            // Read every reply (dropping the receiver early makes Zenoh log errors).
+            let mut found = false;
             while let Ok(r) = replies.recv_async().await {
                 if let Ok(s) = r.result() {
                     let k = s.key_expr().as_str();
-                    if k.contains("/SS/") && k.contains(&format!("/{name}/")) {
-                        return Ok(());
-                    }
+                    found |= k.contains("/SS/") && k.contains(&format!("/{name}/"));
                 }
+            }
+            if found {
+                return Ok(());
             }
             if Instant::now() >= deadline {
                 return Err(ClientError::Timeout(timeout));

@@ -26,9 +26,7 @@ pub const QOS_DEFAULT_DEPTH_10: &str = "::,10:,:,:,,";
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum RmwError {
-    #[error("no attachment (every rmw_zenoh publication and service call carries one)")]
-    NoAttachment,
-    #[error("attachment of {0} bytes is neither rmw_zenoh layout")]
+    #[error("attachment of {0} bytes is in neither of the two known layouts")]
     BadAttachment(usize),
     #[error("key {0:?} is not <domain>/<name>/<type>/<hash>")]
     BadKey(String),
@@ -54,6 +52,16 @@ impl EntityKind {
             Self::ServiceClient => "SC",
         }
     }
+}
+
+/// A ROS name (namespace, topic, node): `/`-separated tokens of ASCII
+/// letters, digits and `_`, none starting with a digit.
+pub fn is_ros_name(s: &str) -> bool {
+    !s.is_empty()
+        && s.split('/').filter(|p| !p.is_empty()).all(|p| {
+            p.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
+                && !p.starts_with(|c: char| c.is_ascii_digit())
+        })
 }
 
 /// `/` -> `%`, as rmw_zenoh mangles names inside a token chunk.

@@ -144,13 +144,7 @@ impl Ros2Robot {
     }
 }
 
-fn ros_name_ok(s: &str) -> bool {
-    !s.is_empty()
-        && s.split('/').filter(|p| !p.is_empty()).all(|p| {
-            p.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
-                && !p.starts_with(|c: char| c.is_ascii_digit())
-        })
-}
+use crate::ros::rmw::is_ros_name as ros_name_ok;
 
 impl Ros2Settings {
     /// Rejects robots the bridge cannot serve; `Err` says which and why.
@@ -207,6 +201,26 @@ impl Ros2Settings {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_sample_in_ros2_md_parses_with_the_defaults() {
+        #[derive(Deserialize)]
+        struct File {
+            ros2: Ros2Settings,
+        }
+        let doc = include_str!("../../../docs/ROS2.md");
+        let sample = doc
+            .split("```toml\n")
+            .nth(1)
+            .and_then(|t| t.split("```").next())
+            .unwrap();
+        let f: File = toml::from_str(sample).unwrap();
+        f.ros2.validate().unwrap();
+        let r = &f.ros2.robots[0];
+        let d = Ros2Robot::from_flag("robot1=set01", 0).unwrap();
+        assert_eq!(r, &d, "the sample lists the defaults");
+        assert_eq!(f.ros2.node_name.as_deref(), Some("fusionloc"));
+    }
 
     #[test]
     fn parses_defaults_flags_and_rejects_bad_robots() {
