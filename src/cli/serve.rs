@@ -281,6 +281,7 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
         }
     );
     let stats_service = service.clone();
+    let ros2_counts = ros2.as_ref().map(|b| b.counters().clone());
     let interval = a.stats_interval;
     let stats_task = tokio::spawn(async move {
         if interval == 0 {
@@ -291,6 +292,9 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
         loop {
             t.tick().await;
             log_stats(&stats_service);
+            if let Some(c) = &ros2_counts {
+                tracing::info!(counts = ?c.snapshot(), "ROS 2 stats");
+            }
         }
     });
     wait_for_signal().await;

@@ -451,6 +451,14 @@ fn check_key(ctx: &Ctx, key: &str, e: &Expect) -> bool {
         }
         return false;
     }
+    if hash == typehash::HASH_NOT_SUPPORTED && e.hash != hash {
+        // A Humble robot: its data is fine, but it will not match our
+        // publications unless the robot is configured `humble = true`.
+        ctx.counters.add("humble_hash_seen");
+        if let Some(suppressed) = ctx.warn.allow("ros2-humble") {
+            tracing::warn!(topic = %e.name, suppressed, "robot sends TypeHashNotSupported (Humble): set humble = true for it, or its initialpose subscription will not match ours");
+        }
+    }
     if hash != e.hash && hash != typehash::HASH_NOT_SUPPORTED {
         ctx.counters.add("wrong_type_hash");
         if let Some(suppressed) = ctx.warn.allow("ros2-wrong-hash") {
