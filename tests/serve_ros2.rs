@@ -42,7 +42,7 @@ async fn bridge(ts: &TestServer, robots: Vec<Ros2Robot>) -> Ros2Bridge {
 async fn sim(ts: &TestServer, ns: &str, layout: AttachmentLayout) -> SimRobot {
     let mut c = SimRobotConfig::new(0, ns);
     c.layout = layout;
-    let r = SimRobot::connect(&[ts.endpoint.clone()], c).await.unwrap();
+    let r = SimRobot::connect(std::slice::from_ref(&ts.endpoint), c).await.unwrap();
     r.wait_for_service(T).await.unwrap();
     r
 }
