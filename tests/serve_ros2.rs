@@ -42,7 +42,9 @@ async fn bridge(ts: &TestServer, robots: Vec<Ros2Robot>) -> Ros2Bridge {
 async fn sim(ts: &TestServer, ns: &str, layout: AttachmentLayout) -> SimRobot {
     let mut c = SimRobotConfig::new(0, ns);
     c.layout = layout;
-    let r = SimRobot::connect(std::slice::from_ref(&ts.endpoint), c).await.unwrap();
+    let r = SimRobot::connect(std::slice::from_ref(&ts.endpoint), c)
+        .await
+        .unwrap();
     r.wait_for_service(T).await.unwrap();
     r
 }
@@ -429,6 +431,134 @@ async fn a_lost_amcl_triggers_one_relocalization_per_interval() {
         assert!(a.response.success);
         assert_eq!(br.counters().get("amcl_pose"), 3);
         assert_eq!(br.counters().get("auto_relocalize"), 1);
+        br.shutdown().await;
+    })
+    .await;
+}
+
+/// Kills the child process when the test ends (also on a failure).
+struct Child(std::process::Child);
+
+impl Drop for Child {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// The user's path: `fusionloc serve --ros2-robot` and `fusionloc robots --ros2`.
+#[test]
+fn the_cli_serves_a_simulated_ros2_fleet() {
+    let bin = || {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_fusionloc"));
+        c.env("FUSIONLOC_LOG", "warn");
+        c
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("set01");
+    let out = bin()
+        .args([
+            "sim", "generate", "--site", "set01", "--scale", "0.01", "--out",
+        ])
+        .arg(&data)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let cfg = ModelConfig::tiny(Variant::FusionLoc, 32, 64);
+    let (vm, _, _) = build_model(&cfg, 2, &Device::Cpu).unwrap();
+    let model = dir.path().join("m.safetensors");
+    std::fs::write(&model, model_to_bytes(&vm, &cfg).unwrap()).unwrap();
+    let ep = free_endpoint();
+    let _server = Child(
+        bin()
+            .args([
+                "serve",
+                "--zenoh-listen",
+                &ep,
+                "--stats-interval",
+                "0",
+                "--no-admin",
+            ])
+            .arg("--model")
+            .arg(format!("set01={}", model.display()))
+            .args([
+                "--ros2-robot",
+                "robot0=set01",
+                "--ros2-robot",
+                "robot1=set01",
+            ])
+            .arg("--registry")
+            .arg(dir.path().join("registry"))
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    // `robots --ros2` waits up to 10 s for the service in the ROS graph.
+    let mut report = None;
+    let mut last = String::new();
+    for _ in 0..10 {
+        let out = bin()
+            .args(["robots", "--ros2", "--zenoh-connect", &ep, "--data"])
+            .arg(&data)
+            .args(["--count", "2", "--rate", "10", "--duration", "1", "--json"])
+            .args(["--ros2-attachment", "labelled"])
+            .output()
+            .unwrap();
+        if out.status.success() {
+            report = Some(serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap());
+            break;
+        }
+        last = String::from_utf8_lossy(&out.stderr).into_owned();
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    let report = report.unwrap_or_else(|| panic!("robots --ros2 never succeeded: {last}"));
+    let requests = report["requests"].as_u64().unwrap();
+    assert!(requests >= 4, "{report}");
+    assert_eq!(report["ok"].as_u64().unwrap(), requests, "{report}");
+    assert_eq!(
+        report["initialpose_received"].as_u64().unwrap(),
+        requests,
+        "{report}"
+    );
+    assert!(
+        report["pose_error"]["count"].as_u64().unwrap() > 0,
+        "{report}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_humble_robot_without_type_hashes_is_served_when_configured_so() {
+    bounded(async {
+        let ts = start_cafe().await;
+        let mut rc = robot_cfg("robot1", "cafe");
+        rc.humble = true;
+        let br = bridge(&ts, vec![rc]).await;
+        let mut c = SimRobotConfig::new(0, "robot1");
+        c.humble = true;
+        let robot = SimRobot::connect(std::slice::from_ref(&ts.endpoint), c)
+            .await
+            .unwrap();
+        robot.wait_for_service(T).await.unwrap();
+        assert!(robot.scan_key().ends_with("/TypeHashNotSupported"));
+        let (image, s) = (png(40, 30, 3), scan(8));
+        let t = now_ns();
+        robot.publish_scan(t, &s).await.unwrap();
+        robot
+            .publish_image(t, &image, ImageFormat::Png)
+            .await
+            .unwrap();
+        let a = robot.call_relocalize(T).await.unwrap();
+        assert!(a.response.success, "{}", a.response.message);
+        let ip = robot
+            .next_initialpose(T)
+            .await
+            .expect("initialpose on the Humble key");
+        assert_eq!(ip.msg.header.stamp, msg::Time::from_nanos(t));
+        assert_eq!(br.counters().get("wrong_type_hash"), 0);
         br.shutdown().await;
     })
     .await;
