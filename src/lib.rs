@@ -29,7 +29,10 @@
 //!   [`train::log`], [`train::plots`]); measurements: [`sensor`];
 //! - ROS 2: [`ros`] (namespaces [`ros::msg`] message types, [`ros::cdr`]
 //!   wire format, [`ros::convert`] to the crate's types, [`ros::bag`] MCAP
-//!   writer), used by [`data::mcap`] (bag import) and [`sim::bag`].
+//!   writer, [`ros::typehash`] REP-2011 type hashes, [`ros::rmw`]
+//!   rmw_zenoh's keys, attachments and liveliness tokens), used by
+//!   [`data::mcap`] (bag import), [`sim::bag`], the ROS 2 transport
+//!   [`serve::ros2`] and the simulated ROS 2 robots [`client::ros2`].
 //!
 //! Every item has one path: a module's building blocks are private and
 //! their public items re-exported once at the module (`model::Predictor`,

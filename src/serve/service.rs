@@ -1,6 +1,8 @@
 //! The transport-independent core: admission, decoding, preprocessing and the
 //! hand-off to a site's batcher. The Zenoh endpoint (and tests) feed it raw
-//! request bytes and publish the response it returns.
+//! request bytes ([`Service::relocalize`]), the ROS 2 transport already
+//! decoded requests ([`Service::relocalize_request`]); both publish the one
+//! response it returns.
 
 use super::backend::ActiveModel;
 use super::batcher::{BatchError, Job};

@@ -22,7 +22,7 @@
 //!
 //! Every publication and reply carries an rmw_zenoh attachment in the layout
 //! the robot itself sends (both layouts are read). Sends go through the
-//! per-robot [`Outbox`], never on the async runtime. Nothing here reaches
+//! per-robot outbox (`serve::outbox`), never on the async runtime. Nothing here reaches
 //! the model or the batcher.
 
 pub mod pairing;

@@ -45,9 +45,9 @@ impl AttachmentChoice {
 pub struct AutoRelocalize {
     /// Topic of AMCL's estimate (relative to the namespace).
     pub topic: String,
-    /// Trigger when covariance[0] + covariance[7] (x/y variances, m²) is above this.
+    /// Trigger when `covariance[0] + covariance[7]` (x/y variances, m²) is above this.
     pub xy_trace_above: f64,
-    /// Trigger when covariance[35] (yaw variance, rad²) is above this.
+    /// Trigger when `covariance[35]` (yaw variance, rad²) is above this.
     pub yaw_variance_above: f64,
     /// At most one automatic relocalization per this many seconds.
     pub min_interval_s: f64,
