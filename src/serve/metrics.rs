@@ -12,6 +12,7 @@
 //! | `fusionloc_active_version` | gauge | `site` |
 //! | `fusionloc_registry_problems` | gauge | — |
 //! | `fusionloc_replies` | counter | `outcome` (`sent`, `dropped`: the robot's reply queue was full, `slow`: a send took over 100 ms) |
+//! | `fusionloc_transport_events` | counter | `transport` (`ros2`), `event` (`image`, `stale_pair`, `wrong_type_hash`, ... docs/ROS2.md) |
 
 use super::outbox::OutboxCounters;
 use super::service::UNROUTED;
@@ -38,6 +39,8 @@ struct Scrape {
     problems: usize,
     /// Replies sent, dropped, slow.
     replies: [u64; 3],
+    /// (transport, event, count).
+    events: Vec<(String, String, u64)>,
 }
 
 /// Upper-case status name as the metrics and the admin API report it.
@@ -174,6 +177,18 @@ impl Collector for Scrape {
             m.encode_family(&l)?
                 .encode_counter::<NoLabelSet, _, u64>(n, None)?;
         }
+        drop(m);
+        let mut m = enc.encode_descriptor(
+            "fusionloc_transport_events",
+            "Transport-level outcomes that are not requests of their own (ROS 2: messages received, malformed, of a wrong type or hash, pairs missing, too far apart or stale, poses published), by transport and event.",
+            None,
+            MetricType::Counter,
+        )?;
+        for (transport, event, n) in &self.events {
+            let l = [("transport", transport.clone()), ("event", event.clone())];
+            m.encode_family(&l)?
+                .encode_counter::<NoLabelSet, _, u64>(n, None)?;
+        }
         Ok(())
     }
 }
@@ -184,6 +199,7 @@ pub fn render(
     registry: &[RegistrySite],
     problems: usize,
     replies: &OutboxCounters,
+    events: &[(String, String, u64)],
 ) -> String {
     use std::sync::atomic::Ordering::Relaxed;
     let mut reg = prometheus_client::registry::Registry::default();
@@ -196,6 +212,7 @@ pub fn render(
             replies.dropped.load(Relaxed),
             replies.slow.load(Relaxed),
         ],
+        events: events.to_vec(),
     }));
     let mut out = String::new();
     if let Err(e) = prometheus_client::encoding::text::encode(&mut out, &reg) {
@@ -228,7 +245,8 @@ mod tests {
         replies
             .dropped
             .fetch_add(3, std::sync::atomic::Ordering::Relaxed);
-        let m = render(&[snap], &reg, 0, &replies);
+        let events = vec![("ros2".to_string(), "stale_pair".to_string(), 3)];
+        let m = render(&[snap], &reg, 0, &replies, &events);
         for line in [
             "# TYPE fusionloc_requests counter",
             "fusionloc_requests_total{site=\"cafe\",status=\"OK\"} 1",
@@ -244,6 +262,7 @@ mod tests {
             "fusionloc_active_version{site=\"cafe\"} 7",
             "fusionloc_registry_problems 0",
             "fusionloc_replies_total{outcome=\"dropped\"} 3",
+            "fusionloc_transport_events_total{transport=\"ros2\",event=\"stale_pair\"} 3",
             "# EOF",
         ] {
             assert!(m.lines().any(|l| l == line), "{line:?} missing from\n{m}");

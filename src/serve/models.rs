@@ -511,6 +511,7 @@ impl Models for ModelManager {
             &registry,
             reg.problems().len(),
             self.service.reply_counters(),
+            &self.service.transport_events(),
         )
     }
 }

@@ -66,6 +66,9 @@ pub struct Service {
     site_preprocess: Option<usize>,
     /// What happened to the replies the transport sent (its outbox counts).
     reply_counters: Arc<OutboxCounters>,
+    /// Transport-level outcomes that are no request of their own, by
+    /// (transport, event): e.g. ("ros2", "stale_pair").
+    transport_events: parking_lot::Mutex<BTreeMap<(&'static str, &'static str), u64>>,
 }
 
 /// A request as a transport hands it over: protobuf bytes, or already
@@ -106,6 +109,7 @@ impl Service {
             robot_rate: RobotRateLimiter::new(limits.robot_rate, limits.robot_burst),
             preprocess_slots: parking_lot::Mutex::new(BTreeMap::new()),
             reply_counters: Arc::default(),
+            transport_events: parking_lot::Mutex::new(BTreeMap::new()),
             site_preprocess,
             sites: RwLock::new(BTreeMap::new()),
             default_batching,
@@ -180,6 +184,25 @@ impl Service {
     /// Replies sent, dropped and slow, as counted by the transport's outbox.
     pub fn reply_counters(&self) -> &Arc<OutboxCounters> {
         &self.reply_counters
+    }
+
+    /// Counts one transport-level outcome (`/metrics`:
+    /// `fusionloc_transport_events_total{transport, event}`).
+    pub fn count_transport_event(&self, transport: &'static str, event: &'static str) {
+        *self
+            .transport_events
+            .lock()
+            .entry((transport, event))
+            .or_default() += 1;
+    }
+
+    /// How often each transport-level outcome happened: (transport, event, count).
+    pub fn transport_events(&self) -> Vec<(String, String, u64)> {
+        self.transport_events
+            .lock()
+            .iter()
+            .map(|((t, e), n)| (t.to_string(), e.to_string(), *n))
+            .collect()
     }
 
     /// Counts a request that could not even be attributed to a robot (bad key).

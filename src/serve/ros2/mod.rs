@@ -74,30 +74,39 @@ fn zerr(e: impl std::fmt::Display) -> Ros2Error {
     Ros2Error::Zenoh(e.to_string())
 }
 
+/// Name of this transport in the service's transport event counters.
+pub const TRANSPORT: &str = "ros2";
+
 /// What happened on the ROS 2 side, by outcome (`image`, `scan`,
 /// `malformed_cdr`, `wrong_type`, `wrong_type_hash`, `bad_attachment`,
 /// `no_pair`, `pair_too_far_apart`, `stale_pair`, `service_call`,
 /// `auto_relocalize`, `relocalize_failed`, `low_confidence`,
-/// `initialpose_published`, `pose_published`, ...).
-#[derive(Debug, Default)]
+/// `initialpose_published`, `pose_published`, ...), kept in the service's
+/// transport event counters (so `/metrics` shows them as
+/// `fusionloc_transport_events_total{transport="ros2",event=...}`).
 pub struct Ros2Counters {
-    counts: Mutex<BTreeMap<&'static str, u64>>,
+    service: Arc<Service>,
 }
 
 impl Ros2Counters {
     fn add(&self, what: &'static str) {
-        *self.counts.lock().entry(what).or_default() += 1;
+        self.service.count_transport_event(TRANSPORT, what);
     }
 
     pub fn get(&self, what: &str) -> u64 {
-        self.counts.lock().get(what).copied().unwrap_or(0)
+        self.service
+            .transport_events()
+            .into_iter()
+            .find(|(t, e, _)| t == TRANSPORT && e == what)
+            .map_or(0, |(_, _, n)| n)
     }
 
     pub fn snapshot(&self) -> BTreeMap<String, u64> {
-        self.counts
-            .lock()
-            .iter()
-            .map(|(k, v)| (k.to_string(), *v))
+        self.service
+            .transport_events()
+            .into_iter()
+            .filter(|(t, _, _)| t == TRANSPORT)
+            .map(|(_, e, n)| (e, n))
             .collect()
     }
 }
@@ -223,9 +232,11 @@ impl Ros2Bridge {
                 service.reply_counters().clone(),
                 runtime.clone(),
             ),
+            counters: Arc::new(Ros2Counters {
+                service: service.clone(),
+            }),
             service,
             session,
-            counters: Arc::default(),
             warn: Arc::new(WarnLimiter::new(Duration::from_secs(10))),
             runtime,
         };
