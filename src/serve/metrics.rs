@@ -177,7 +177,6 @@ impl Collector for Scrape {
             m.encode_family(&l)?
                 .encode_counter::<NoLabelSet, _, u64>(n, None)?;
         }
-        drop(m);
         let mut m = enc.encode_descriptor(
             "fusionloc_transport_events",
             "Transport-level outcomes that are not requests of their own (ROS 2: messages received, malformed, of a wrong type or hash, pairs missing, too far apart or stale, poses published), by transport and event.",
