@@ -563,3 +563,93 @@ async fn a_humble_robot_without_type_hashes_is_served_when_configured_so() {
     })
     .await;
 }
+
+/// A backend with an uncertainty head whose every score (1.0) is above the
+/// calibration's threshold (0.5 at any percentile).
+struct Uncertain(Arc<TestBackend>);
+
+impl PoseBackend for Uncertain {
+    fn inputs(&self) -> &fusionloc::model::preprocess::InputSpec {
+        self.0.inputs()
+    }
+    fn infer(
+        &self,
+        batch: &[PreparedSample],
+    ) -> Result<Vec<fusionloc::sensor::Pose2>, fusionloc::serve::BackendError> {
+        self.0.infer(batch)
+    }
+    fn infer_with_uncertainty(
+        &self,
+        batch: &[PreparedSample],
+    ) -> Result<Vec<fusionloc::serve::Inferred>, fusionloc::serve::BackendError> {
+        Ok(self
+            .0
+            .infer(batch)?
+            .into_iter()
+            .map(|pose| fusionloc::serve::Inferred {
+                pose,
+                uncertainty: Some(fusionloc::serve::PoseSpread {
+                    covariance: [[0.04, 0.01, 0.0], [0.01, 0.09, 0.0], [0.0, 0.0, 0.3]],
+                    score: 1.0,
+                    percentile: Some(99.0),
+                }),
+            })
+            .collect())
+    }
+    fn score_threshold(&self, _percentile: f64) -> Option<f64> {
+        Some(0.5)
+    }
+    fn has_uncertainty(&self) -> bool {
+        true
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_low_confidence_pose_goes_to_fusionloc_pose_only() {
+    bounded(async {
+        let b: Arc<dyn PoseBackend> = Arc::new(Uncertain(TestBackend::new(0.0)));
+        let ts = start_server(
+            vec![("cafe", Some(b))],
+            BatchConfig::default(),
+            Limits::default(),
+        )
+        .await;
+        let site = ts.service().site("cafe").unwrap();
+        site.set_reject_above_percentile(Some(50.0)).unwrap();
+        let br = bridge(&ts, vec![robot_cfg("robot1", "cafe")]).await;
+        let robot = sim(&ts, "robot1", AttachmentLayout::Compact).await;
+        let (image, s) = (png(40, 30, 1), scan(6));
+        let t = now_ns();
+        robot.publish_scan(t, &s).await.unwrap();
+        robot
+            .publish_image(t, &image, ImageFormat::Png)
+            .await
+            .unwrap();
+        let a = robot.call_relocalize(T).await.unwrap();
+        assert!(!a.response.success);
+        assert!(
+            a.response.message.starts_with("LOW_CONFIDENCE"),
+            "{}",
+            a.response.message
+        );
+        let p = robot
+            .next_pose(T)
+            .await
+            .expect("the pose on fusionloc/pose");
+        assert_eq!(p.msg.header.stamp, msg::Time::from_nanos(t));
+        assert_eq!(p.msg.pose.covariance.0[7], 0.09);
+        assert_eq!(p.msg.pose.covariance.0[35], 0.3);
+        assert!(robot.drain_initialpose().await.is_empty());
+        assert_eq!(br.counters().get("low_confidence"), 1);
+        assert_eq!(br.counters().get("initialpose_published"), 0);
+        // The policy off: the same pair goes to initialpose too.
+        site.set_reject_above_percentile(None).unwrap();
+        let a = robot.call_relocalize(T).await.unwrap();
+        assert!(a.response.success, "{}", a.response.message);
+        let ip = robot.next_initialpose(T).await.expect("initialpose");
+        assert_eq!(ip.msg.pose.covariance.0[0], 0.04);
+        assert_eq!(site.stats().low_confidence, 1);
+        br.shutdown().await;
+    })
+    .await;
+}
