@@ -193,8 +193,8 @@ pub struct Attachment {
 #[serde(rename_all = "lowercase")]
 pub enum AttachmentLayout {
     /// 33 bytes: `i64 sequence_number, i64 source_timestamp, 0x10, gid[16]`.
-    /// rmw_zenoh 0.2.4 on (Jazzy), 0.6.0 on (Kilted), Rolling; Humble's
-    /// binaries carry the same backport.
+    /// rmw_zenoh 0.2.4 on (Jazzy), 0.6.0 on (Kilted), Rolling (Humble's
+    /// binaries: not checked).
     #[default]
     Compact,
     /// 77 bytes: each field behind its name as a string:
