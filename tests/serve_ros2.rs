@@ -358,6 +358,31 @@ async fn bad_input_is_counted_and_answered_without_a_pose_on_initialpose() {
         );
         assert_eq!(c.get("malformed_cdr"), 2);
 
+        // A truncated image body (its header reads): found when the pair is used.
+        let t3 = now_ns();
+        let mut cut = cdr::encode(&msg::CompressedImage {
+            header: msg::Header::new(t3, "camera"),
+            format: "png".into(),
+            data: image.clone(),
+        })
+        .unwrap();
+        cut.truncate(cut.len() - 10);
+        robot.publish_scan(t3, &s).await.unwrap();
+        robot
+            .publish_raw(robot.image_key(), cut, None)
+            .await
+            .unwrap();
+        let a = robot.call_relocalize(T).await.unwrap();
+        assert!(!a.response.success);
+        assert!(
+            a.response
+                .message
+                .contains("malformed message on /robot1/camera/image_raw/compressed"),
+            "{}",
+            a.response.message
+        );
+        assert_eq!(c.get("malformed_cdr"), 3);
+
         // None of that put anything on initialpose or took the service down.
         assert!(robot.drain_initialpose().await.is_empty());
         assert_eq!(ts.service().site("cafe").unwrap().stats().requests, 0);

@@ -44,6 +44,7 @@ use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, AtomicU8, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use zenoh::bytes::ZBytes;
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::Subscriber;
 use zenoh::qos::CongestionControl;
@@ -151,7 +152,8 @@ struct RobotLink {
     scan: Expect,
     amcl: Option<Expect>,
     service: Expect,
-    pairs: Mutex<PairBuffer>,
+    /// Received CDR payloads (header checked), decoded when a pair is used.
+    pairs: Mutex<PairBuffer<ZBytes>>,
     /// Layout of the robot's last publication: 0 none seen, 1 compact, 2 labelled.
     seen_layout: AtomicU8,
     initialpose: RosPub,
@@ -514,34 +516,30 @@ fn on_topic(ctx: &Ctx, link: &Arc<RobotLink>, kind: Topic, sample: Sample) {
             }
         }
     }
-    let bytes = sample.payload().to_bytes();
+    let payload = sample.payload();
     let received = Instant::now();
     match kind {
-        Topic::Image => match cdr::decode::<msg::CompressedImage>(&bytes) {
-            Ok(m) => {
-                ctx.counters.add("image");
-                link.pairs.lock().push_image(Stamped {
-                    stamp_ns: m.header.stamp.to_nanos(),
+        // Images and scans: only the header now (the robot publishes far
+        // more often than it relocalizes); the body is decoded when used.
+        Topic::Image | Topic::Scan => match cdr::decode::<msg::HeaderOnly>(&payload.to_bytes()) {
+            Ok(h) => {
+                let m = Stamped {
+                    stamp_ns: h.header.stamp.to_nanos(),
                     received,
-                    msg: Arc::new(m),
-                    wire_bytes: bytes.len(),
-                });
+                    msg: payload.clone(),
+                    wire_bytes: payload.len(),
+                };
+                if matches!(kind, Topic::Image) {
+                    ctx.counters.add("image");
+                    link.pairs.lock().push_image(m);
+                } else {
+                    ctx.counters.add("scan");
+                    link.pairs.lock().push_scan(m);
+                }
             }
             Err(err) => malformed(ctx, &e.name, &err),
         },
-        Topic::Scan => match cdr::decode::<msg::LaserScan>(&bytes) {
-            Ok(m) => {
-                ctx.counters.add("scan");
-                link.pairs.lock().push_scan(Stamped {
-                    stamp_ns: m.header.stamp.to_nanos(),
-                    received,
-                    msg: Arc::new(m),
-                    wire_bytes: bytes.len(),
-                });
-            }
-            Err(err) => malformed(ctx, &e.name, &err),
-        },
-        Topic::Amcl => match cdr::decode::<msg::PoseWithCovarianceStamped>(&bytes) {
+        Topic::Amcl => match cdr::decode::<msg::PoseWithCovarianceStamped>(&payload.to_bytes()) {
             Ok(m) => on_amcl(ctx, link, &m),
             Err(err) => malformed(ctx, &e.name, &err),
         },
@@ -718,11 +716,25 @@ async fn relocalize(ctx: &Ctx, link: &Arc<RobotLink>) -> Outcome {
             return Outcome::failed(e.to_string());
         }
     };
-    let Some(format) = image_format(&image.msg) else {
+    let decoded = cdr::decode::<msg::CompressedImage>(&image.msg.to_bytes())
+        .map_err(|e| (&link.image.name, e))
+        .and_then(|i| {
+            cdr::decode::<msg::LaserScan>(&scan.msg.to_bytes())
+                .map(|s| (i, s))
+                .map_err(|e| (&link.scan.name, e))
+        });
+    let (image_msg, scan_msg) = match decoded {
+        Ok(v) => v,
+        Err((topic, e)) => {
+            malformed(ctx, topic, &e);
+            return Outcome::failed(format!("malformed message on {topic}: {e}"));
+        }
+    };
+    let Some(format) = image_format(&image_msg) else {
         ctx.counters.add("unsupported_image_format");
         return Outcome::failed(format!(
             "image format {:?} is neither jpeg nor png",
-            truncate_for_log(&image.msg.format, 64)
+            truncate_for_log(&image_msg.format, 64)
         ));
     };
     let request = RelocalizeRequest {
@@ -732,10 +744,10 @@ async fn relocalize(ctx: &Ctx, link: &Arc<RobotLink>) -> Outcome {
         stamp_ns: image.stamp_ns.max(0) as u64,
         image: Some(proto::Image {
             format: format as i32,
-            data: image.msg.data.clone(),
+            data: image_msg.data,
         }),
         scan: Some(proto::LaserScan::from_sensor(
-            &convert::scan_from_ros(&scan.msg),
+            &convert::scan_from_ros(&scan_msg),
             RangeEncoding::Metres,
         )),
         deadline_ms: None,

@@ -5,22 +5,21 @@
 //! arrived, so a robot whose clock is off still gets its pairs (and a robot
 //! that stopped publishing does not get relocalized on old data).
 
-use crate::ros::msg::{CompressedImage, LaserScan};
 use std::collections::VecDeque;
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// Messages kept per kind (a camera at 30 Hz and a LiDAR at 10 Hz: 8 images
 /// span 260 ms, more than the default 100 ms tolerance needs).
 pub const KEEP: usize = 8;
 
-/// A received message with its stamp and arrival.
+/// A received message (`P`: its payload, decoded only when it is used)
+/// with its stamp and arrival.
 #[derive(Debug, Clone)]
-pub struct Stamped<T> {
+pub struct Stamped<P> {
     /// `header.stamp`, nanoseconds since the epoch (robot clock).
     pub stamp_ns: i64,
     pub received: Instant,
-    pub msg: Arc<T>,
+    pub msg: P,
     /// Size of the CDR payload it came in.
     pub wire_bytes: usize,
 }
@@ -53,10 +52,20 @@ impl PairError {
     }
 }
 
-#[derive(Debug, Default)]
-pub struct PairBuffer {
-    images: VecDeque<Stamped<CompressedImage>>,
-    scans: VecDeque<Stamped<LaserScan>>,
+/// The latest images and scans of one robot (payload type `P`).
+#[derive(Debug)]
+pub struct PairBuffer<P> {
+    images: VecDeque<Stamped<P>>,
+    scans: VecDeque<Stamped<P>>,
+}
+
+impl<P> Default for PairBuffer<P> {
+    fn default() -> Self {
+        Self {
+            images: VecDeque::new(),
+            scans: VecDeque::new(),
+        }
+    }
 }
 
 fn push<T>(q: &mut VecDeque<Stamped<T>>, m: Stamped<T>) {
@@ -66,12 +75,12 @@ fn push<T>(q: &mut VecDeque<Stamped<T>>, m: Stamped<T>) {
     q.push_back(m);
 }
 
-impl PairBuffer {
-    pub fn push_image(&mut self, m: Stamped<CompressedImage>) {
+impl<P: Clone> PairBuffer<P> {
+    pub fn push_image(&mut self, m: Stamped<P>) {
         push(&mut self.images, m);
     }
 
-    pub fn push_scan(&mut self, m: Stamped<LaserScan>) {
+    pub fn push_scan(&mut self, m: Stamped<P>) {
         push(&mut self.scans, m);
     }
 
@@ -84,7 +93,7 @@ impl PairBuffer {
         max_age: Duration,
         now: Instant,
         topics: (&str, &str),
-    ) -> Result<(Stamped<CompressedImage>, Stamped<LaserScan>), PairError> {
+    ) -> Result<(Stamped<P>, Stamped<P>), PairError> {
         if self.images.is_empty() {
             return Err(PairError::NoImage(topics.0.to_string()));
         }
@@ -126,11 +135,11 @@ impl PairBuffer {
 mod tests {
     use super::*;
 
-    fn st<T: Default>(stamp_ms: i64, received: Instant) -> Stamped<T> {
+    fn st(stamp_ms: i64, received: Instant) -> Stamped<()> {
         Stamped {
             stamp_ns: stamp_ms * 1_000_000,
             received,
-            msg: Arc::new(T::default()),
+            msg: (),
             wire_bytes: 0,
         }
     }
