@@ -1,6 +1,8 @@
 //! The transport-independent core: admission, decoding, preprocessing and the
 //! hand-off to a site's batcher. The Zenoh endpoint (and tests) feed it raw
-//! request bytes and publish the response it returns.
+//! request bytes ([`Service::relocalize`]), the ROS 2 transport already
+//! decoded requests ([`Service::relocalize_request`]); both publish the one
+//! response it returns.
 
 use super::backend::ActiveModel;
 use super::batcher::{BatchError, Job};
@@ -64,6 +66,16 @@ pub struct Service {
     site_preprocess: Option<usize>,
     /// What happened to the replies the transport sent (its outbox counts).
     reply_counters: Arc<OutboxCounters>,
+    /// Transport-level outcomes that are no request of their own, by
+    /// (transport, event): e.g. ("ros2", "stale_pair").
+    transport_events: parking_lot::Mutex<BTreeMap<(&'static str, &'static str), u64>>,
+}
+
+/// A request as a transport hands it over: protobuf bytes, or already
+/// decoded (with the size of the messages it came in).
+enum Incoming<'a> {
+    Bytes(&'a [u8]),
+    Decoded(Box<RelocalizeRequest>, usize),
 }
 
 struct Rejection {
@@ -97,6 +109,7 @@ impl Service {
             robot_rate: RobotRateLimiter::new(limits.robot_rate, limits.robot_burst),
             preprocess_slots: parking_lot::Mutex::new(BTreeMap::new()),
             reply_counters: Arc::default(),
+            transport_events: parking_lot::Mutex::new(BTreeMap::new()),
             site_preprocess,
             sites: RwLock::new(BTreeMap::new()),
             default_batching,
@@ -173,6 +186,25 @@ impl Service {
         &self.reply_counters
     }
 
+    /// Counts one transport-level outcome (`/metrics`:
+    /// `fusionloc_transport_events_total{transport, event}`).
+    pub fn count_transport_event(&self, transport: &'static str, event: &'static str) {
+        *self
+            .transport_events
+            .lock()
+            .entry((transport, event))
+            .or_default() += 1;
+    }
+
+    /// How often each transport-level outcome happened: (transport, event, count).
+    pub fn transport_events(&self) -> Vec<(String, String, u64)> {
+        self.transport_events
+            .lock()
+            .iter()
+            .map(|((t, e), n)| (t.to_string(), e.to_string(), *n))
+            .collect()
+    }
+
     /// Counts a request that could not even be attributed to a robot (bad key).
     pub fn record_unrouted(&self, status: Status) {
         self.unrouted.record_reply(status, Duration::ZERO);
@@ -188,8 +220,41 @@ impl Service {
     /// Handles one request received on the key of `(key_site, key_robot)`
     /// (already validated ids). Every call yields exactly one response.
     pub async fn relocalize(&self, payload: &[u8], key_site: &str, key_robot: &str) -> Reply {
-        let received = Instant::now();
         let request_id = proto::peek_request_id(payload).unwrap_or(0);
+        self.handle(Incoming::Bytes(payload), request_id, key_site, key_robot)
+            .await
+    }
+
+    /// The same for a transport that decodes its own wire format (the ROS 2
+    /// side): `request` is already decoded, `wire_bytes` is the size of the
+    /// messages it came in (checked against `limits.max_message_bytes` as a
+    /// protobuf payload would be). Same limits, batching, stats and exactly
+    /// one response.
+    pub async fn relocalize_request(
+        &self,
+        request: RelocalizeRequest,
+        wire_bytes: usize,
+        key_site: &str,
+        key_robot: &str,
+    ) -> Reply {
+        let request_id = request.request_id;
+        self.handle(
+            Incoming::Decoded(Box::new(request), wire_bytes),
+            request_id,
+            key_site,
+            key_robot,
+        )
+        .await
+    }
+
+    async fn handle(
+        &self,
+        incoming: Incoming<'_>,
+        request_id: u64,
+        key_site: &str,
+        key_robot: &str,
+    ) -> Reply {
+        let received = Instant::now();
         let site = self.site(key_site);
         let mut response = RelocalizeResponse {
             request_id,
@@ -213,7 +278,7 @@ impl Service {
                 Ok(p) => {
                     permit = Some(p);
                     self.process(
-                        payload,
+                        incoming,
                         key_site,
                         key_robot,
                         site.as_deref(),
@@ -260,29 +325,35 @@ impl Service {
 
     async fn process(
         &self,
-        payload: &[u8],
+        incoming: Incoming<'_>,
         key_site: &str,
         key_robot: &str,
         site: Option<&Site>,
         received: Instant,
         response: &mut RelocalizeResponse,
     ) -> Result<Status, Rejection> {
-        if payload.len() > self.limits.max_message_bytes {
+        let size = match &incoming {
+            Incoming::Bytes(p) => p.len(),
+            Incoming::Decoded(_, n) => *n,
+        };
+        if size > self.limits.max_message_bytes {
             return Err(reject(
                 Status::PayloadTooLarge,
                 format!(
-                    "message is {} bytes, more than the {} allowed",
-                    payload.len(),
+                    "message is {size} bytes, more than the {} allowed",
                     self.limits.max_message_bytes
                 ),
             ));
         }
-        let req = RelocalizeRequest::decode(payload).map_err(|e| {
-            reject(
-                Status::MalformedMessage,
-                format!("not a RelocalizeRequest: {e}"),
-            )
-        })?;
+        let req = match incoming {
+            Incoming::Bytes(payload) => RelocalizeRequest::decode(payload).map_err(|e| {
+                reject(
+                    Status::MalformedMessage,
+                    format!("not a RelocalizeRequest: {e}"),
+                )
+            })?,
+            Incoming::Decoded(req, _) => *req,
+        };
         response.request_id = req.request_id;
         response.stamp_ns = req.stamp_ns;
         for (field, body, key) in [
