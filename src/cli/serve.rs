@@ -24,10 +24,12 @@ pub struct ServeArgs {
     /// Zenoh router (or peer) to join (repeatable).
     #[arg(long = "zenoh-connect")]
     pub zenoh_connect: Vec<String>,
-    /// Durable model registry folder (created if missing; default
-    /// var/registry): every site in it is served with its active version.
+    /// Durable model registry: a folder (created if missing; default
+    /// var/registry), file://DIR or s3://BUCKET/PREFIX (AWS_* environment
+    /// variables, docs/OPERATIONS.md): every site in it is served with its
+    /// active version.
     #[arg(long)]
-    pub registry: Option<PathBuf>,
+    pub registry: Option<fusionloc::registry::Location>,
     /// Address of the admin REST API (default 127.0.0.1:8080; port 0 picks one).
     #[arg(long)]
     pub admin_listen: Option<String>,
@@ -81,6 +83,18 @@ pub struct ServeArgs {
     /// How long shutdown waits for accepted requests, seconds.
     #[arg(long, default_value_t = 30)]
     pub drain_timeout: u64,
+    /// When site models load: eager (at start-up and activation) or lazy
+    /// (on a site's first request). Overrides the config's [loading] mode.
+    #[arg(long)]
+    pub load: Option<fusionloc::serve::LoadMode>,
+    /// Most site models in memory at once; the least recently used idle
+    /// site is unloaded to load another.
+    #[arg(long)]
+    pub max_loaded_models: Option<usize>,
+    /// Most bytes of model parameters in memory at once (fp32: 4 per
+    /// parameter).
+    #[arg(long, value_name = "BYTES")]
+    pub model_memory_budget: Option<u64>,
     /// Run models on CUDA device 0 (needs the `cuda` feature).
     #[arg(long)]
     pub cuda: bool,
@@ -148,6 +162,15 @@ fn config_from(a: &ServeArgs) -> anyhow::Result<ServeConfig> {
     for s in &a.sites {
         cfg.sites.entry(s.clone()).or_default();
     }
+    if let Some(m) = a.load {
+        cfg.loading.mode = m;
+    }
+    if let Some(n) = a.max_loaded_models {
+        cfg.loading.max_loaded_models = Some(n);
+    }
+    if let Some(b) = a.model_memory_budget {
+        cfg.loading.memory_budget_bytes = Some(b);
+    }
     cfg.validate()?;
     Ok(cfg)
 }
@@ -177,8 +200,8 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
             .add_site(name, Some(cfg.batching_for(name)))?
             .set_reject_above_percentile(settings.reject_above_percentile)?;
     }
-    let registry = Registry::open(&cfg.registry)
-        .with_context(|| format!("opening registry {}", cfg.registry.display()))?;
+    let registry = Registry::open_at(&cfg.registry)
+        .with_context(|| format!("opening registry {}", cfg.registry))?;
     for p in registry.problems() {
         tracing::error!(site = %p.site, version = ?p.version, detail = %p.detail, "registry problem");
     }
@@ -189,6 +212,8 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
         Arc::new(loader),
         Box::new(move |s: &str| batching.batching_for(s)),
     ));
+    manager.set_load_policy(cfg.loading.clone());
+    manager.attach();
     for (site, e) in manager.load_active() {
         tracing::error!(site = %site, error = %e, "site served without a model");
     }

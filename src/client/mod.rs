@@ -77,6 +77,9 @@ pub struct ServerTimings {
     pub total: Duration,
     pub batch_size: u32,
     pub batch_id: u64,
+    /// How long the request waited for its site's model to load (zero: it
+    /// was loaded).
+    pub cold_start: Duration,
 }
 
 impl From<&proto::Timings> for ServerTimings {
@@ -88,6 +91,7 @@ impl From<&proto::Timings> for ServerTimings {
             total: Duration::from_micros(t.total_us),
             batch_size: t.batch_size,
             batch_id: t.batch_id,
+            cold_start: Duration::from_micros(t.cold_start_us),
         }
     }
 }

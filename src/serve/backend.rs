@@ -57,6 +57,12 @@ pub trait PoseBackend: Send + Sync + 'static {
     fn has_uncertainty(&self) -> bool {
         false
     }
+    /// Bytes of the model's parameters in memory, what a server's model
+    /// memory budget counts; `None`: unknown (the model file's size is
+    /// counted instead).
+    fn parameter_bytes(&self) -> Option<u64> {
+        None
+    }
 }
 
 /// A pose and, for a model with an uncertainty head, its uncertainty.

@@ -108,6 +108,73 @@ impl Default for Limits {
     }
 }
 
+/// When a site's model is loaded into memory.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LoadMode {
+    /// At start-up and at activation (every site with an active version).
+    #[default]
+    Eager,
+    /// On a site's first request; activation loads only sites already in memory.
+    Lazy,
+}
+
+impl std::str::FromStr for LoadMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "eager" => Ok(Self::Eager),
+            "lazy" => Ok(Self::Lazy),
+            _ => Err(format!("{s:?}: use eager or lazy")),
+        }
+    }
+}
+
+/// How many site models a server keeps in memory (`[loading]`). With a
+/// limit, loading one more evicts the least recently used site that has no
+/// request in flight; it is loaded again on its next request.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LoadPolicy {
+    pub mode: LoadMode,
+    /// Most site models loaded at once (`None`: no limit).
+    pub max_loaded_models: Option<usize>,
+    /// Most bytes of model parameters loaded at once (`None`: no limit); a
+    /// model counts its parameter bytes (fp32: 4 per parameter), or its
+    /// file size when the backend cannot tell.
+    pub memory_budget_bytes: Option<u64>,
+    /// Longest a load waits for a loaded site to become idle so it can be
+    /// evicted, milliseconds (0: 30000); then the request is answered
+    /// OVERLOADED.
+    pub evict_wait_ms: u64,
+}
+
+impl LoadPolicy {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.max_loaded_models == Some(0) {
+            return Err("[loading] max_loaded_models must be >= 1".into());
+        }
+        if self.memory_budget_bytes == Some(0) {
+            return Err("[loading] memory_budget_bytes must be >= 1".into());
+        }
+        Ok(())
+    }
+
+    /// Whether `count` models of `bytes` in all fit.
+    pub fn fits(&self, count: usize, bytes: u64) -> bool {
+        self.max_loaded_models.is_none_or(|m| count <= m)
+            && self.memory_budget_bytes.is_none_or(|b| bytes <= b)
+    }
+
+    pub fn evict_wait(&self) -> Duration {
+        Duration::from_millis(if self.evict_wait_ms == 0 {
+            30_000
+        } else {
+            self.evict_wait_ms
+        })
+    }
+}
+
 /// How the server joins Zenoh.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -232,8 +299,10 @@ pub struct ServeConfig {
     /// Name of the liveliness token `fusionloc/@server/<server_id>`;
     /// default: `fl-` and the Zenoh session id.
     pub server_id: Option<String>,
-    /// The durable model registry folder ([`crate::registry::Registry`]).
-    pub registry: PathBuf,
+    /// Where the durable model registry is ([`crate::registry::Registry`]):
+    /// `file://DIR`, `s3://BUCKET/PREFIX` (credentials and endpoint from the
+    /// `AWS_*` environment variables) or a folder.
+    pub registry: crate::registry::Location,
     /// Threads decoding and preprocessing requests (0: one per core).
     pub preprocess_threads: usize,
     pub zenoh: ZenohSettings,
@@ -249,13 +318,15 @@ pub struct ServeConfig {
     /// served too.
     pub sites: BTreeMap<String, SiteSettings>,
     pub admin: AdminSettings,
+    /// When site models are loaded and how many stay in memory.
+    pub loading: LoadPolicy,
 }
 
 impl Default for ServeConfig {
     fn default() -> Self {
         Self {
             server_id: None,
-            registry: PathBuf::from("var/registry"),
+            registry: crate::registry::Location::Local(PathBuf::from("var/registry")),
             preprocess_threads: 0,
             zenoh: ZenohSettings::default(),
             limits: Limits::default(),
@@ -263,6 +334,7 @@ impl Default for ServeConfig {
             precision: Precision::Fp32,
             sites: BTreeMap::new(),
             admin: AdminSettings::default(),
+            loading: LoadPolicy::default(),
         }
     }
 }
@@ -328,6 +400,9 @@ impl ServeConfig {
             if let Err(e) = crate::proto::keys::validate_id(id) {
                 return bad(format!("server_id {id:?}: {e}"));
             }
+        }
+        if let Err(e) = self.loading.validate() {
+            return bad(e);
         }
         let a = &self.admin;
         if a.header_read_timeout_ms == 0

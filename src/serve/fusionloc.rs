@@ -20,18 +20,31 @@ use std::sync::Arc;
 pub struct FusionLocBackend {
     predictor: Predictor,
     inputs: InputSpec,
+    /// fp32 parameters: 4 bytes each.
+    parameter_bytes: Option<u64>,
 }
 
 impl FusionLocBackend {
     pub fn new(predictor: Predictor) -> Self {
         let inputs = predictor.config().inputs();
-        Self { predictor, inputs }
+        let parameter_bytes = crate::model::parameter_count(predictor.config())
+            .ok()
+            .map(|n| n as u64 * 4);
+        Self {
+            predictor,
+            inputs,
+            parameter_bytes,
+        }
     }
 }
 
 impl PoseBackend for FusionLocBackend {
     fn inputs(&self) -> &InputSpec {
         &self.inputs
+    }
+
+    fn parameter_bytes(&self) -> Option<u64> {
+        self.parameter_bytes
     }
 
     fn infer(&self, batch: &[PreparedSample]) -> Result<Vec<Pose2>, BackendError> {

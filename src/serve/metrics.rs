@@ -11,6 +11,10 @@
 //! | `fusionloc_registry_versions` | gauge | `site` |
 //! | `fusionloc_active_version` | gauge | `site` |
 //! | `fusionloc_registry_problems` | gauge | — |
+//! | `fusionloc_loaded_models` | gauge | — (site models in memory now) |
+//! | `fusionloc_loaded_model_bytes` | gauge | — (their parameter bytes) |
+//! | `fusionloc_model_evictions` | counter | — (models unloaded to stay within the budget) |
+//! | `fusionloc_cold_start_seconds` | histogram | — (loading a site's model from the registry on demand) |
 //! | `fusionloc_replies` | counter | `outcome` (`sent`, `dropped`: the robot's reply queue was full, `slow`: a send took over 100 ms) |
 
 use super::outbox::OutboxCounters;
@@ -20,7 +24,7 @@ use prometheus_client::collector::Collector;
 use prometheus_client::encoding::{DescriptorEncoder, NoLabelSet};
 use prometheus_client::metrics::MetricType;
 
-/// The content type of [`render`]'s output.
+/// The content type of [`render_with_loading`]'s output.
 pub const CONTENT_TYPE: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
 
 /// What the registry holds for one site.
@@ -178,15 +182,76 @@ impl Collector for Scrape {
     }
 }
 
-/// Every metric of the service and its registry, OpenMetrics text.
-pub fn render(
+/// Upper bounds of the cold-start histogram, seconds.
+pub const COLD_START_BUCKETS_S: [f64; 10] = [0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0];
+
+/// What the model manager's lazy loading reports.
+#[derive(Debug, Clone, Default)]
+pub struct LoadingMetrics {
+    pub loaded_models: usize,
+    pub loaded_bytes: u64,
+    pub evictions: u64,
+    /// Per bucket of [`COLD_START_BUCKETS_S`] plus one for +Inf: loads that
+    /// took at most that long (not cumulative).
+    pub cold_start_counts: Vec<u64>,
+    pub cold_start_sum_s: f64,
+}
+
+impl Collector for LoadingMetrics {
+    fn encode(&self, mut enc: DescriptorEncoder) -> Result<(), std::fmt::Error> {
+        enc.encode_descriptor(
+            "fusionloc_loaded_models",
+            "Site models in memory.",
+            None,
+            MetricType::Gauge,
+        )?
+        .encode_gauge(&(self.loaded_models as i64))?;
+        enc.encode_descriptor(
+            "fusionloc_loaded_model_bytes",
+            "Parameter bytes of the site models in memory.",
+            None,
+            MetricType::Gauge,
+        )?
+        .encode_gauge(&(i64::try_from(self.loaded_bytes).unwrap_or(i64::MAX)))?;
+        enc.encode_descriptor(
+            "fusionloc_model_evictions",
+            "Site models unloaded to stay within the model budget.",
+            None,
+            MetricType::Counter,
+        )?
+        .encode_counter::<NoLabelSet, _, u64>(&self.evictions, None)?;
+        let buckets: Vec<(f64, u64)> = COLD_START_BUCKETS_S
+            .iter()
+            .copied()
+            .chain(std::iter::once(f64::MAX))
+            .zip(self.cold_start_counts.iter().copied().chain(std::iter::repeat(0)))
+            .collect();
+        let count = self.cold_start_counts.iter().sum();
+        enc.encode_descriptor(
+            "fusionloc_cold_start_seconds",
+            "Time to load a site's model from the registry on demand (lazy loading).",
+            None,
+            MetricType::Histogram,
+        )?
+        .encode_histogram::<NoLabelSet>(self.cold_start_sum_s, count, &buckets, None)?;
+        Ok(())
+    }
+}
+
+/// Every metric of the service, its registry and (when given) its lazy
+/// loading, OpenMetrics text.
+pub fn render_with_loading(
     stats: &[SiteStatsSnapshot],
     registry: &[RegistrySite],
     problems: usize,
     replies: &OutboxCounters,
+    loading: Option<LoadingMetrics>,
 ) -> String {
     use std::sync::atomic::Ordering::Relaxed;
     let mut reg = prometheus_client::registry::Registry::default();
+    if let Some(l) = loading {
+        reg.register_collector(Box::new(l));
+    }
     reg.register_collector(Box::new(Scrape {
         stats: stats.to_vec(),
         registry: registry.to_vec(),
@@ -228,7 +293,19 @@ mod tests {
         replies
             .dropped
             .fetch_add(3, std::sync::atomic::Ordering::Relaxed);
-        let m = render(&[snap], &reg, 0, &replies);
+        let loading = LoadingMetrics {
+            loaded_models: 2,
+            loaded_bytes: 800,
+            evictions: 1,
+            cold_start_counts: vec![0, 0, 0, 1],
+            cold_start_sum_s: 0.07,
+        };
+        let m = render_with_loading(&[snap], &reg, 0, &replies, Some(loading));
+        assert!(m.contains("fusionloc_loaded_models 2"), "{m}");
+        assert!(m.contains("fusionloc_model_evictions_total 1"), "{m}");
+        assert!(m.contains("fusionloc_cold_start_seconds_bucket{le=\"0.05\"} 0"), "{m}");
+        assert!(m.contains("fusionloc_cold_start_seconds_bucket{le=\"0.1\"} 1"), "{m}");
+        assert!(m.contains("fusionloc_cold_start_seconds_count 1"), "{m}");
         for line in [
             "# TYPE fusionloc_requests counter",
             "fusionloc_requests_total{site=\"cafe\",status=\"OK\"} 1",

@@ -33,17 +33,17 @@ pub use backend::{
     ModelVersion, PoseBackend, PoseSpread,
 };
 pub use config::{
-    validate_reject_above_percentile, AdminSettings, BatchConfig, ConfigError, Limits, PolicyError,
-    ServeConfig, SiteSettings, Token, ZenohSettings,
+    validate_reject_above_percentile, AdminSettings, BatchConfig, ConfigError, Limits, LoadMode,
+    LoadPolicy, PolicyError, ServeConfig, SiteSettings, Token, ZenohSettings,
 };
 pub use endpoint::{server_zenoh_config, Server, ServerError, ServerOptions};
 pub use fusionloc::{FusionLocBackend, PrecisionPolicy, PredictorLoader};
 pub use models::{
-    Activation, ModelManager, Models, ModelsError, Readiness, SiteModels, SitePolicy,
-    UploadOptions, Uploaded,
+    Activation, LoadOutcome, LoadedStats, ModelManager, Models, ModelsError, Readiness, SiteModels,
+    SitePolicy, UploadOptions, Uploaded,
 };
 pub use outbox::OutboxCounters;
-pub use service::{Reply, Service, ServiceError, UNROUTED};
+pub use service::{ColdStart, ColdStartError, Reply, Service, ServiceError, UNROUTED};
 pub use site::{Site, SiteError};
 pub use slot::ModelSlot;
 pub use stats::{SiteStats, SiteStatsSnapshot, LATENCY_BUCKETS_MS};

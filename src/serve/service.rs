@@ -38,6 +38,31 @@ pub enum ServiceError {
     Pool(String),
 }
 
+/// Why a site's model could not be loaded on demand.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum ColdStartError {
+    /// The site has no (loadable) active model: answered NO_ACTIVE_MODEL.
+    #[error("{0}")]
+    NoModel(String),
+    /// The model budget is taken by sites that are all busy: OVERLOADED.
+    #[error("{0}")]
+    Busy(String),
+}
+
+/// Loads a served site's model on demand (lazy loading); the model manager
+/// implements it. The service calls it when an admitted request finds its
+/// site's slot empty, and waits for it within the request's deadline.
+pub trait ColdStart: Send + Sync + 'static {
+    /// Resolves once `site`'s active model is in its slot, with the time the
+    /// load took (zero when it was there already), or with why it cannot
+    /// be. One load per site at a time: concurrent calls share it, and a
+    /// call dropped early (deadline) does not cancel it. Must not block.
+    fn load(
+        &self,
+        site: &str,
+    ) -> futures_util::future::BoxFuture<'static, Result<Duration, ColdStartError>>;
+}
+
 /// A response plus the admission permit of its request: keep it until the
 /// response has been sent, so that shutdown waits for the send too.
 pub struct Reply {
@@ -64,6 +89,8 @@ pub struct Service {
     site_preprocess: Option<usize>,
     /// What happened to the replies the transport sent (its outbox counts).
     reply_counters: Arc<OutboxCounters>,
+    /// Lazy loading; `None`: an empty slot is NO_ACTIVE_MODEL.
+    cold_start: RwLock<Option<std::sync::Weak<dyn ColdStart>>>,
 }
 
 struct Rejection {
@@ -97,6 +124,7 @@ impl Service {
             robot_rate: RobotRateLimiter::new(limits.robot_rate, limits.robot_burst),
             preprocess_slots: parking_lot::Mutex::new(BTreeMap::new()),
             reply_counters: Arc::default(),
+            cold_start: RwLock::new(None),
             site_preprocess,
             sites: RwLock::new(BTreeMap::new()),
             default_batching,
@@ -107,6 +135,16 @@ impl Service {
             batch_ids: Arc::new(AtomicU64::new(0)),
             unrouted: SiteStats::default(),
         }))
+    }
+
+    /// Turns on lazy loading: requests that find their site's slot empty
+    /// wait for `loader` to fill it (within their deadline). Held weakly.
+    pub fn set_cold_start(&self, loader: std::sync::Weak<dyn ColdStart>) {
+        *self.cold_start.write() = Some(loader);
+    }
+
+    fn cold_start(&self) -> Option<Arc<dyn ColdStart>> {
+        self.cold_start.read().as_ref()?.upgrade()
     }
 
     /// Requests being handled now (admitted, reply not yet sent), all sites.
@@ -304,12 +342,8 @@ impl Service {
                 format!("this server does not serve site {key_site:?}"),
             )
         })?;
-        let model = site.active_model().ok_or_else(|| {
-            reject(
-                Status::NoActiveModel,
-                format!("site {key_site:?} has no active model"),
-            )
-        })?;
+        // Admit first: a site with a request in flight is never evicted, so
+        // the model read below stays until this request is answered.
         let Some(_pending) = site.try_admit() else {
             return Err(reject(
                 Status::Overloaded,
@@ -319,17 +353,52 @@ impl Service {
                 ),
             ));
         };
+        let budget_ms = match req.deadline_ms {
+            Some(ms) if ms > 0 => ms,
+            _ => self.limits.default_deadline_ms,
+        };
+        let deadline = (budget_ms > 0).then(|| received + Duration::from_millis(budget_ms as u64));
+        let mut model = site.active_model();
+        if model.is_none() {
+            if let Some(cold) = self.cold_start() {
+                let waited = Instant::now();
+                let load = cold.load(key_site);
+                let r = match deadline {
+                    Some(d) => tokio::time::timeout_at(d.into(), load).await.map_err(|_| {
+                        reject(
+                            Status::DeadlineExceeded,
+                            format!(
+                                "deadline of {budget_ms} ms passed while site {key_site:?}'s model was loading"
+                            ),
+                        )
+                    })?,
+                    None => load.await,
+                };
+                response
+                    .timings
+                    .get_or_insert_with(Timings::default)
+                    .cold_start_us = waited.elapsed().as_micros() as u64;
+                match r {
+                    Ok(_) => model = site.active_model(),
+                    Err(ColdStartError::NoModel(m)) => {
+                        return Err(reject(Status::NoActiveModel, m))
+                    }
+                    Err(ColdStartError::Busy(m)) => return Err(reject(Status::Overloaded, m)),
+                }
+            }
+        }
+        let model = model.ok_or_else(|| {
+            reject(
+                Status::NoActiveModel,
+                format!("site {key_site:?} has no active model"),
+            )
+        })?;
         model
             .backend
             .inputs()
             .check_present(req.image.is_some(), req.scan.is_some())
             .map_err(|e| prepare_rejection(&e))?;
         let (image, scan) = (req.image, req.scan);
-        let budget_ms = match req.deadline_ms {
-            Some(ms) if ms > 0 => ms,
-            _ => self.limits.default_deadline_ms,
-        };
-        let deadline = (budget_ms > 0).then(|| received + Duration::from_millis(budget_ms as u64));
 
         // An optional hard cap on the site's share of the pool.
         let _slot = match self.preprocess_slots(key_site) {

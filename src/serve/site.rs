@@ -11,6 +11,17 @@ use parking_lot::Mutex;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
+use std::time::Instant;
+
+/// `pending` while [`Site::try_evict`] empties the slot: admission waits
+/// the few instructions it takes.
+const EVICTING: usize = usize::MAX;
+
+/// Milliseconds since the first call (a process-wide monotonic clock).
+fn now_ms() -> u64 {
+    static EPOCH: std::sync::OnceLock<Instant> = std::sync::OnceLock::new();
+    EPOCH.get_or_init(Instant::now).elapsed().as_millis() as u64
+}
 
 /// A served site. Created by [`super::Service::add_site`].
 pub struct Site {
@@ -18,6 +29,8 @@ pub struct Site {
     config: BatchConfig,
     tx: Mutex<Option<crossbeam_channel::Sender<Job>>>,
     workers: Mutex<Vec<JoinHandle<()>>>,
+    /// [`now_ms`] of the last admitted request (for least-recently-used eviction).
+    last_used: AtomicU64,
 }
 
 /// A site's reservation for one admitted request; released on drop.
@@ -76,6 +89,7 @@ impl Site {
             config,
             tx: Mutex::new(Some(tx)),
             workers: Mutex::new(workers),
+            last_used: AtomicU64::new(now_ms()),
         })
     }
 
@@ -125,12 +139,52 @@ impl Site {
         self.shared.slot.replace(None)
     }
 
+    /// Empties the slot if no request is in flight (admitted and not yet
+    /// answered), atomically with admission: a request admitted before
+    /// keeps the site from being evicted, one admitted after finds the slot
+    /// empty (and has its model loaded again). Returns the model taken
+    /// out; `None` when requests are in flight or the slot was empty.
+    pub fn try_evict(&self) -> Option<Arc<ActiveModel>> {
+        self.shared
+            .pending
+            .compare_exchange(0, EVICTING, Ordering::AcqRel, Ordering::Acquire)
+            .ok()?;
+        let old = self.shared.slot.replace(None);
+        self.shared.pending.store(0, Ordering::Release);
+        if let Some(m) = &old {
+            tracing::info!(site = %self.name(), version = %m.version, "model unloaded");
+        }
+        old
+    }
+
+    /// Installs `model` if the slot is empty (see [`ModelSlot::fill_if_empty`]).
+    pub fn fill_if_empty(&self, model: Arc<ActiveModel>) -> bool {
+        let version = model.version.clone();
+        let filled = self.shared.slot.fill_if_empty(model);
+        if filled {
+            tracing::info!(site = %self.name(), version = %version, "model loaded");
+        }
+        filled
+    }
+
+    /// Requests admitted and not yet answered.
+    pub fn in_flight(&self) -> usize {
+        match self.shared.pending.load(Ordering::Acquire) {
+            EVICTING => 0,
+            n => n,
+        }
+    }
+
+    /// When the site last admitted a request (milliseconds on a
+    /// process-wide monotonic clock; larger is more recent).
+    pub fn last_used_ms(&self) -> u64 {
+        self.last_used.load(Ordering::Relaxed)
+    }
+
     pub fn stats(&self) -> SiteStatsSnapshot {
-        self.shared.stats.snapshot(
-            self.name(),
-            self.active_model().map(|m| m.version.clone()),
-            self.shared.pending.load(Ordering::Acquire),
-        )
+        self.shared
+            .stats
+            .snapshot(self.name(), self.active_model().map(|m| m.version.clone()), self.in_flight())
     }
 
     pub(crate) fn record_reply(&self, status: Status, latency: std::time::Duration) {
@@ -146,15 +200,23 @@ impl Site {
     /// Reserves room for one request, or `None` when the site is full.
     pub(crate) fn try_admit(&self) -> Option<PendingGuard> {
         let cap = self.config.queue_capacity;
-        self.shared
-            .pending
-            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |p| {
-                (p < cap).then_some(p + 1)
-            })
-            .ok()
-            .map(|_| PendingGuard {
-                shared: self.shared.clone(),
-            })
+        loop {
+            match self
+                .shared
+                .pending
+                .fetch_update(Ordering::AcqRel, Ordering::Acquire, |p| {
+                    (p != EVICTING && p < cap).then_some(p + 1)
+                }) {
+                Ok(_) => break,
+                // An eviction is emptying the slot right now: a few instructions.
+                Err(EVICTING) => std::hint::spin_loop(),
+                Err(_) => return None,
+            }
+        }
+        self.last_used.store(now_ms(), Ordering::Relaxed);
+        Some(PendingGuard {
+            shared: self.shared.clone(),
+        })
     }
 
     /// Queues a prepared request for the batcher; gives it back when the site

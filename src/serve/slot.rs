@@ -21,4 +21,15 @@ impl ModelSlot {
     pub fn replace(&self, model: Option<Arc<ActiveModel>>) -> Option<Arc<ActiveModel>> {
         std::mem::replace(&mut *self.inner.write(), model)
     }
+
+    /// Installs `model` only if the slot is empty; false when it held one
+    /// (a lazy load that lost to an activation leaves the newer model).
+    pub fn fill_if_empty(&self, model: Arc<ActiveModel>) -> bool {
+        let mut g = self.inner.write();
+        if g.is_some() {
+            return false;
+        }
+        *g = Some(model);
+        true
+    }
 }

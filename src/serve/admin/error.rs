@@ -100,6 +100,8 @@ impl From<RegistryError> for ApiError {
             RegistryError::InvalidSiteId(_) => ApiError::BadRequest(e.to_string()),
             RegistryError::Corrupt { .. }
             | RegistryError::Io { .. }
+            | RegistryError::Store { .. }
+            | RegistryError::NoConditionalWrites(_)
             | RegistryError::BadMetadata { .. } => ApiError::Internal(e.to_string()),
         }
     }
@@ -116,6 +118,8 @@ impl From<ModelsError> for ApiError {
                 ApiError::InvalidModel(format!("{e} (add ?force=true to store it anyway)"))
             }
             ModelsError::UnknownSite(_) => ApiError::NotFound(e.to_string()),
+            ModelsError::NoActiveModel(_) => ApiError::Conflict(e.to_string()),
+            ModelsError::BudgetFull { .. } => ApiError::TooManyRequests(e.to_string()),
             ModelsError::Policy(_) => ApiError::BadRequest(e.to_string()),
             ModelsError::Load { .. } | ModelsError::Service(_) => ApiError::Internal(e.to_string()),
         }

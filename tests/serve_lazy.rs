@@ -1,0 +1,155 @@
+//! Lazy loading with a model budget: a server that keeps at most 3 of 10
+//! sites' models in memory serves every site under rotating load, loading
+//! each on demand (one load per site however many requests wait for it),
+//! evicting the least recently used idle site, and reporting cold starts
+//! in the reply timings and in `/metrics`.
+
+mod serve_common;
+
+use candle_core::Device;
+use fusionloc::model::{build_model, model_to_bytes, ModelConfig, Variant};
+use fusionloc::registry::Registry;
+use fusionloc::sensor::ImageFormat;
+use fusionloc::serve::server_zenoh_config;
+use fusionloc::serve::{
+    BatchConfig, Limits, LoadMode, LoadPolicy, ModelManager, Models, PredictorLoader, Server,
+    Service, ZenohSettings,
+};
+use serve_common::*;
+use std::sync::Arc;
+use std::time::Duration;
+
+const T: Duration = Duration::from_secs(60);
+const SITES: usize = 10;
+const BUDGET: usize = 3;
+
+fn tiny_model(seed: u64) -> Vec<u8> {
+    let cfg = ModelConfig::tiny(Variant::FusionLoc, 32, 64);
+    let (vm, _, _) = build_model(&cfg, seed, &Device::Cpu).unwrap();
+    model_to_bytes(&vm, &cfg).unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_budget_of_three_models_serves_ten_sites() {
+    bounded(async {
+        let dir = tempfile::tempdir().unwrap();
+        let mut reg = Registry::open(dir.path()).unwrap();
+        let sites: Vec<String> = (0..SITES).map(|i| format!("site{i:02}")).collect();
+        for (i, site) in sites.iter().enumerate() {
+            let meta = reg
+                .put(site, &tiny_model(i as u64), "test", serde_json::json!({}), None)
+                .unwrap();
+            reg.activate(site, meta.version).unwrap();
+        }
+        let service = Service::new(BatchConfig::default(), Limits::default(), 2).unwrap();
+        let manager = Arc::new(ModelManager::new(
+            reg,
+            service.clone(),
+            Arc::new(PredictorLoader::cpu()),
+            Box::new(|_: &str| BatchConfig::default()),
+        ));
+        manager.set_load_policy(LoadPolicy {
+            mode: LoadMode::Lazy,
+            max_loaded_models: Some(BUDGET),
+            ..Default::default()
+        });
+        manager.attach();
+        assert!(manager.load_active().is_empty());
+        assert_eq!(service.site_names().len(), SITES, "every site is served");
+        assert_eq!(manager.loaded_stats().loaded_models, 0, "lazy: nothing loaded");
+        assert!(manager.readiness().not_ready.is_empty(), "unloaded sites are ready");
+
+        let endpoint = free_endpoint();
+        let settings = ZenohSettings {
+            listen: vec![endpoint.clone()],
+            ..Default::default()
+        };
+        let server = Server::start(
+            service.clone(),
+            server_zenoh_config(&settings, service.limits()).unwrap(),
+            None,
+        )
+        .await
+        .unwrap();
+        let mut robots = Vec::new();
+        for site in &sites {
+            robots.push(Arc::new(robot(&endpoint, site, "r0").await));
+        }
+        let image = png(48, 40, 3);
+        let s = scan(3);
+
+        // Four robots' requests at once on a cold site: one load.
+        let first = futures_util::future::join_all((0..4).map(|_| {
+            let c = robots[0].clone();
+            let (image, s) = (image.clone(), s.clone());
+            async move { c.relocalize(&image, ImageFormat::Png, &s, T).await.unwrap() }
+        }))
+        .await;
+        assert_eq!(manager.loaded_stats().cold_starts, 1, "one load per site");
+        assert!(
+            first.iter().any(|r| r.timings.cold_start > Duration::ZERO),
+            "the cold start is reported in the reply timings"
+        );
+
+        // Rotating load: three sites at a time, round after round.
+        let mut cold_seen = 0;
+        for round in 0..3 {
+            for chunk in (0..SITES).collect::<Vec<_>>().chunks(BUDGET) {
+                let replies = futures_util::future::join_all(chunk.iter().map(|&i| {
+                    let c = robots[i].clone();
+                    let (image, s) = (image.clone(), s.clone());
+                    async move { c.relocalize(&image, ImageFormat::Png, &s, T).await }
+                }))
+                .await;
+                for (r, &i) in replies.into_iter().zip(chunk) {
+                    let r = r.unwrap_or_else(|e| panic!("round {round} site {i}: {e}"));
+                    assert_eq!(r.model_version, "1");
+                    if r.timings.cold_start > Duration::ZERO {
+                        cold_seen += 1;
+                    }
+                }
+                let now = manager.loaded_stats();
+                assert!(now.loaded_models <= BUDGET, "{now:?}");
+            }
+        }
+        let stats = manager.loaded_stats();
+        assert!(stats.peak_loaded_models <= BUDGET, "{stats:?}");
+        assert_eq!(stats.loaded_models, BUDGET, "{stats:?}");
+        // Every site was loaded at least once, most of them again after
+        // being evicted (a site stays only while it is among the 3 used last).
+        assert!(stats.cold_starts >= SITES as u64, "{stats:?}");
+        assert!(stats.evictions >= stats.cold_starts - BUDGET as u64, "{stats:?}");
+        assert!(cold_seen as u64 >= stats.cold_starts - 1, "{cold_seen} {stats:?}");
+        let metrics = manager.metrics();
+        assert!(
+            metrics.contains(&format!("fusionloc_loaded_models {BUDGET}")),
+            "{metrics}"
+        );
+        assert!(
+            metrics.contains(&format!(
+                "fusionloc_cold_start_seconds_count {}",
+                stats.cold_starts
+            )),
+            "{metrics}"
+        );
+        eprintln!(
+            "cold starts: {} in {:?} (mean {:?}), evictions {}",
+            stats.cold_starts,
+            stats.cold_start_total,
+            stats.cold_start_total / stats.cold_starts as u32,
+            stats.evictions
+        );
+
+        // An idle site can be unloaded; its next request loads it again.
+        let loaded = manager.loaded_sites();
+        assert!(manager.unload(&loaded[0]));
+        assert_eq!(manager.loaded_stats().loaded_models, BUDGET - 1);
+        for c in robots {
+            if let Ok(c) = Arc::try_unwrap(c) {
+                c.close().await.unwrap();
+            }
+        }
+        server.shutdown(Duration::from_secs(10)).await;
+    })
+    .await;
+}
