@@ -350,10 +350,19 @@ impl Store {
     pub async fn top_dirs(&self) -> Result<Vec<String>, object_store::Error> {
         let prefix = (!self.prefix.is_empty()).then(|| ObjPath::from(self.prefix.as_str()));
         let l = self.inner.list_with_delimiter(prefix.as_ref()).await?;
-        Ok(l.common_prefixes
+        let mut dirs: std::collections::BTreeSet<String> = l
+            .common_prefixes
             .iter()
             .filter_map(|p| p.filename().map(str::to_string))
-            .collect())
+            .collect();
+        // A server that ignores the delimiter lists every object instead:
+        // their first key segment is the folder.
+        for o in &l.objects {
+            if let Some((dir, _)) = self.rel(&o.location).split_once('/') {
+                dirs.insert(dir.to_string());
+            }
+        }
+        Ok(dirs.into_iter().collect())
     }
 
     /// Local folder: fsync the file just written and its folder, so a
