@@ -10,12 +10,20 @@
 //! writing one site at once get unique version numbers and lose no
 //! activation.
 
+mod serve_common;
+
+use candle_core::Device;
+use fusionloc::model::{build_model, model_to_bytes, ModelConfig, Variant};
 use fusionloc::registry::{Location, Registry, RegistryError};
+use fusionloc::sensor::ImageFormat;
 use md5::{Digest, Md5};
 use s3s::dto::*;
 use s3s::{s3_error, S3Request, S3Response, S3Result, S3};
+use serve_common::*;
+use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::time::Duration;
 
 const KEY_ID: &str = "fleet-test";
 const SECRET: &str = "fleet-test-secret";
@@ -255,6 +263,111 @@ async fn servers_writing_one_site_at_once_lose_nothing() {
             activated.last().copied(),
             "the last activation stands"
         );
+    })
+    .await;
+}
+
+struct Child(std::process::Child);
+
+impl Drop for Child {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// `fusionloc serve` on the S3 store, lazily loading at most one model;
+/// returns the process and its admin URL.
+async fn serve_on_s3(s3: &str, zenoh: &str) -> (Child, String) {
+    let mut child = Child(
+        std::process::Command::new(env!("CARGO_BIN_EXE_fusionloc"))
+            .args(["serve", "--zenoh-listen", zenoh, "--stats-interval", "0"])
+            .args(["--admin-listen", "127.0.0.1:0", "--admin-token", "t0ken"])
+            .args(["--registry", "s3://models/fleet"])
+            .args(["--load", "lazy", "--max-loaded-models", "1"])
+            .env("AWS_ACCESS_KEY_ID", KEY_ID)
+            .env("AWS_SECRET_ACCESS_KEY", SECRET)
+            .env("AWS_REGION", "us-east-1")
+            .env("AWS_ENDPOINT_URL", s3)
+            .env("AWS_ALLOW_HTTP", "true")
+            .env("FUSIONLOC_LOG", "warn")
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    let stderr = child.0.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if let Some(url) = line.split("admin API on ").nth(1) {
+                let _ = tx.send(url.trim().to_string());
+            }
+        }
+    });
+    let url = blocking(move || rx.recv_timeout(Duration::from_secs(60)).unwrap()).await;
+    (child, url)
+}
+
+fn model(seed: u64) -> Vec<u8> {
+    let cfg = ModelConfig::tiny(Variant::FusionLoc, 32, 64);
+    let (vm, _, _) = build_model(&cfg, seed, &Device::Cpu).unwrap();
+    model_to_bytes(&vm, &cfg).unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fusionloc_serve_on_s3_loads_lazily_and_a_second_server_sees_the_models() {
+    bounded(async {
+        let dir = tempfile::tempdir().unwrap();
+        let s3 = start_s3(dir.path(), true).await;
+        let zenoh = free_endpoint();
+        let (first, url) = serve_on_s3(&s3, &zenoh).await;
+        let http = reqwest::Client::new();
+        for (site, seed) in [("cafe", 1), ("deli", 2)] {
+            let r = http
+                .post(format!("{url}/v1/sites/{site}/models?activate=true"))
+                .bearer_auth("t0ken")
+                .body(model(seed))
+                .send()
+                .await
+                .unwrap();
+            assert!(r.status().is_success(), "{:?}", r.text().await);
+        }
+        let cafe = robot(&zenoh, "cafe", "r1").await;
+        let deli = robot(&zenoh, "deli", "r1").await;
+        let (image, s) = (png(40, 40, 3), scan(3));
+        // One model in memory: each switch of site is a cold start.
+        for _ in 0..2 {
+            for c in [&cafe, &deli] {
+                let got = c
+                    .relocalize(&image, ImageFormat::Png, &s, Duration::from_secs(30))
+                    .await
+                    .unwrap();
+                assert_eq!(got.model_version, "1");
+                assert!(got.timings.cold_start > Duration::ZERO, "{got:?}");
+            }
+        }
+        let metrics = get_text(&http, format!("{url}/metrics")).await;
+        assert!(metrics.contains("fusionloc_loaded_models 1"), "{metrics}");
+        assert!(
+            metrics.contains("fusionloc_cold_start_seconds_count 4"),
+            "{metrics}"
+        );
+        cafe.close().await.unwrap();
+        deli.close().await.unwrap();
+        drop(first);
+
+        // A second server on the same bucket serves what the first stored.
+        let zenoh = free_endpoint();
+        let (_second, url) = serve_on_s3(&s3, &zenoh).await;
+        let sites = get_json(&http, format!("{url}/v1/sites")).await;
+        assert_eq!(sites.as_array().map(Vec::len), Some(2), "{sites}");
+        let deli = robot(&zenoh, "deli", "r2").await;
+        let got = deli
+            .relocalize(&image, ImageFormat::Png, &s, Duration::from_secs(30))
+            .await
+            .unwrap();
+        assert_eq!(got.model_version, "1");
+        deli.close().await.unwrap();
     })
     .await;
 }

@@ -37,7 +37,13 @@ async fn a_budget_of_three_models_serves_ten_sites() {
         let sites: Vec<String> = (0..SITES).map(|i| format!("site{i:02}")).collect();
         for (i, site) in sites.iter().enumerate() {
             let meta = reg
-                .put(site, &tiny_model(i as u64), "test", serde_json::json!({}), None)
+                .put(
+                    site,
+                    &tiny_model(i as u64),
+                    "test",
+                    serde_json::json!({}),
+                    None,
+                )
                 .unwrap();
             reg.activate(site, meta.version).unwrap();
         }
@@ -56,8 +62,15 @@ async fn a_budget_of_three_models_serves_ten_sites() {
         manager.attach();
         assert!(manager.load_active().is_empty());
         assert_eq!(service.site_names().len(), SITES, "every site is served");
-        assert_eq!(manager.loaded_stats().loaded_models, 0, "lazy: nothing loaded");
-        assert!(manager.readiness().not_ready.is_empty(), "unloaded sites are ready");
+        assert_eq!(
+            manager.loaded_stats().loaded_models,
+            0,
+            "lazy: nothing loaded"
+        );
+        assert!(
+            manager.readiness().not_ready.is_empty(),
+            "unloaded sites are ready"
+        );
 
         let endpoint = free_endpoint();
         let settings = ZenohSettings {
@@ -118,8 +131,14 @@ async fn a_budget_of_three_models_serves_ten_sites() {
         // Every site was loaded at least once, most of them again after
         // being evicted (a site stays only while it is among the 3 used last).
         assert!(stats.cold_starts >= SITES as u64, "{stats:?}");
-        assert!(stats.evictions >= stats.cold_starts - BUDGET as u64, "{stats:?}");
-        assert!(cold_seen as u64 >= stats.cold_starts - 1, "{cold_seen} {stats:?}");
+        assert!(
+            stats.evictions >= stats.cold_starts - BUDGET as u64,
+            "{stats:?}"
+        );
+        assert!(
+            cold_seen as u64 >= stats.cold_starts - 1,
+            "{cold_seen} {stats:?}"
+        );
         let metrics = manager.metrics();
         assert!(
             metrics.contains(&format!("fusionloc_loaded_models {BUDGET}")),

@@ -258,10 +258,7 @@ async fn scan_site(
             )),
         }
     }
-    let objects = store
-        .list(&format!("{site}/versions"))
-        .await
-        .map_err(se)?;
+    let objects = store.list(&format!("{site}/versions")).await.map_err(se)?;
     let mut models: BTreeMap<u64, object_store::ObjectMeta> = BTreeMap::new();
     let mut metas: BTreeMap<u64, object_store::ObjectMeta> = BTreeMap::new();
     for o in objects {
@@ -287,7 +284,12 @@ async fn scan_site(
             metas.insert(version, o);
         }
     }
-    let max_seen = models.keys().chain(metas.keys()).max().copied().unwrap_or(0);
+    let max_seen = models
+        .keys()
+        .chain(metas.keys())
+        .max()
+        .copied()
+        .unwrap_or(0);
     for (version, obj) in &models {
         let version = *version;
         if !metas.contains_key(&version) {
@@ -296,7 +298,11 @@ async fn scan_site(
                 .remove_orphans
                 .is_some_and(|min| age >= min.as_secs() as i64)
             {
-                tracing::info!(site, version, "removing model file of an interrupted upload");
+                tracing::info!(
+                    site,
+                    version,
+                    "removing model file of an interrupted upload"
+                );
                 store.delete(&obj.location).await.map_err(se)?;
             }
             continue;
@@ -469,12 +475,11 @@ impl Registry {
                 )
             }
             Location::S3 { bucket, prefix } => {
-                let store = Store::s3_from_env(bucket, prefix).map_err(|source| {
-                    RegistryError::Store {
+                let store =
+                    Store::s3_from_env(bucket, prefix).map_err(|source| RegistryError::Store {
                         location: location.to_string(),
                         source,
-                    }
-                })?;
+                    })?;
                 Self::open_remote(store)
             }
         }
@@ -703,12 +708,12 @@ impl Registry {
                         .and_then(|b| serde_json::from_slice::<SiteState>(b).ok())
                         .unwrap_or_default();
                     f(&mut st)?;
-                    serde_json::to_vec_pretty(&st).map(Bytes::from).map_err(|e| {
-                        RegistryError::BadMetadata {
+                    serde_json::to_vec_pretty(&st)
+                        .map(Bytes::from)
+                        .map_err(|e| RegistryError::BadMetadata {
                             path: PathBuf::from(&rel),
                             detail: e.to_string(),
-                        }
-                    })
+                        })
                 })
                 .await
                 .map_err(|source| RegistryError::Store {
@@ -791,10 +796,11 @@ impl Registry {
             }
         }
         let version = meta.version;
-        let meta_json = serde_json::to_vec_pretty(&meta).map_err(|e| RegistryError::BadMetadata {
-            path: PathBuf::from(meta_rel(site, version)),
-            detail: e.to_string(),
-        })?;
+        let meta_json =
+            serde_json::to_vec_pretty(&meta).map_err(|e| RegistryError::BadMetadata {
+                path: PathBuf::from(meta_rel(site, version)),
+                detail: e.to_string(),
+            })?;
         let store = self.store.clone();
         let key = store.key(&meta_rel(site, version));
         let created = run(&self.store, async move {

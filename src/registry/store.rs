@@ -232,7 +232,11 @@ impl Store {
             mode: PutMode::Create,
             ..Default::default()
         };
-        match self.inner.put_opts(key, PutPayload::from(bytes), opts).await {
+        match self
+            .inner
+            .put_opts(key, PutPayload::from(bytes), opts)
+            .await
+        {
             Ok(_) => {
                 self.sync_local(key).await;
                 Ok(true)
@@ -258,7 +262,11 @@ impl Store {
             mode,
             ..Default::default()
         };
-        match self.inner.put_opts(key, PutPayload::from(bytes), opts).await {
+        match self
+            .inner
+            .put_opts(key, PutPayload::from(bytes), opts)
+            .await
+        {
             Ok(_) => Ok(true),
             Err(object_store::Error::AlreadyExists { .. })
             | Err(object_store::Error::Precondition { .. }) => Ok(false),
@@ -273,17 +281,17 @@ impl Store {
     /// `<folder>/.lock`, which also covers several processes sharing the
     /// folder. `f` sees the current bytes (`None`: no object) and returns
     /// the new ones, or an error that aborts the update.
-    pub async fn update<E, F>(&self, key: &ObjPath, mut f: F) -> Result<Result<Bytes, E>, object_store::Error>
+    pub async fn update<E, F>(
+        &self,
+        key: &ObjPath,
+        mut f: F,
+    ) -> Result<Result<Bytes, E>, object_store::Error>
     where
         F: FnMut(Option<&[u8]>) -> Result<Bytes, E> + Send,
         E: Send,
     {
         if let Some(root) = &self.local_root {
-            let lock_dir = root.join(
-                self.rel(key)
-                    .rsplit_once('/')
-                    .map_or("", |(dir, _)| dir),
-            );
+            let lock_dir = root.join(self.rel(key).rsplit_once('/').map_or("", |(dir, _)| dir));
             let _lock = lock_folder(lock_dir).await?;
             let current = self.get(key).await?;
             let new = match f(current.as_ref().map(|c| c.bytes.as_ref())) {
@@ -454,8 +462,18 @@ mod tests {
             "file:///var/reg".parse(),
             Ok(Location::Local("/var/reg".into()))
         );
-        assert_eq!("var/registry".parse(), Ok(Location::Local("var/registry".into())));
-        for bad in ["", "s3://", "s3://A_B/x", "file://", "gs://b/p", "s3://ok-bucket/a//../b"] {
+        assert_eq!(
+            "var/registry".parse(),
+            Ok(Location::Local("var/registry".into()))
+        );
+        for bad in [
+            "",
+            "s3://",
+            "s3://A_B/x",
+            "file://",
+            "gs://b/p",
+            "s3://ok-bucket/a//../b",
+        ] {
             assert!(bad.parse::<Location>().is_err(), "{bad}");
         }
         let l: Location = "s3://b-1/p".parse().unwrap();

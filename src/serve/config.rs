@@ -486,6 +486,37 @@ mod tests {
     }
 
     #[test]
+    fn registry_locations_and_loading_are_checked() {
+        let cfg: ServeConfig = toml::from_str(
+            r#"
+            registry = "s3://fleet-models/prod"
+            [loading]
+            mode = "lazy"
+            max_loaded_models = 3
+            "#,
+        )
+        .unwrap();
+        cfg.validate().unwrap();
+        assert_eq!(
+            cfg.registry,
+            crate::registry::Location::S3 {
+                bucket: "fleet-models".into(),
+                prefix: "prod".into()
+            }
+        );
+        assert_eq!(cfg.loading.mode, LoadMode::Lazy);
+        assert!(cfg.loading.fits(3, u64::MAX) && !cfg.loading.fits(4, 0));
+        assert!(toml::from_str::<ServeConfig>(r#"registry = "gs://x/y""#).is_err());
+        assert!(toml::from_str::<ServeConfig>("[loading]\nmode = \"sometimes\"").is_err());
+        let mut bad = cfg.clone();
+        bad.loading.max_loaded_models = Some(0);
+        assert!(bad.validate().is_err());
+        let mut bad = cfg;
+        bad.loading.memory_budget_bytes = Some(0);
+        assert!(bad.validate().is_err());
+    }
+
+    #[test]
     fn precision_is_fp32_unless_set_and_per_site() {
         let cfg: ServeConfig = toml::from_str("").unwrap();
         assert_eq!(cfg.precision_policy().for_site("x"), Precision::Fp32);

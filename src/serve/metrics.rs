@@ -183,7 +183,8 @@ impl Collector for Scrape {
 }
 
 /// Upper bounds of the cold-start histogram, seconds.
-pub const COLD_START_BUCKETS_S: [f64; 10] = [0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0];
+pub const COLD_START_BUCKETS_S: [f64; 10] =
+    [0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0];
 
 /// What the model manager's lazy loading reports.
 #[derive(Debug, Clone, Default)]
@@ -224,7 +225,12 @@ impl Collector for LoadingMetrics {
             .iter()
             .copied()
             .chain(std::iter::once(f64::MAX))
-            .zip(self.cold_start_counts.iter().copied().chain(std::iter::repeat(0)))
+            .zip(
+                self.cold_start_counts
+                    .iter()
+                    .copied()
+                    .chain(std::iter::repeat(0)),
+            )
             .collect();
         let count = self.cold_start_counts.iter().sum();
         enc.encode_descriptor(
@@ -303,8 +309,14 @@ mod tests {
         let m = render_with_loading(&[snap], &reg, 0, &replies, Some(loading));
         assert!(m.contains("fusionloc_loaded_models 2"), "{m}");
         assert!(m.contains("fusionloc_model_evictions_total 1"), "{m}");
-        assert!(m.contains("fusionloc_cold_start_seconds_bucket{le=\"0.05\"} 0"), "{m}");
-        assert!(m.contains("fusionloc_cold_start_seconds_bucket{le=\"0.1\"} 1"), "{m}");
+        assert!(
+            m.contains("fusionloc_cold_start_seconds_bucket{le=\"0.05\"} 0"),
+            "{m}"
+        );
+        assert!(
+            m.contains("fusionloc_cold_start_seconds_bucket{le=\"0.1\"} 1"),
+            "{m}"
+        );
         assert!(m.contains("fusionloc_cold_start_seconds_count 1"), "{m}");
         for line in [
             "# TYPE fusionloc_requests counter",

@@ -60,7 +60,7 @@ pub enum ModelsError {
     #[error(transparent)]
     Policy(#[from] PolicyError),
     #[error("site '{0}' has no active model")]
-    NoActiveModel(String),
+    NoActiveVersion(String),
     /// The model budget is full of sites that all have requests in flight.
     #[error("cannot load site '{site}': the model budget is taken by {loaded} busy sites")]
     BudgetFull { site: String, loaded: usize },
@@ -346,7 +346,7 @@ impl ModelManager {
             let reg = self.registry.lock();
             let Some(meta) = reg.active(site) else {
                 if reg.sites().iter().any(|s| s == site) || self.service.site(site).is_some() {
-                    return Err(ModelsError::NoActiveModel(site.to_string()));
+                    return Err(ModelsError::NoActiveVersion(site.to_string()));
                 }
                 return Err(ModelsError::UnknownSite(site.to_string()));
             };
@@ -355,7 +355,7 @@ impl ModelManager {
         let version = reader.meta().version;
         if let Some((v, at)) = self.failed_loads.lock().get(site) {
             if *v == version && at.elapsed() < FAILED_LOAD_BACKOFF {
-                return Err(ModelsError::NoActiveModel(format!(
+                return Err(ModelsError::NoActiveVersion(format!(
                     "{site} (version {version} failed to load {} s ago)",
                     at.elapsed().as_secs()
                 )));
@@ -365,17 +365,14 @@ impl ModelManager {
         let t0 = Instant::now();
         let estimate = reader.meta().size;
         self.reserve(site, estimate, t0 + self.load_policy().evict_wait())?;
-        let loaded = reader
-            .read()
-            .map_err(ModelsError::from)
-            .and_then(|bytes| {
-                self.loader
-                    .load_for_site(site, &bytes)
-                    .map_err(|source| ModelsError::Load {
-                        version: ModelVersion::Stored(version),
-                        source,
-                    })
-            });
+        let loaded = reader.read().map_err(ModelsError::from).and_then(|bytes| {
+            self.loader
+                .load_for_site(site, &bytes)
+                .map_err(|source| ModelsError::Load {
+                    version: ModelVersion::Stored(version),
+                    source,
+                })
+        });
         let loaded = match loaded {
             Ok(l) => l,
             Err(e) => {
@@ -410,7 +407,13 @@ impl ModelManager {
             b.cold_sum += took;
         }
         self.trim_to_budget(site);
-        tracing::info!(site, version, bytes, ms = took.as_millis() as u64, "cold start: model loaded");
+        tracing::info!(
+            site,
+            version,
+            bytes,
+            ms = took.as_millis() as u64,
+            "cold start: model loaded"
+        );
         Ok(LoadOutcome {
             version: s
                 .active_model()
@@ -853,11 +856,12 @@ impl Models for ModelManager {
                 // missing active version is "not ready", not "no model".
                 // With lazy loading an intact active version not in memory
                 // is ready: its first request loads it.
-                reg.recorded_active(s).is_some_and(|v| match self.loaded_version(s) {
-                    Some(ModelVersion::Stored(x)) => x != v,
-                    None => !(lazy && reg.active(s).is_some()),
-                    Some(_) => false,
-                })
+                reg.recorded_active(s)
+                    .is_some_and(|v| match self.loaded_version(s) {
+                        Some(ModelVersion::Stored(x)) => x != v,
+                        None => !(lazy && reg.active(s).is_some()),
+                        Some(_) => false,
+                    })
             })
             .collect();
         let problems = reg
@@ -1167,5 +1171,83 @@ mod tests {
         assert!(m
             .metrics()
             .contains("fusionloc_registry_versions{site=\"cafe\"} 1"));
+    }
+
+    #[test]
+    fn another_servers_activation_is_picked_up_by_invalidate_and_lazy_loads() {
+        let dir = tempfile::tempdir().unwrap();
+        let (m, loader) = manager(dir.path());
+        let m = Arc::new(m);
+        m.attach();
+        m.upload("cafe", b"M-one", "ops", ACTIVATE).unwrap();
+        // Another server on the same store stores and activates version 2.
+        {
+            let mut other = Registry::open(dir.path()).unwrap();
+            let v = other
+                .put("cafe", b"M-two", "ops", serde_json::json!({}), None)
+                .unwrap();
+            assert_eq!(v.version, 2, "numbers stay unique across servers");
+            other.activate("cafe", 2).unwrap();
+        }
+        assert_eq!(serving(&m, "cafe"), Some(ModelVersion::Stored(1)));
+        assert_eq!(
+            m.invalidate("cafe").unwrap(),
+            Some(ModelVersion::Stored(2)),
+            "hot-swapped to the store's active version"
+        );
+        assert_eq!(m.active_version("cafe"), Some(2));
+        // Unloaded, a site stays unloaded on invalidate, and its next load
+        // takes the active version; a second call finds it loaded.
+        assert!(m.unload("cafe"));
+        assert!(!m.unload("cafe"), "nothing left to unload");
+        assert_eq!(m.invalidate("cafe").unwrap(), None);
+        let loads = loader.loads.load(Ordering::SeqCst);
+        let o = m.ensure_loaded("cafe").unwrap();
+        assert_eq!(o.version, ModelVersion::Stored(2));
+        assert!(o.cold_start.is_some());
+        assert!(m.ensure_loaded("cafe").unwrap().cold_start.is_none());
+        assert_eq!(loader.loads.load(Ordering::SeqCst), loads + 1);
+        assert_eq!(m.loaded_sites(), vec!["cafe".to_string()]);
+        assert!(m.readiness().not_ready.is_empty());
+        // A site with no active version: a typed error, nothing loaded.
+        m.registry
+            .lock()
+            .put("bare", b"M-b", "ops", serde_json::json!({}), None)
+            .unwrap();
+        assert!(matches!(
+            m.ensure_loaded("bare"),
+            Err(ModelsError::NoActiveVersion(_))
+        ));
+        assert!(matches!(
+            m.ensure_loaded("nowhere"),
+            Err(ModelsError::UnknownSite(_))
+        ));
+    }
+
+    #[test]
+    fn a_budget_evicts_the_least_recently_used_idle_site() {
+        let dir = tempfile::tempdir().unwrap();
+        let (m, _) = manager(dir.path());
+        m.set_load_policy(LoadPolicy {
+            max_loaded_models: Some(2),
+            ..Default::default()
+        });
+        for site in ["a", "b", "c"] {
+            m.upload(site, b"M-model", "ops", ACTIVATE).unwrap();
+        }
+        // Eager activations count too: "a" (used least recently) went.
+        assert_eq!(m.loaded_sites(), vec!["b", "c"]);
+        assert_eq!(serving(&m, "a"), None);
+        let st = m.loaded_stats();
+        assert_eq!(
+            (st.loaded_models, st.peak_loaded_models, st.evictions),
+            (2, 2, 1)
+        );
+        // A site with a request in flight is never evicted.
+        let b = m.service().site("b").unwrap();
+        let _in_flight = b.try_admit().unwrap();
+        m.ensure_loaded("a").unwrap();
+        assert_eq!(m.loaded_sites(), vec!["a", "b"]);
+        assert!(m.metrics().contains("fusionloc_model_evictions_total 2"));
     }
 }

@@ -182,9 +182,11 @@ impl Site {
     }
 
     pub fn stats(&self) -> SiteStatsSnapshot {
-        self.shared
-            .stats
-            .snapshot(self.name(), self.active_model().map(|m| m.version.clone()), self.in_flight())
+        self.shared.stats.snapshot(
+            self.name(),
+            self.active_model().map(|m| m.version.clone()),
+            self.in_flight(),
+        )
     }
 
     pub(crate) fn record_reply(&self, status: Status, latency: std::time::Duration) {

@@ -118,7 +118,7 @@ impl From<ModelsError> for ApiError {
                 ApiError::InvalidModel(format!("{e} (add ?force=true to store it anyway)"))
             }
             ModelsError::UnknownSite(_) => ApiError::NotFound(e.to_string()),
-            ModelsError::NoActiveModel(_) => ApiError::Conflict(e.to_string()),
+            ModelsError::NoActiveVersion(_) => ApiError::Conflict(e.to_string()),
             ModelsError::BudgetFull { .. } => ApiError::TooManyRequests(e.to_string()),
             ModelsError::Policy(_) => ApiError::BadRequest(e.to_string()),
             ModelsError::Load { .. } | ModelsError::Service(_) => ApiError::Internal(e.to_string()),
