@@ -61,8 +61,9 @@ pub enum ModelsError {
     Policy(#[from] PolicyError),
     #[error("site '{0}' has no active model")]
     NoActiveVersion(String),
-    /// The model budget is full of sites that all have requests in flight.
-    #[error("cannot load site '{site}': the model budget is taken by {loaded} busy sites")]
+    /// The model budget is full of sites that all have requests in flight
+    /// (or the model alone is larger than the memory budget: `loaded` 0).
+    #[error("cannot load site '{site}' within the model budget ({loaded} busy sites loaded)")]
     BudgetFull { site: String, loaded: usize },
 }
 
@@ -494,6 +495,13 @@ impl ModelManager {
     /// reserves it: evicts least recently used idle sites; waits (polling
     /// every 5 ms) until `deadline` when every loaded site is busy.
     fn reserve(&self, site: &str, bytes: u64, deadline: Instant) -> Result<(), ModelsError> {
+        if !self.load_policy().fits(1, bytes) {
+            // Not even alone: waiting would not help.
+            return Err(ModelsError::BudgetFull {
+                site: site.to_string(),
+                loaded: 0,
+            });
+        }
         loop {
             let policy = self.load_policy();
             let mut b = self.budget.lock();
