@@ -296,7 +296,9 @@ impl ModelManager {
 
     /// Sets when models are loaded and how many stay in memory (default:
     /// eager, no limit). Set it before [`ModelManager::load_active`]; a
-    /// smaller budget takes effect at the next load.
+    /// smaller budget takes effect at the next load. With lazy loading or
+    /// a limit, also [`ModelManager::attach`] the manager: without it a
+    /// site not loaded (or evicted) answers NO_ACTIVE_MODEL.
     pub fn set_load_policy(&self, policy: LoadPolicy) {
         *self.policy.write() = policy;
     }
@@ -684,9 +686,10 @@ impl ModelManager {
             }
         }
         let s = self.add_site(site)?;
-        let stored = version.stored().is_some();
-        if stored {
-            let bytes = loaded.backend.parameter_bytes().unwrap_or(0);
+        if let Some(v) = version.stored() {
+            // Parameter bytes, else the stored file's size (as lazy loads count).
+            let file_size = || self.registry.lock().version(site, v).map_or(0, |m| m.size);
+            let bytes = loaded.backend.parameter_bytes().unwrap_or_else(file_size);
             let deadline = Instant::now() + self.load_policy().evict_wait();
             self.reserve(site, bytes, deadline)?;
         } else {
@@ -1257,5 +1260,29 @@ mod tests {
         m.ensure_loaded("a").unwrap();
         assert_eq!(m.loaded_sites(), vec!["a", "b"]);
         assert!(m.metrics().contains("fusionloc_model_evictions_total 2"));
+    }
+
+    #[test]
+    fn a_memory_budget_counts_bytes() {
+        let dir = tempfile::tempdir().unwrap();
+        let (m, _) = manager(dir.path());
+        // The test backend reports no parameter bytes: file sizes count.
+        m.set_load_policy(LoadPolicy {
+            memory_budget_bytes: Some(10),
+            ..Default::default()
+        });
+        m.upload("a", b"M-aaaa", "ops", ACTIVATE).unwrap(); // 6 bytes
+        m.upload("b", b"M-bb", "ops", ACTIVATE).unwrap(); // 4: 10 in all
+        assert_eq!(m.loaded_sites(), vec!["a", "b"]);
+        m.upload("c", b"M-c", "ops", ACTIVATE).unwrap(); // 3: "a" goes
+        assert_eq!(m.loaded_sites(), vec!["b", "c"]);
+        assert_eq!(m.loaded_stats().loaded_bytes, 7);
+        assert!(m.loaded_stats().peak_loaded_bytes <= 10);
+        // Larger than the whole budget: refused at once, nothing evicted.
+        let e = m
+            .upload("d", b"M-ddddddddddd", "ops", ACTIVATE)
+            .unwrap_err();
+        assert!(matches!(e, ModelsError::BudgetFull { .. }), "{e}");
+        assert_eq!(m.loaded_sites(), vec!["b", "c"]);
     }
 }
