@@ -8,13 +8,16 @@ mod serve_common;
 
 use candle_core::Device;
 use fusionloc::model::{build_model, model_to_bytes, ModelConfig, Variant};
+use fusionloc::proto::{self, Status};
 use fusionloc::registry::Registry;
 use fusionloc::sensor::ImageFormat;
 use fusionloc::serve::server_zenoh_config;
 use fusionloc::serve::{
-    BatchConfig, Limits, LoadMode, LoadPolicy, ModelManager, Models, PredictorLoader, Server,
-    Service, ZenohSettings,
+    BackendError, BatchConfig, Limits, LoadMode, LoadPolicy, LoadedModel, ModelLoader,
+    ModelManager, ModelSummary, Models, PoseBackend, PredictorLoader, Server, Service,
+    ZenohSettings,
 };
+use prost::Message;
 use serve_common::*;
 use std::sync::Arc;
 use std::time::Duration;
@@ -169,6 +172,92 @@ async fn a_budget_of_three_models_serves_ten_sites() {
             }
         }
         server.shutdown(Duration::from_secs(10)).await;
+    })
+    .await;
+}
+
+/// Loads every file as a test backend, each load waiting for a go from the
+/// test (a slow model store or a big model).
+struct GatedLoader {
+    go: parking_lot::Mutex<std::sync::mpsc::Receiver<()>>,
+    loads: std::sync::atomic::AtomicUsize,
+}
+
+impl ModelLoader for GatedLoader {
+    fn load(&self, _bytes: &[u8]) -> Result<LoadedModel, BackendError> {
+        self.loads.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        let _ = self.go.lock().recv_timeout(Duration::from_secs(60));
+        let backend: Arc<dyn PoseBackend> = TestBackend::new(1.0);
+        Ok(LoadedModel {
+            backend,
+            summary: ModelSummary {
+                config: serde_json::json!({}),
+                training: None,
+                site_id: None,
+            },
+        })
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn requests_wait_for_a_load_within_their_deadline() {
+    bounded(async {
+        let dir = tempfile::tempdir().unwrap();
+        let mut reg = Registry::open(dir.path()).unwrap();
+        let v = reg
+            .put("cafe", b"any model", "test", serde_json::json!({}), None)
+            .unwrap();
+        reg.activate("cafe", v.version).unwrap();
+        let (go, rx) = std::sync::mpsc::channel();
+        let loader = Arc::new(GatedLoader {
+            go: parking_lot::Mutex::new(rx),
+            loads: Default::default(),
+        });
+        let service = Service::new(BatchConfig::default(), Limits::default(), 1).unwrap();
+        let manager = Arc::new(ModelManager::new(
+            reg,
+            service.clone(),
+            loader.clone(),
+            Box::new(|_: &str| BatchConfig::default()),
+        ));
+        manager.set_load_policy(LoadPolicy {
+            mode: LoadMode::Lazy,
+            ..Default::default()
+        });
+        manager.attach();
+        manager.load_active();
+        let ask = |deadline_ms: u32| {
+            let service = service.clone();
+            async move {
+                let mut req = request(png(40, 40, 1), proto::ImageFormat::Png, &scan(1));
+                req.deadline_ms = Some(deadline_ms);
+                let reply = service.relocalize(&req.encode_to_vec(), "cafe", "r1").await;
+                reply.response
+            }
+        };
+        // The load is held: a request with a short deadline gives up.
+        let short = ask(150).await;
+        assert_eq!(short.status(), Status::DeadlineExceeded, "{short:?}");
+        assert!(short.message.contains("loading"), "{}", short.message);
+        assert!(short.timings.unwrap().cold_start_us >= 100_000);
+        // Two more wait for the same load; then it goes through.
+        let waiting = tokio::spawn(futures_util::future::join(ask(30_000), ask(30_000)));
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        go.send(()).unwrap();
+        let (a, b) = waiting.await.unwrap();
+        for r in [&a, &b] {
+            assert_eq!(r.status(), Status::Ok, "{r:?}");
+            assert!(r.timings.as_ref().unwrap().cold_start_us > 0);
+        }
+        assert_eq!(
+            loader.loads.load(std::sync::atomic::Ordering::SeqCst),
+            1,
+            "one load for all three requests"
+        );
+        // Loaded now: no wait.
+        let warm = ask(30_000).await;
+        assert_eq!(warm.status(), Status::Ok);
+        assert_eq!(warm.timings.unwrap().cold_start_us, 0);
     })
     .await;
 }

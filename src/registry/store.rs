@@ -107,18 +107,20 @@ impl From<&Path> for Location {
 /// The registry's I/O runtime: two worker threads, started on first use and
 /// kept for the life of the process.
 fn io_runtime() -> Result<&'static tokio::runtime::Runtime, std::io::Error> {
-    static RT: OnceLock<tokio::runtime::Runtime> = OnceLock::new();
-    if let Some(rt) = RT.get() {
-        return Ok(rt);
-    }
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .thread_name("registry-io")
-        .enable_all()
-        .build()?;
-    // A racing first call builds a second runtime and drops it here, on a
-    // thread that is not inside a runtime (the caller's).
-    Ok(RT.get_or_init(|| rt))
+    // Built inside the once-cell: a runtime built by a racing first call
+    // and dropped would panic inside an async context. A failure to start
+    // stays (it is the OS refusing threads).
+    static RT: OnceLock<Result<tokio::runtime::Runtime, String>> = OnceLock::new();
+    RT.get_or_init(|| {
+        tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .thread_name("registry-io")
+            .enable_all()
+            .build()
+            .map_err(|e| e.to_string())
+    })
+    .as_ref()
+    .map_err(|e| std::io::Error::other(format!("cannot start the registry's I/O runtime: {e}")))
 }
 
 /// Runs `fut` on the registry's I/O runtime and waits for it (blocking the

@@ -364,20 +364,22 @@ impl Service {
                 let waited = Instant::now();
                 let load = cold.load(key_site);
                 let r = match deadline {
-                    Some(d) => tokio::time::timeout_at(d.into(), load).await.map_err(|_| {
-                        reject(
-                            Status::DeadlineExceeded,
-                            format!(
-                                "deadline of {budget_ms} ms passed while site {key_site:?}'s model was loading"
-                            ),
-                        )
-                    })?,
-                    None => load.await,
+                    Some(d) => tokio::time::timeout_at(d.into(), load).await.ok(),
+                    None => Some(load.await),
                 };
+                // Reported also when the deadline cut the wait short.
                 response
                     .timings
                     .get_or_insert_with(Timings::default)
                     .cold_start_us = waited.elapsed().as_micros() as u64;
+                let r = r.ok_or_else(|| {
+                    reject(
+                        Status::DeadlineExceeded,
+                        format!(
+                            "deadline of {budget_ms} ms passed while site {key_site:?}'s model was loading"
+                        ),
+                    )
+                })?;
                 match r {
                     Ok(_) => model = site.active_model(),
                     Err(ColdStartError::NoModel(m)) => {
