@@ -473,6 +473,21 @@ impl ModelManager {
         Ok(self.loaded_version(site))
     }
 
+    /// Re-reads every site from the store (sites, versions and activations
+    /// other servers wrote) and returns the sites it did not know before,
+    /// sorted. Serves nothing by itself: [`ModelManager::ensure_loaded`]
+    /// adds a site to the service and loads it. Blocking (store I/O).
+    pub fn refresh_sites(&self) -> Result<Vec<String>, ModelsError> {
+        let mut reg = self.registry.lock();
+        let before = reg.sites();
+        reg.refresh()?;
+        Ok(reg
+            .sites()
+            .into_iter()
+            .filter(|s| before.binary_search(s).is_err())
+            .collect())
+    }
+
     /// The lazy-loading counters (also in `/metrics`).
     pub fn loaded_stats(&self) -> LoadedStats {
         let b = self.budget.lock();
@@ -1199,7 +1214,12 @@ mod tests {
                 .unwrap();
             assert_eq!(v.version, 2, "numbers stay unique across servers");
             other.activate("cafe", 2).unwrap();
+            other
+                .put("deli", b"M-deli", "ops", serde_json::json!({}), None)
+                .unwrap();
         }
+        assert_eq!(m.refresh_sites().unwrap(), vec!["deli".to_string()]);
+        assert!(m.refresh_sites().unwrap().is_empty());
         assert_eq!(serving(&m, "cafe"), Some(ModelVersion::Stored(1)));
         assert_eq!(
             m.invalidate("cafe").unwrap(),
