@@ -186,7 +186,7 @@ impl Registry {
                 tracing::warn!(folder = %site, "ignoring registry folder that is not a valid site id");
                 continue;
             }
-            let entry = reg.scan_site(&site)?;
+            let entry = reg.scan_site(&site, true)?;
             reg.sites.insert(site, entry);
         }
         for p in &reg.problems {
@@ -211,11 +211,16 @@ impl Registry {
             .join(format!("{version:06}.json"))
     }
 
-    fn scan_site(&mut self, site: &str) -> Result<SiteEntry, RegistryError> {
+    /// Reads a site's state and versions from disk. With `cleanup` (at
+    /// open) it also removes what interrupted writes left; without it (a
+    /// refresh while other processes may be writing) it only reads.
+    fn scan_site(&mut self, site: &str, cleanup: bool) -> Result<SiteEntry, RegistryError> {
         let dir = self.site_dir(site);
         let vdir = dir.join("versions");
         let mut entry = SiteEntry::default();
-        remove_tmp_files(&dir);
+        if cleanup {
+            remove_tmp_files(&dir);
+        }
         let state_path = dir.join("site.json");
         if state_path.exists() {
             let text = fs::read_to_string(&state_path).map_err(io_err(&state_path))?;
@@ -241,8 +246,10 @@ impl Registry {
                     .map(|n| n.to_string_lossy().into_owned())
                     .unwrap_or_default();
                 if name.starts_with(crate::fsutil::TMP_PREFIX) {
-                    tracing::info!(file = %path.display(), "removing interrupted registry write");
-                    let _ = fs::remove_file(path);
+                    if cleanup {
+                        tracing::info!(file = %path.display(), "removing interrupted registry write");
+                        let _ = fs::remove_file(path);
+                    }
                     continue;
                 }
                 let Some(stem) = name.strip_suffix(".safetensors") else {
@@ -254,8 +261,12 @@ impl Registry {
                 max_seen = max_seen.max(version);
                 let meta_path = self.meta_path(site, version);
                 if !meta_path.exists() {
-                    tracing::info!(file = %path.display(), "removing model file of an interrupted upload");
-                    let _ = fs::remove_file(path);
+                    // Without cleanup this may be another process's upload
+                    // in progress (model file first, metadata last).
+                    if cleanup {
+                        tracing::info!(file = %path.display(), "removing model file of an interrupted upload");
+                        let _ = fs::remove_file(path);
+                    }
                     continue;
                 }
                 match self.check_version(site, version) {
@@ -337,6 +348,45 @@ impl Registry {
     /// Problems found when the registry was opened (corrupt files, dangling active versions).
     pub fn problems(&self) -> &[Problem] {
         &self.problems
+    }
+
+    /// Re-reads one site from disk (another process sharing the folder may
+    /// have stored, activated or deleted a version), without the clean-up
+    /// [`Registry::open`] does: read-only, safe while other processes write.
+    /// A site whose folder is gone is forgotten. Returns whether the site exists.
+    pub fn refresh_site(&mut self, site: &str) -> Result<bool, RegistryError> {
+        validate_site_id(site)?;
+        self.problems.retain(|p| p.site != site);
+        if !self.site_dir(site).is_dir() {
+            self.sites.remove(site);
+            return Ok(false);
+        }
+        let entry = self.scan_site(site, false)?;
+        self.sites.insert(site.to_string(), entry);
+        Ok(true)
+    }
+
+    /// Re-lists the root's site folders (read-only, see
+    /// [`Registry::refresh_site`]): new sites are scanned, vanished ones
+    /// forgotten, known ones kept as they are. Returns the sites added.
+    pub fn refresh_sites(&mut self) -> Result<Vec<String>, RegistryError> {
+        let entries = fs::read_dir(&self.root).map_err(io_err(&self.root))?;
+        let on_disk: std::collections::BTreeSet<String> = entries
+            .filter_map(|e| e.ok())
+            .filter(|e| e.path().is_dir())
+            .filter_map(|e| e.file_name().to_str().map(str::to_string))
+            .filter(|n| n != INCOMING_DIR && validate_site_id(n).is_ok())
+            .collect();
+        self.sites.retain(|s, _| on_disk.contains(s));
+        let mut added = Vec::new();
+        for site in on_disk {
+            if !self.sites.contains_key(&site) {
+                let entry = self.scan_site(&site, false)?;
+                self.sites.insert(site.clone(), entry);
+                added.push(site);
+            }
+        }
+        Ok(added)
     }
 
     /// Known site ids, sorted.
@@ -598,5 +648,31 @@ mod tests {
             reg.activate("nope", 1),
             Err(RegistryError::UnknownSite(_))
         ));
+    }
+
+    #[test]
+    fn a_second_handle_sees_the_first_ones_writes_after_a_refresh() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut a = Registry::open(dir.path()).unwrap();
+        let mut b = Registry::open(dir.path()).unwrap();
+        put(&mut a, "cafe", b"one");
+        assert!(b.sites().is_empty());
+        assert_eq!(b.refresh_sites().unwrap(), vec!["cafe".to_string()]);
+        assert_eq!(b.versions("cafe").unwrap().len(), 1);
+        put(&mut a, "cafe", b"two");
+        a.activate("cafe", 2).unwrap();
+        assert_eq!(b.active("cafe"), None, "b has not looked yet");
+        assert!(b.refresh_site("cafe").unwrap());
+        assert_eq!(b.active("cafe").map(|m| m.version), Some(2));
+        // A model file without metadata may be another writer's upload in
+        // progress: a refresh leaves it alone, only open() cleans it up.
+        let pending = dir.path().join("cafe/versions/000009.safetensors");
+        std::fs::write(&pending, b"half").unwrap();
+        b.refresh_site("cafe").unwrap();
+        assert!(pending.exists());
+        assert_eq!(b.versions("cafe").unwrap().len(), 2);
+        std::fs::remove_dir_all(dir.path().join("cafe")).unwrap();
+        assert!(!b.refresh_site("cafe").unwrap());
+        assert!(b.sites().is_empty());
     }
 }
