@@ -39,7 +39,7 @@ pub use config::{
 pub use endpoint::{server_zenoh_config, Server, ServerError, ServerOptions};
 pub use fusionloc::{FusionLocBackend, PrecisionPolicy, PredictorLoader};
 pub use models::{
-    Activation, ModelManager, Models, ModelsError, Readiness, SiteModels, SitePolicy,
+    Activation, ModelManager, Models, ModelsError, Readiness, SiteChange, SiteChangeKind, SiteModels, SitePolicy,
     UploadOptions, Uploaded,
 };
 pub use outbox::OutboxCounters;

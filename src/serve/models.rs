@@ -113,6 +113,28 @@ pub struct SiteModels {
     pub active_version: Option<u64>,
     /// The version the service is serving right now.
     pub loaded_version: Option<ModelVersion>,
+    /// With sharding ([`ModelManager::set_placement`]): the servers that
+    /// serve the site now, primary first. `None`: not sharded.
+    pub served_by: Option<Vec<String>>,
+}
+
+/// A change a manager made to the (shared) registry, as told to the hook of
+/// [`ModelManager::share_registry`] once it is recorded.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct SiteChange {
+    pub site: String,
+    pub kind: SiteChangeKind,
+    pub version: u64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SiteChangeKind {
+    /// A new version was stored (not activated).
+    Stored,
+    /// `version` is now the site's active version (also a roll-back).
+    Activated,
+    Deleted,
 }
 
 /// Whether every site serves its active version.
@@ -170,6 +192,8 @@ pub trait Models: Send + Sync + 'static {
 }
 
 type NewSiteHook = Box<dyn Fn(&str) + Send + Sync>;
+type ChangeHook = Box<dyn Fn(&SiteChange) + Send + Sync>;
+type PlacementHook = Box<dyn Fn(&str) -> Vec<String> + Send + Sync>;
 
 /// The one owner of the model lifecycle (see the module docs).
 pub struct ModelManager {
@@ -180,6 +204,9 @@ pub struct ModelManager {
     loader: Arc<dyn ModelLoader>,
     batching_for: Box<dyn Fn(&str) -> BatchConfig + Send + Sync>,
     on_new_site: OnceLock<NewSiteHook>,
+    /// Set when the registry folder is shared with other servers.
+    on_change: OnceLock<ChangeHook>,
+    placement: OnceLock<PlacementHook>,
 }
 
 impl ModelManager {
@@ -196,7 +223,95 @@ impl ModelManager {
             loader,
             batching_for,
             on_new_site: OnceLock::new(),
+            on_change: OnceLock::new(),
+            placement: OnceLock::new(),
         }
+    }
+
+    /// Declares the registry folder shared with other servers (sharding):
+    /// from now on the manager re-reads a site from disk before changing it
+    /// and before [`Self::ensure_loaded`], lists sites other servers added,
+    /// and calls `on_change` after each recorded upload, activation or
+    /// deletion (the shard controller publishes it to the other servers).
+    /// Set once.
+    pub fn share_registry(&self, on_change: impl Fn(&SiteChange) + Send + Sync + 'static) {
+        let _ = self.on_change.set(Box::new(on_change));
+    }
+
+    /// Names the servers serving a site, for [`Models::sites`]. Set once.
+    pub fn set_placement(&self, placement: impl Fn(&str) -> Vec<String> + Send + Sync + 'static) {
+        let _ = self.placement.set(Box::new(placement));
+    }
+
+    fn shared(&self) -> bool {
+        self.on_change.get().is_some()
+    }
+
+    /// With a shared registry, re-reads `site` from disk (a no-op otherwise).
+    fn refresh(&self, site: &str) -> Result<(), ModelsError> {
+        if self.shared() {
+            self.registry.lock().refresh_site(site)?;
+        }
+        Ok(())
+    }
+
+    fn changed(&self, site: &str, kind: SiteChangeKind, version: u64) {
+        if let Some(hook) = self.on_change.get() {
+            hook(&SiteChange {
+                site: site.to_string(),
+                kind,
+                version,
+            });
+        }
+    }
+
+    /// Every site of the registry (re-listing the folder when it is shared).
+    pub fn registry_sites(&self) -> Vec<String> {
+        let mut reg = self.registry.lock();
+        if self.shared() {
+            if let Err(e) = reg.refresh_sites() {
+                tracing::warn!(error = %e, "cannot re-list the shared registry");
+            }
+        }
+        reg.sites()
+    }
+
+    /// Makes this server serve `site`'s recorded active version (re-read
+    /// from the registry): adds the site to the service if new and loads
+    /// the version unless it is the one being served already (a hot swap
+    /// when another is). A site without an active version is served
+    /// without a model. Returns the version now served. Blocking (loads).
+    pub fn ensure_loaded(&self, site: &str) -> Result<Option<u64>, ModelsError> {
+        let _g = self.lifecycle.lock();
+        self.refresh(site)?;
+        self.add_site(site)?;
+        let Some(version) = self.registry.lock().active(site).map(|m| m.version) else {
+            return Ok(None);
+        };
+        if self.loaded_version(site) != Some(ModelVersion::Stored(version)) {
+            let loaded = self.load_stored(site, version)?;
+            self.install(site, ModelVersion::Stored(version), loaded)?;
+            tracing::info!(site, version, "loaded model");
+        }
+        Ok(Some(version))
+    }
+
+    /// Drops the model this server holds for `site` (its memory is freed
+    /// once running batches finish); the site stays in the service and
+    /// anything still sent to this server for it is answered
+    /// NO_ACTIVE_MODEL. The registry is not touched. Returns whether a
+    /// model was dropped.
+    pub fn unload(&self, site: &str) -> bool {
+        let _g = self.lifecycle.lock();
+        let dropped = self
+            .service
+            .site(site)
+            .and_then(|s| s.deactivate())
+            .is_some();
+        if dropped {
+            tracing::info!(site, "unloaded model");
+        }
+        dropped
     }
 
     /// Called with a site's name the first time the manager adds it to the
@@ -337,6 +452,7 @@ impl ModelManager {
 
 impl Models for ModelManager {
     fn sites(&self) -> Vec<SiteModels> {
+        self.registry_sites();
         let mut out: Vec<SiteModels> = {
             let reg = self.registry.lock();
             reg.sites()
@@ -345,12 +461,14 @@ impl Models for ModelManager {
                     versions: reg.versions(&site).map(|v| v.len()).unwrap_or(0),
                     active_version: reg.active(&site).map(|m| m.version),
                     loaded_version: None,
+                    served_by: None,
                     site,
                 })
                 .collect()
         };
         for s in &mut out {
             s.loaded_version = self.loaded_version(&s.site);
+            s.served_by = self.placement.get().map(|p| p(&s.site));
         }
         out
     }
@@ -379,6 +497,7 @@ impl Models for ModelManager {
             return Err(ModelsError::EmptyUpload);
         }
         let sha = sha256_hex(bytes);
+        self.refresh(site)?;
         let stored = self.registry.lock().find_by_sha256(site, &sha);
         if let Some(meta) = stored {
             tracing::info!(
@@ -408,6 +527,7 @@ impl Models for ModelManager {
             }
         }
         let _g = self.lifecycle.lock();
+        self.refresh(site)?;
         let meta = self.registry.lock().put(
             site,
             bytes,
@@ -416,7 +536,14 @@ impl Models for ModelManager {
             loaded.summary.training.clone(),
         )?;
         if options.activate {
-            self.activate_loaded(site, meta.version, loaded)?;
+            let stored = self.activate_loaded(site, meta.version, loaded);
+            if stored.is_err() {
+                self.changed(site, SiteChangeKind::Stored, meta.version);
+            }
+            stored?;
+            self.changed(site, SiteChangeKind::Activated, meta.version);
+        } else {
+            self.changed(site, SiteChangeKind::Stored, meta.version);
         }
         Ok(Uploaded {
             active_version: self.active_version(site),
@@ -427,13 +554,19 @@ impl Models for ModelManager {
 
     fn activate(&self, site: &str, version: u64) -> Result<Activation, ModelsError> {
         let _g = self.lifecycle.lock();
+        self.refresh(site)?;
         let loaded = self.load_stored(site, version)?;
-        self.activate_loaded(site, version, loaded)
+        let a = self.activate_loaded(site, version, loaded)?;
+        self.changed(site, SiteChangeKind::Activated, version);
+        Ok(a)
     }
 
     fn delete(&self, site: &str, version: u64) -> Result<(), ModelsError> {
         let _g = self.lifecycle.lock();
-        Ok(self.registry.lock().delete(site, version)?)
+        self.refresh(site)?;
+        self.registry.lock().delete(site, version)?;
+        self.changed(site, SiteChangeKind::Deleted, version);
+        Ok(())
     }
 
     fn policy(&self, site: &str) -> Result<SitePolicy, ModelsError> {
@@ -725,5 +858,58 @@ mod tests {
         assert!(m
             .metrics()
             .contains("fusionloc_registry_versions{site=\"cafe\"} 1"));
+    }
+
+    #[test]
+    fn two_managers_sharing_a_registry_see_each_others_changes() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, _) = manager(dir.path());
+        let (b, b_loads) = manager(dir.path());
+        let told = Arc::new(Mutex::new(Vec::new()));
+        let t = told.clone();
+        a.share_registry(move |c| t.lock().push(c.clone()));
+        b.share_registry(|_| {});
+        b.set_placement(|site| vec![format!("owner-of-{site}")]);
+        a.upload("cafe", b"M-one", "ops", ACTIVATE).unwrap();
+        assert_eq!(
+            *told.lock(),
+            vec![SiteChange {
+                site: "cafe".into(),
+                kind: SiteChangeKind::Activated,
+                version: 1
+            }]
+        );
+        // b learns of the site from the folder and loads it on demand.
+        let sites = b.sites();
+        assert_eq!(sites.len(), 1);
+        assert_eq!(sites[0].served_by, Some(vec!["owner-of-cafe".to_string()]));
+        assert_eq!(b.ensure_loaded("cafe").unwrap(), Some(1));
+        assert_eq!(serving(&b, "cafe"), Some(ModelVersion::Stored(1)));
+        let loads = b_loads.loads.load(Ordering::SeqCst);
+        assert_eq!(b.ensure_loaded("cafe").unwrap(), Some(1));
+        assert_eq!(b_loads.loads.load(Ordering::SeqCst), loads, "no reload");
+        // An activation through a, then b hot-swaps on ensure_loaded.
+        a.upload("cafe", b"M-two!", "ops", UploadOptions::default())
+            .unwrap();
+        a.activate("cafe", 2).unwrap();
+        assert_eq!(b.ensure_loaded("cafe").unwrap(), Some(2));
+        assert_eq!(serving(&b, "cafe"), Some(ModelVersion::Stored(2)));
+        // b's version numbers follow a's (it re-reads before storing).
+        let up = b
+            .upload("cafe", b"M-three", "ops", UploadOptions::default())
+            .unwrap();
+        assert_eq!(up.meta.version, 3);
+        assert!(b.unload("cafe"));
+        assert!(!b.unload("cafe"));
+        assert_eq!(serving(&b, "cafe"), None);
+        let kinds: Vec<_> = told.lock().iter().map(|c| (c.kind, c.version)).collect();
+        assert_eq!(
+            kinds,
+            vec![
+                (SiteChangeKind::Activated, 1),
+                (SiteChangeKind::Stored, 2),
+                (SiteChangeKind::Activated, 2)
+            ]
+        );
     }
 }

@@ -24,6 +24,10 @@ pub struct SiteSummary {
     /// number, or the `file-…` name of a model file given on the command line.
     #[schema(value_type = Option<Object>)]
     pub loaded_version: Option<ModelVersion>,
+    /// With sharding (`fusionloc serve --shard`): the servers serving the
+    /// site now, primary first. Absent on a server that is not sharded.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub served_by: Option<Vec<String>>,
 }
 
 impl From<SiteModels> for SiteSummary {
@@ -33,6 +37,7 @@ impl From<SiteModels> for SiteSummary {
             versions: s.versions,
             active_version: s.active_version,
             loaded_version: s.loaded_version,
+            served_by: s.served_by,
         }
     }
 }

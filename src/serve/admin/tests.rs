@@ -35,6 +35,7 @@ impl Models for FakeModels {
             versions: n,
             active_version: active,
             loaded_version: active.map(ModelVersion::Stored),
+            served_by: None,
         }]
     }
 
