@@ -567,6 +567,7 @@ async fn two_servers_behind_a_router_split_the_sites() {
             let opts = ServerOptions {
                 server_id: Some(format!("srv-{site}")),
                 only_own_sites: true,
+                ..Default::default()
             };
             servers.push(Server::start_with(svc, cfg, opts).await.unwrap());
         }

@@ -209,6 +209,7 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
     let opts = ServerOptions {
         server_id: cfg.server_id.clone(),
         only_own_sites: !cfg.zenoh.answer_unknown_sites,
+        sharded: false,
     };
     let server = Arc::new(Server::start_with(service.clone(), zcfg, opts).await?);
     // Sites the manager adds from now on get their key declarations.

@@ -6,6 +6,10 @@
 pub const PREFIX: &str = "fusionloc";
 /// Key expression matching every server's liveliness token.
 pub const SERVER_TOKENS: &str = "fusionloc/@server/*";
+/// Key expression of every site's control messages between sharded servers
+/// (`fusionloc/@control/site/<site>`; a chunk starting with `@` is never
+/// matched by a robot-side `*`).
+pub const SITE_CONTROL: &str = "fusionloc/@control/site/*";
 
 /// Longest site or robot id accepted, bytes.
 pub const MAX_ID_LEN: usize = 64;
@@ -113,6 +117,18 @@ pub fn query_key(site: &str, robot: &str) -> String {
 /// `fusionloc/@server/<id>`: a server's liveliness token.
 pub fn server_token_key(server_id: &str) -> String {
     format!("{PREFIX}/@server/{server_id}")
+}
+
+/// `fusionloc/@control/site/<site>`: where a sharded server announces a
+/// change to a site's models (a JSON `serve::SiteChange`).
+pub fn site_control_key(site: &str) -> String {
+    format!("{PREFIX}/@control/site/{site}")
+}
+
+/// The server id of a liveliness token key `fusionloc/@server/<id>`.
+pub fn parse_server_token_key(key: &str) -> Option<&str> {
+    let id = key.strip_prefix(PREFIX)?.strip_prefix("/@server/")?;
+    validate_id(id).ok().map(|_| id)
 }
 
 /// Splits `fusionloc/<site>/<robot>/<leaf>` into validated `(site, robot)`.

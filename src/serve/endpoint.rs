@@ -77,11 +77,29 @@ pub struct ServerOptions {
     /// Declare the subscriber and queryable per served site instead of for
     /// every site (see [`ZenohSettings::answer_unknown_sites`]).
     pub only_own_sites: bool,
+    /// Sharding (`serve::shard`): declare nothing at start; the shard
+    /// controller declares each owned site's keys with
+    /// [`Server::set_site_role`]. Implies `only_own_sites`.
+    pub sharded: bool,
+}
+
+/// What a sharded server declares for a site it owns (docs/PROTOCOL.md,
+/// "Several servers: sharding with replicas").
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SiteRole {
+    /// The site's first owner: its relocalize queryable and its request
+    /// subscriber (the pub/sub path has one answering server).
+    Primary,
+    /// Another owner: the relocalize queryable only. Queryables of a
+    /// sharded site are declared *complete*, so Zenoh routes each query
+    /// (target BEST_MATCHING, the default) to exactly one of them.
+    Replica,
 }
 
 struct Declarations {
-    subscriber: Subscriber<()>,
+    subscriber: Option<Subscriber<()>>,
     queryable: Queryable<()>,
+    role: Option<SiteRole>,
 }
 
 /// A running server: the service behind a Zenoh session.
@@ -112,6 +130,7 @@ impl Server {
         let opts = ServerOptions {
             server_id,
             only_own_sites: false,
+            sharded: false,
         };
         Self::start_with(service, config, opts).await
     }
@@ -137,17 +156,19 @@ impl Server {
             service: service.clone(),
             session,
             server_id,
-            only_own_sites: opts.only_own_sites,
+            only_own_sites: opts.only_own_sites || opts.sharded,
             runtime,
             token: parking_lot::Mutex::new(None),
             declared: tokio::sync::Mutex::new(BTreeMap::new()),
         };
-        if server.only_own_sites {
+        if opts.sharded {
+            // The shard controller declares the owned sites.
+        } else if server.only_own_sites {
             for site in service.site_names() {
                 server.serve_site(&site).await?;
             }
         } else {
-            server.declare("*").await?;
+            server.declare("*", None).await?;
         }
         let token = server
             .session
@@ -167,10 +188,51 @@ impl Server {
             return Ok(());
         }
         keys::validate_id(site).map_err(|e| ServerError::Config(format!("site {site:?}: {e}")))?;
-        self.declare(site).await
+        self.declare(site, None).await
     }
 
-    async fn declare(&self, site: &str) -> Result<(), ServerError> {
+    /// Sharding: declares (or, with `None`, undeclares) this server's keys
+    /// for `site` as `role`. Changing a site's role redeclares it; requests
+    /// already received are still answered.
+    pub async fn set_site_role(
+        &self,
+        site: &str,
+        role: Option<SiteRole>,
+    ) -> Result<(), ServerError> {
+        keys::validate_id(site).map_err(|e| ServerError::Config(format!("site {site:?}: {e}")))?;
+        let old = {
+            let mut declared = self.declared.lock().await;
+            match declared.get(site) {
+                Some(d) if d.role == role && role.is_some() => return Ok(()),
+                _ => declared.remove(site),
+            }
+        };
+        if let Some(r) = role {
+            self.declare(site, Some(r)).await?;
+        }
+        if let Some(d) = old {
+            // After the new declarations: a role change never leaves a gap.
+            if let Some(s) = d.subscriber {
+                let _ = s.undeclare().await;
+            }
+            let _ = d.queryable.undeclare().await;
+        }
+        Ok(())
+    }
+
+    /// The sites declared with a role, and their roles.
+    pub async fn site_roles(&self) -> BTreeMap<String, SiteRole> {
+        self.declared
+            .lock()
+            .await
+            .iter()
+            .filter_map(|(s, d)| d.role.map(|r| (s.clone(), r)))
+            .collect()
+    }
+
+    /// Declares `site`'s keys (`*`: every site's); a sharded `role` makes
+    /// the queryable complete and leaves out the subscriber of a replica.
+    async fn declare(&self, site: &str, role: Option<SiteRole>) -> Result<(), ServerError> {
         let mut declared = self.declared.lock().await;
         if declared.contains_key(site) {
             return Ok(());
@@ -182,18 +244,24 @@ impl Server {
             warn: self.warn.clone(),
         };
         let (c, handle) = (ctx.clone(), self.runtime.clone());
-        let subscriber = self
-            .session
-            .declare_subscriber(format!("{}/{site}/*/request", keys::PREFIX))
-            .callback(move |sample: Sample| {
-                handle.spawn(on_sample(c.clone(), sample));
-            })
-            .await
-            .map_err(zerr)?;
+        let subscriber = if role == Some(SiteRole::Replica) {
+            None
+        } else {
+            let s = self
+                .session
+                .declare_subscriber(format!("{}/{site}/*/request", keys::PREFIX))
+                .callback(move |sample: Sample| {
+                    handle.spawn(on_sample(c.clone(), sample));
+                })
+                .await
+                .map_err(zerr)?;
+            Some(s)
+        };
         let handle = self.runtime.clone();
         let queryable = self
             .session
             .declare_queryable(format!("{}/{site}/*/relocalize", keys::PREFIX))
+            .complete(role.is_some())
             .callback(move |query: Query| {
                 handle.spawn(on_query(ctx.clone(), query));
             })
@@ -204,6 +272,7 @@ impl Server {
             Declarations {
                 subscriber,
                 queryable,
+                role,
             },
         );
         Ok(())
@@ -239,7 +308,9 @@ impl Server {
         let drained = self.service.shutdown(timeout).await;
         let declared = std::mem::take(&mut *self.declared.lock().await);
         for (_, d) in declared {
-            let _ = d.subscriber.undeclare().await;
+            if let Some(s) = d.subscriber {
+                let _ = s.undeclare().await;
+            }
             let _ = d.queryable.undeclare().await;
         }
         if let Err(e) = self.session.close().await {

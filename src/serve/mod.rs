@@ -23,6 +23,7 @@ mod models;
 mod outbox;
 mod rate;
 mod service;
+mod shard;
 mod site;
 mod slot;
 mod stats;
@@ -36,7 +37,7 @@ pub use config::{
     validate_reject_above_percentile, AdminSettings, BatchConfig, ConfigError, Limits, PolicyError,
     ServeConfig, SiteSettings, Token, ZenohSettings,
 };
-pub use endpoint::{server_zenoh_config, Server, ServerError, ServerOptions};
+pub use endpoint::{server_zenoh_config, Server, ServerError, ServerOptions, SiteRole};
 pub use fusionloc::{FusionLocBackend, PrecisionPolicy, PredictorLoader};
 pub use models::{
     Activation, ModelManager, Models, ModelsError, Readiness, SiteChange, SiteChangeKind, SiteModels, SitePolicy,
@@ -44,6 +45,7 @@ pub use models::{
 };
 pub use outbox::OutboxCounters;
 pub use service::{Reply, Service, ServiceError, UNROUTED};
+pub use shard::{owners, rendezvous_weight, role_of, Shard, ShardOptions};
 pub use site::{Site, SiteError};
 pub use slot::ModelSlot;
 pub use stats::{SiteStats, SiteStatsSnapshot, LATENCY_BUCKETS_MS};
