@@ -11,6 +11,7 @@ pub mod model;
 mod models;
 pub mod predict;
 mod robots;
+mod router;
 pub mod serve;
 mod sim;
 pub mod train;
@@ -46,6 +47,8 @@ pub enum Command {
     Serve(serve::ServeArgs),
     /// Run simulated robots replaying a dataset against a server.
     Robots(robots::RobotsArgs),
+    /// Run a Zenoh router (embedded) for robots and sharded servers.
+    Router(router::RouterArgs),
     /// Simulated sites: generate datasets, preview floor plans.
     Sim(sim::SimArgs),
     /// Dataset tools: validate a dataset folder.
@@ -119,6 +122,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Predict(a) => predict::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Robots(a) => robots::run(a),
+        Command::Router(a) => router::run(a),
         Command::Sim(a) => sim::run(a),
         Command::Data(a) => data::run(a),
         Command::Train(a) => train::run(a),

@@ -3,8 +3,8 @@
 
 use anyhow::{bail, Context};
 use clap::{Args, ValueEnum};
-use fusionloc::client::fleet::{run_fleet, FleetConfig, FleetFrame};
-use fusionloc::client::{RequestOptions, Transport};
+use fusionloc::client::fleet::{run_fleet_with, FleetConfig, FleetFrame};
+use fusionloc::client::{RequestOptions, RetryPolicy, Transport};
 use fusionloc::data::Dataset;
 use fusionloc::proto::RangeEncoding;
 use fusionloc::sensor::{ImageFormat, LaserScan};
@@ -67,6 +67,16 @@ pub struct RobotsArgs {
     /// Robot names are <prefix><index>.
     #[arg(long, default_value = "sim-")]
     pub robot_prefix: String,
+    /// Send a request that timed out or was answered OVERLOADED /
+    /// SHUTTING_DOWN / NO_ACTIVE_MODEL again, up to N times, with backoff
+    /// (fusionloc::client::RetryPolicy); errors then count requests that
+    /// got no pose after all retries.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub retry: u32,
+    /// Overall budget of one request with its retries, milliseconds
+    /// (default: 2 x --timeout-ms).
+    #[arg(long)]
+    pub retry_deadline_ms: Option<u64>,
     /// Print the report as one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -183,7 +193,11 @@ pub fn run(a: RobotsArgs) -> anyhow::Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
-    let report = rt.block_on(run_fleet(&cfg, &sequences))?;
+    let retry = RetryPolicy::new(
+        a.retry,
+        Duration::from_millis(a.retry_deadline_ms.unwrap_or(2 * a.timeout_ms)),
+    );
+    let report = rt.block_on(run_fleet_with(&cfg, &sequences, retry))?;
     if a.json {
         outln!("{}", serde_json::to_string_pretty(&report)?);
     } else {

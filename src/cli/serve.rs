@@ -6,7 +6,8 @@ use fusionloc::registry::Registry;
 use fusionloc::serve::admin;
 use fusionloc::serve::server_zenoh_config;
 use fusionloc::serve::{
-    ModelManager, PredictorLoader, ServeConfig, Server, ServerOptions, Service, Token,
+    ModelManager, PredictorLoader, ServeConfig, Server, ServerOptions, Service, Shard,
+    ShardOptions, Token,
 };
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -52,6 +53,13 @@ pub struct ServeArgs {
     /// Name of the liveliness token fusionloc/@server/<ID>.
     #[arg(long)]
     pub server_id: Option<String>,
+    /// Shard the sites of a registry folder shared by several servers over
+    /// the live servers, each site on --replicas of them (docs/OPERATIONS.md).
+    #[arg(long)]
+    pub shard: bool,
+    /// Servers per site when sharding (default 2; implies --shard).
+    #[arg(long, value_name = "R")]
+    pub replicas: Option<usize>,
     /// Largest batch per forward pass (overrides the config's [batching]).
     #[arg(long)]
     pub max_batch: Option<usize>,
@@ -123,6 +131,12 @@ fn config_from(a: &ServeArgs) -> anyhow::Result<ServeConfig> {
     if let Some(p) = a.precision {
         cfg.precision = p;
     }
+    if a.shard || a.replicas.is_some() {
+        cfg.shard.enabled = true;
+    }
+    if let Some(r) = a.replicas {
+        cfg.shard.replicas = r;
+    }
     let b = &mut cfg.batching;
     if let Some(v) = a.max_batch {
         b.max_batch_size = v;
@@ -189,8 +203,15 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
         Arc::new(loader),
         Box::new(move |s: &str| batching.batching_for(s)),
     ));
-    for (site, e) in manager.load_active() {
-        tracing::error!(site = %site, error = %e, "site served without a model");
+    let sharded = cfg.shard.enabled;
+    if sharded && !a.models.is_empty() {
+        bail!("--model cannot be sharded: upload the model to the shared registry (fusionloc models upload)");
+    }
+    // Sharded, the shard controller loads the sites this server owns.
+    if !sharded {
+        for (site, e) in manager.load_active() {
+            tracing::error!(site = %site, error = %e, "site served without a model");
+        }
     }
     for spec in &a.models {
         let (site, path) = spec
@@ -202,26 +223,37 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
             .with_context(|| format!("loading {path}"))?;
     }
     let admin_enabled = !cfg.admin.listen.is_empty();
-    if service.site_names().is_empty() && !admin_enabled {
+    if service.site_names().is_empty() && !admin_enabled && !sharded {
         bail!("no site to serve: give --registry with sites, --model SITE=PATH or --site SITE");
     }
     let zcfg = server_zenoh_config(&cfg.zenoh, &cfg.limits)?;
     let opts = ServerOptions {
         server_id: cfg.server_id.clone(),
         only_own_sites: !cfg.zenoh.answer_unknown_sites,
-        sharded: false,
+        sharded,
     };
     let server = Arc::new(Server::start_with(service.clone(), zcfg, opts).await?);
-    // Sites the manager adds from now on get their key declarations.
-    let (srv, rt) = (server.clone(), tokio::runtime::Handle::current());
-    manager.on_new_site(move |site: &str| {
-        let (server, site) = (srv.clone(), site.to_string());
-        rt.spawn(async move {
-            if let Err(e) = server.serve_site(&site).await {
-                tracing::error!(site = %site, error = %e, "cannot declare the new site's keys");
-            }
+    let shard = if sharded {
+        let opts = ShardOptions {
+            replicas: cfg.shard.replicas,
+            extra_sites: cfg.sites.keys().cloned().collect(),
+            rescan_interval: Duration::from_secs(cfg.shard.rescan_interval_s),
+            ..Default::default()
+        };
+        Some(Shard::start(server.clone(), manager.clone(), opts).await?)
+    } else {
+        // Sites the manager adds from now on get their key declarations.
+        let (srv, rt) = (server.clone(), tokio::runtime::Handle::current());
+        manager.on_new_site(move |site: &str| {
+            let (server, site) = (srv.clone(), site.to_string());
+            rt.spawn(async move {
+                if let Err(e) = server.serve_site(&site).await {
+                    tracing::error!(site = %site, error = %e, "cannot declare the new site's keys");
+                }
+            });
         });
-    });
+        None
+    };
     let (admin_stop, admin_task) = if admin_enabled {
         let (stop, task) = start_admin(&cfg, manager.clone()).await?;
         (Some(stop), Some(task))
@@ -240,6 +272,14 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
             inference_threads = b.inference_threads,
             compute_threads = b.compute_threads,
             "site ready"
+        );
+    }
+    if let Some(s) = &shard {
+        eprintln!(
+            "fusionloc serve: sharding with {} replicas per site; live servers {:?}; serving {} sites",
+            cfg.shard.replicas,
+            s.live(),
+            s.roles().len()
         );
     }
     eprintln!(
@@ -274,6 +314,7 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
     if let Some(t) = admin_task {
         let _ = t.await;
     }
+    drop(shard);
     let drained = server.shutdown(Duration::from_secs(a.drain_timeout)).await;
     log_stats(&service);
     if !drained {
@@ -342,7 +383,8 @@ fn log_stats(service: &Arc<Service>) {
     }
 }
 
-async fn wait_for_signal() {
+/// Waits for Ctrl-C or SIGTERM.
+pub(crate) async fn wait_for_signal() {
     #[cfg(unix)]
     {
         use tokio::signal::unix::{signal, SignalKind};

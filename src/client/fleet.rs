@@ -1,7 +1,7 @@
 //! A simulated fleet: N robots, each replaying recorded frames through its own
 //! [`RobotClient`] at a fixed rate, and the report of what came back.
 
-use super::{ClientError, RequestOptions, RobotClient};
+use super::{ClientError, RequestOptions, RetryPolicy, RobotClient};
 use crate::sensor::{ImageFormat, LaserScan, Pose2};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -37,6 +37,8 @@ pub struct FleetConfig {
 #[derive(Debug, Clone)]
 struct Sample {
     round_trip: Duration,
+    /// Attempts beyond the first (the retry policy's).
+    retries: u32,
     result: Result<Relocated, String>,
 }
 
@@ -85,8 +87,13 @@ pub struct FleetReport {
     pub low_confidence: usize,
     /// `ok / (ok + low_confidence)`: the share of poses the policy accepted.
     pub acceptance_rate: f64,
-    /// Error replies by status name, plus `timeout` and `transport`.
+    /// Error replies by status name, plus `timeout` and `transport`: the
+    /// requests that got no pose after all retries.
     pub errors: BTreeMap<String, usize>,
+    /// Attempts sent again by the retry policy (`fusionloc robots --retry`),
+    /// over all requests; the failed attempts by error name.
+    pub retries: usize,
+    pub retried_errors: BTreeMap<String, usize>,
     /// Successful replies per second over the run.
     pub throughput_rps: f64,
     /// Robot-side round trip of successful requests.
@@ -188,6 +195,17 @@ pub async fn run_fleet(
     cfg: &FleetConfig,
     sequences: &[Vec<FleetFrame>],
 ) -> Result<FleetReport, ClientError> {
+    run_fleet_with(cfg, sequences, RetryPolicy::none()).await
+}
+
+/// [`run_fleet`] with each request retried per `retry`
+/// ([`RobotClient::relocalize_retrying`], each attempt waiting at most
+/// `cfg.timeout`); round trips include the retries.
+pub async fn run_fleet_with(
+    cfg: &FleetConfig,
+    sequences: &[Vec<FleetFrame>],
+    retry: RetryPolicy,
+) -> Result<FleetReport, ClientError> {
     let sequences: Vec<Vec<FleetFrame>> = sequences
         .iter()
         .filter(|s| !s.is_empty())
@@ -234,12 +252,14 @@ pub async fn run_fleet(
                 k += 1;
                 let t0 = Instant::now();
                 let r = client
-                    .relocalize_with(&f.image, f.format, &f.scan, timeout, options)
+                    .relocalize_retrying(&f.image, f.format, &f.scan, timeout, options, &retry)
                     .await;
                 let round_trip = t0.elapsed();
-                out.push(Sample {
+                let failed: Vec<String> = r.failed_attempts.iter().map(error_name).collect();
+                out.push((failed, Sample {
                     round_trip,
-                    result: r
+                    retries: r.attempts.saturating_sub(1),
+                    result: r.result
                         .map(|r| Relocated {
                             pose: r.pose,
                             truth: f.truth,
@@ -251,21 +271,31 @@ pub async fn run_fleet(
                             low_confidence: r.low_confidence,
                         })
                         .map_err(|e| error_name(&e)),
-                });
+                }));
             }
             let _ = client.close().await;
             out
         }));
     }
     let mut samples = Vec::new();
+    let mut retried_errors = BTreeMap::<String, usize>::new();
     for t in tasks {
         match t.await {
-            Ok(s) => samples.extend(s),
+            Ok(s) => {
+                for (failed, sample) in s {
+                    for name in failed {
+                        *retried_errors.entry(name).or_default() += 1;
+                    }
+                    samples.push(sample);
+                }
+            }
             Err(e) => return Err(ClientError::Transport(format!("robot task failed: {e}"))),
         }
     }
     let elapsed = start.elapsed().as_secs_f64();
-    Ok(report(cfg, &samples, elapsed))
+    let mut r = report(cfg, &samples, elapsed);
+    r.retried_errors = retried_errors;
+    Ok(r)
 }
 
 fn report(cfg: &FleetConfig, samples: &[Sample], elapsed_s: f64) -> FleetReport {
@@ -313,6 +343,8 @@ fn report(cfg: &FleetConfig, samples: &[Sample], elapsed_s: f64) -> FleetReport 
             (rtt.len() - low) as f64 / rtt.len() as f64
         },
         errors,
+        retries: samples.iter().map(|s| s.retries as usize).sum(),
+        retried_errors: BTreeMap::new(),
         throughput_rps: if elapsed_s > 0.0 {
             rtt.len() as f64 / elapsed_s
         } else {
@@ -373,6 +405,18 @@ impl FleetReport {
                 .collect();
             s += &format!("errors: {}\n", e.join(", "));
         }
+        if self.retries > 0 {
+            let e: Vec<String> = self
+                .retried_errors
+                .iter()
+                .map(|(k, v)| format!("{k} {v}"))
+                .collect();
+            s += &format!(
+                "retries: {} attempts sent again (failed attempts: {})\n",
+                self.retries,
+                e.join(", ")
+            );
+        }
         let p = &self.pose_error;
         if p.count > 0 {
             s += &format!(
@@ -428,6 +472,7 @@ mod tests {
         let t = Pose2::new(0.0, 0.0, 0.0);
         let sample = |err: f64, low: bool| Sample {
             round_trip: Duration::from_millis(10),
+            retries: 1,
             result: Ok(Relocated {
                 pose: Pose2::new(err, 0.0, 0.0),
                 truth: Some(t),
@@ -446,6 +491,7 @@ mod tests {
             sample(9.0, true),
             Sample {
                 round_trip: Duration::from_millis(1),
+                retries: 0,
                 result: Err("overloaded".into()),
             },
         ];
@@ -469,5 +515,7 @@ mod tests {
         let text = r.to_text();
         assert!(text.contains("acceptance rate 75.0%"), "{text}");
         assert!(text.contains("3 accepted answers"), "{text}");
+        assert_eq!(r.retries, 4);
+        assert!(text.contains("retries: 4 attempts"), "{text}");
     }
 }

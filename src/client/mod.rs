@@ -14,6 +14,9 @@
 //! ```
 
 pub mod fleet;
+mod retry;
+
+pub use retry::{Retried, RetryPolicy};
 
 use crate::proto::keys::{self, RobotId, SiteId};
 use crate::proto::{self, RangeEncoding, RelocalizeRequest, RelocalizeResponse, Status};

@@ -226,6 +226,31 @@ impl Default for AdminSettings {
     }
 }
 
+/// Sites sharded over several servers sharing one registry folder
+/// (`[shard]`, `fusionloc serve --shard`; docs/OPERATIONS.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ShardSettings {
+    /// Shard the registry's sites over the live servers (off: this server
+    /// serves every site it knows).
+    pub enabled: bool,
+    /// Servers per site (rendezvous hashing over the live servers).
+    pub replicas: usize,
+    /// Seconds between re-listings of the registry folder, for sites whose
+    /// announcement this server missed.
+    pub rescan_interval_s: u64,
+}
+
+impl Default for ShardSettings {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            replicas: 2,
+            rescan_interval_s: 30,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ServeConfig {
@@ -249,6 +274,7 @@ pub struct ServeConfig {
     /// served too.
     pub sites: BTreeMap<String, SiteSettings>,
     pub admin: AdminSettings,
+    pub shard: ShardSettings,
 }
 
 impl Default for ServeConfig {
@@ -263,6 +289,7 @@ impl Default for ServeConfig {
             precision: Precision::Fp32,
             sites: BTreeMap::new(),
             admin: AdminSettings::default(),
+            shard: ShardSettings::default(),
         }
     }
 }
@@ -328,6 +355,9 @@ impl ServeConfig {
             if let Err(e) = crate::proto::keys::validate_id(id) {
                 return bad(format!("server_id {id:?}: {e}"));
             }
+        }
+        if self.shard.replicas == 0 || self.shard.rescan_interval_s == 0 {
+            return bad("[shard] replicas and rescan_interval_s must be >= 1".into());
         }
         let a = &self.admin;
         if a.header_read_timeout_ms == 0

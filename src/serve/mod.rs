@@ -35,7 +35,7 @@ pub use backend::{
 };
 pub use config::{
     validate_reject_above_percentile, AdminSettings, BatchConfig, ConfigError, Limits, PolicyError,
-    ServeConfig, SiteSettings, Token, ZenohSettings,
+    ServeConfig, ShardSettings, SiteSettings, Token, ZenohSettings,
 };
 pub use endpoint::{server_zenoh_config, Server, ServerError, ServerOptions, SiteRole};
 pub use fusionloc::{FusionLocBackend, PrecisionPolicy, PredictorLoader};
