@@ -23,8 +23,9 @@ pub struct RouterArgs {
 /// multicast scouting.
 pub fn router_config(a: &RouterArgs) -> anyhow::Result<zenoh::Config> {
     let mut c = match &a.config {
-        Some(p) => zenoh::Config::from_file(p)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
+        Some(p) => {
+            zenoh::Config::from_file(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?
+        }
         None => zenoh::Config::default(),
     };
     let mut set = |k: &str, v: String| {
@@ -33,7 +34,10 @@ pub fn router_config(a: &RouterArgs) -> anyhow::Result<zenoh::Config> {
     };
     set("mode", "\"router\"".into())?;
     set("listen/endpoints", serde_json::json!(a.listen).to_string())?;
-    set("connect/endpoints", serde_json::json!(a.connect).to_string())?;
+    set(
+        "connect/endpoints",
+        serde_json::json!(a.connect).to_string(),
+    )?;
     set("scouting/multicast/enabled", "false".into())?;
     Ok(c)
 }

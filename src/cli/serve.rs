@@ -25,6 +25,11 @@ pub struct ServeArgs {
     /// Zenoh router (or peer) to join (repeatable).
     #[arg(long = "zenoh-connect")]
     pub zenoh_connect: Vec<String>,
+    /// Zenoh mode: peer, client or router (default peer; with --shard and
+    /// --zenoh-connect: client, so that the servers see each other through
+    /// the router).
+    #[arg(long = "zenoh-mode")]
+    pub zenoh_mode: Option<String>,
     /// Durable model registry folder (created if missing; default
     /// var/registry): every site in it is served with its active version.
     #[arg(long)]
@@ -136,6 +141,13 @@ fn config_from(a: &ServeArgs) -> anyhow::Result<ServeConfig> {
     }
     if let Some(r) = a.replicas {
         cfg.shard.replicas = r;
+    }
+    if let Some(m) = &a.zenoh_mode {
+        cfg.zenoh.mode = m.clone();
+    } else if (a.shard || a.replicas.is_some()) && !a.zenoh_connect.is_empty() {
+        // Zenoh peers reach each other only over direct links (or
+        // multicast); as clients of a router they see each other through it.
+        cfg.zenoh.mode = "client".into();
     }
     let b = &mut cfg.batching;
     if let Some(v) = a.max_batch {

@@ -256,22 +256,26 @@ pub async fn run_fleet_with(
                     .await;
                 let round_trip = t0.elapsed();
                 let failed: Vec<String> = r.failed_attempts.iter().map(error_name).collect();
-                out.push((failed, Sample {
-                    round_trip,
-                    retries: r.attempts.saturating_sub(1),
-                    result: r.result
-                        .map(|r| Relocated {
-                            pose: r.pose,
-                            truth: f.truth,
-                            server_total: r.timings.total,
-                            preprocess: r.timings.preprocess,
-                            queue: r.timings.queue,
-                            inference: r.timings.inference,
-                            batch_size: r.timings.batch_size,
-                            low_confidence: r.low_confidence,
-                        })
-                        .map_err(|e| error_name(&e)),
-                }));
+                out.push((
+                    failed,
+                    Sample {
+                        round_trip,
+                        retries: r.attempts.saturating_sub(1),
+                        result: r
+                            .result
+                            .map(|r| Relocated {
+                                pose: r.pose,
+                                truth: f.truth,
+                                server_total: r.timings.total,
+                                preprocess: r.timings.preprocess,
+                                queue: r.timings.queue,
+                                inference: r.timings.inference,
+                                batch_size: r.timings.batch_size,
+                                low_confidence: r.low_confidence,
+                            })
+                            .map_err(|e| error_name(&e)),
+                    },
+                ));
             }
             let _ = client.close().await;
             out

@@ -168,7 +168,11 @@ mod tests {
         assert!(RetryPolicy::is_retryable(&ClientError::Transport(
             "query failed: Timeout".into()
         )));
-        for s in [Status::Overloaded, Status::ShuttingDown, Status::NoActiveModel] {
+        for s in [
+            Status::Overloaded,
+            Status::ShuttingDown,
+            Status::NoActiveModel,
+        ] {
             assert!(RetryPolicy::is_retryable(&server(s)), "{s:?}");
         }
         for s in [
@@ -182,7 +186,9 @@ mod tests {
         ] {
             assert!(!RetryPolicy::is_retryable(&server(s)), "{s:?}");
         }
-        assert!(!RetryPolicy::is_retryable(&ClientError::BadReply("x".into())));
+        assert!(!RetryPolicy::is_retryable(&ClientError::BadReply(
+            "x".into()
+        )));
     }
 
     #[test]

@@ -359,6 +359,20 @@ impl ServeConfig {
         if self.shard.replicas == 0 || self.shard.rescan_interval_s == 0 {
             return bad("[shard] replicas and rescan_interval_s must be >= 1".into());
         }
+        if !["peer", "client", "router"].contains(&self.zenoh.mode.as_str()) {
+            return bad(format!(
+                "zenoh.mode {:?}: use \"peer\", \"client\" or \"router\"",
+                self.zenoh.mode
+            ));
+        }
+        if self.shard.enabled
+            && self.zenoh.mode == "peer"
+            && self.zenoh.listen.is_empty()
+            && !self.zenoh.multicast_scouting
+        {
+            // Such peers never see each other's liveliness tokens.
+            return bad("[shard] needs servers that see each other: zenoh.mode = \"client\", connected to a router".into());
+        }
         let a = &self.admin;
         if a.header_read_timeout_ms == 0
             || a.body_idle_timeout_ms == 0

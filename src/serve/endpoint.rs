@@ -87,12 +87,17 @@ pub struct ServerOptions {
 /// "Several servers: sharding with replicas").
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SiteRole {
-    /// The site's first owner: its relocalize queryable and its request
-    /// subscriber (the pub/sub path has one answering server).
+    /// The site's first owner: its relocalize queryable, declared
+    /// *complete*, and its request subscriber. Zenoh routes a query with
+    /// target BEST_MATCHING (the client's default) to one complete
+    /// queryable when there is one: the primary answers every query.
     Primary,
-    /// Another owner: the relocalize queryable only. Queryables of a
-    /// sharded site are declared *complete*, so Zenoh routes each query
-    /// (target BEST_MATCHING, the default) to exactly one of them.
+    /// Another owner: the relocalize queryable only, not complete. Zenoh
+    /// routes a query to the non-complete queryables only when no complete
+    /// one matches, i.e. the moment the primary's session is gone, before
+    /// any server has noticed: the replica answers then, until the shard
+    /// controllers promote a new primary. (With 3 or more replicas, the
+    /// replicas all answer in that window; the client takes the first.)
     Replica,
 }
 
@@ -230,8 +235,8 @@ impl Server {
             .collect()
     }
 
-    /// Declares `site`'s keys (`*`: every site's); a sharded `role` makes
-    /// the queryable complete and leaves out the subscriber of a replica.
+    /// Declares `site`'s keys (`*`: every site's); a primary's queryable
+    /// is complete, a replica has no subscriber (see [`SiteRole`]).
     async fn declare(&self, site: &str, role: Option<SiteRole>) -> Result<(), ServerError> {
         let mut declared = self.declared.lock().await;
         if declared.contains_key(site) {
@@ -261,7 +266,7 @@ impl Server {
         let queryable = self
             .session
             .declare_queryable(format!("{}/{site}/*/relocalize", keys::PREFIX))
-            .complete(role.is_some())
+            .complete(role == Some(SiteRole::Primary))
             .callback(move |query: Query| {
                 handle.spawn(on_query(ctx.clone(), query));
             })

@@ -40,8 +40,8 @@ pub use config::{
 pub use endpoint::{server_zenoh_config, Server, ServerError, ServerOptions, SiteRole};
 pub use fusionloc::{FusionLocBackend, PrecisionPolicy, PredictorLoader};
 pub use models::{
-    Activation, ModelManager, Models, ModelsError, Readiness, SiteChange, SiteChangeKind, SiteModels, SitePolicy,
-    UploadOptions, Uploaded,
+    Activation, ModelManager, Models, ModelsError, Readiness, SiteChange, SiteChangeKind,
+    SiteModels, SitePolicy, UploadOptions, Uploaded,
 };
 pub use outbox::OutboxCounters;
 pub use service::{Reply, Service, ServiceError, UNROUTED};

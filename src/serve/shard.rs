@@ -16,14 +16,22 @@
 //! them and, once the site's queue has drained, drops the model
 //! ([`ModelManager::unload`]).
 //!
-//! One answer per request: every owner declares the site's relocalize
-//! queryable as *complete*, so Zenoh routes each query (the client's `get`,
-//! target BEST_MATCHING, the default) to one of them, and to a surviving
-//! one as soon as a dead server's session is gone. Only the primary
-//! subscribes to the pub/sub `.../request` key. While the servers' views of
-//! the live set differ (well under a second after a change), a pub/sub
-//! request can be answered twice or not at all; clients match replies by
-//! `request_id` and retry on a timeout (`client::RetryPolicy`).
+//! One answer per request: the primary declares the site's relocalize
+//! queryable *complete*, the replicas theirs not complete. Zenoh routes a
+//! query with target BEST_MATCHING (the client's `get` default) to one
+//! complete queryable if there is one, else to all matching ones: the
+//! primary answers every query, and the moment its session is gone (a
+//! crash: the router drops its declarations) the replicas do, before any
+//! server has even noticed. A query that was at the dead server ends
+//! without a reply (the client's timeout or transport error). Only the
+//! primary subscribes to the pub/sub `.../request` key, so pub/sub fails
+//! over when the shard controllers have promoted a replica (the liveliness
+//! change, typically well under a second). While the servers' views of the
+//! live set differ, a pub/sub request can be answered twice or not at all,
+//! and with 3 or more replicas a query can be answered by each replica;
+//! clients take the first reply matching their `request_id` and retry on a
+//! timeout (`client::RetryPolicy`). Load: each server is the primary of
+//! about 1/N of the sites.
 //!
 //! Model changes made through any server's admin API are recorded in the
 //! shared registry and announced on `fusionloc/@control/site/<site>`
@@ -99,6 +107,10 @@ pub struct ShardOptions {
     /// How long a server waits after a change of the live set for more
     /// changes before reconciling (servers often start or stop together).
     pub settle: Duration,
+    /// How long a starting server listens for the other servers' tokens
+    /// before it claims sites, so that servers started together do not
+    /// each load every site for a moment.
+    pub startup_wait: Duration,
 }
 
 impl Default for ShardOptions {
@@ -108,6 +120,7 @@ impl Default for ShardOptions {
             extra_sites: vec![],
             rescan_interval: Duration::from_secs(30),
             settle: Duration::from_millis(100),
+            startup_wait: Duration::from_secs(1),
         }
     }
 }
@@ -154,7 +167,7 @@ impl Shard {
         let session = server.session().clone();
         let live = Arc::new(Mutex::new(BTreeSet::from([me.clone()])));
         let roles = Arc::new(Mutex::new(BTreeMap::new()));
-        let (tx, rx) = mpsc::unbounded_channel();
+        let (tx, mut rx) = mpsc::unbounded_channel();
 
         // Announce this server's model changes to every server (itself included).
         let s = session.clone();
@@ -217,6 +230,24 @@ impl Shard {
                 }
             }
         }
+        // Servers started together: their tokens arrive through the
+        // subscriber (history) during this wait.
+        tokio::time::sleep(opts.startup_wait).await;
+        let mut early = Vec::new();
+        while let Ok(e) = rx.try_recv() {
+            match e {
+                Event::Joined(id) => {
+                    live.lock().insert(id);
+                }
+                Event::Left(id) if id != me => {
+                    live.lock().remove(&id);
+                }
+                other => early.push(other),
+            }
+        }
+        for e in early {
+            let _ = tx.send(e);
+        }
         let ctl = Controller {
             me: me.clone(),
             replicas,
@@ -274,11 +305,7 @@ struct Controller {
 
 impl Controller {
     /// The one event loop: every reconciliation runs here, one at a time.
-    async fn run(
-        self,
-        mut rx: mpsc::UnboundedReceiver<Event>,
-        opts: ShardOptions,
-    ) {
+    async fn run(self, mut rx: mpsc::UnboundedReceiver<Event>, opts: ShardOptions) {
         let tx = self.tx.clone();
         let rescan = tokio::spawn(async move {
             let mut t = tokio::time::interval(opts.rescan_interval);
@@ -464,7 +491,11 @@ mod tests {
             assert_eq!(after.len(), 2);
             // Surviving owners keep the site, in the same order.
             let kept: Vec<&String> = b.iter().filter(|s| *s != gone).collect();
-            assert_eq!(kept, after.iter().take(kept.len()).collect::<Vec<_>>(), "{site}");
+            assert_eq!(
+                kept,
+                after.iter().take(kept.len()).collect::<Vec<_>>(),
+                "{site}"
+            );
             if !b.contains(gone) {
                 assert_eq!(&after, b, "{site} moved though its owners stayed");
             }
