@@ -3,7 +3,7 @@
 # Zenoh router, and a simulated fleet with the client retry policy.
 #   FUSIONLOC_ADMIN_TOKEN=... docker compose -f docker/compose.shard.yaml up --build
 # Upload through any server's admin API (8081, 8082 or 8083); every server sees it:
-#   fusionloc models upload --server http://127.0.0.1:8081 --token "$FUSIONLOC_ADMIN_TOKEN" --site set01 --activate model.safetensors
+#   fusionloc models --server http://127.0.0.1:8081 --token "$FUSIONLOC_ADMIN_TOKEN" upload --site set01 --activate model.safetensors
 # Kill one (docker compose -f docker/compose.shard.yaml kill -s SIGKILL server-2):
 # its sites move to the other two and the fleet keeps getting poses.
 x-server: &server
