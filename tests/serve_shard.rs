@@ -91,7 +91,7 @@ async fn killing_a_server_under_load_loses_no_request() {
     }
 
     let router_ep = free_endpoint();
-    let _router = Child(
+    let mut router = Child(
         bin()
             .args(["router", "--listen", &router_ep])
             .stderr(Stdio::null())
@@ -401,4 +401,19 @@ async fn killing_a_server_under_load_loses_no_request() {
             std::panic::resume_unwind(p)
         }
     }
+    // The router stops cleanly on SIGTERM.
+    let term = Command::new("kill")
+        .args(["-TERM", &router.0.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(term.success());
+    let until = Instant::now() + Duration::from_secs(10);
+    let status = loop {
+        if let Some(s) = router.0.try_wait().unwrap() {
+            break s;
+        }
+        assert!(Instant::now() < until, "the router did not stop on SIGTERM");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(status.success(), "router exit: {status:?}");
 }
