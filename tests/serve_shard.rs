@@ -1,15 +1,17 @@
 //! Sharding with replicas and failover, with real processes: a `fusionloc
 //! router`, three `fusionloc serve --shard --replicas 2` sharing one
 //! registry folder, and 20 robots (2 on each of 10 sites) in this process.
-//! One server is killed with SIGKILL under load: every robot keeps getting
-//! poses, and with the client's retry policy no request fails. Then a new
-//! version activated through one server's admin API is served by the
-//! site's owners, and `/v1/sites` names the owners.
+//! Half the robots query, half use pub/sub. One server is killed with
+//! SIGKILL under load: every robot keeps getting poses, and with the
+//! client's retry policy no request fails. `/v1/sites` names the new owners;
+//! a version activated through one server's admin API is served by both
+//! owners; a second server stopped with SIGTERM hands its sites over
+//! without a failed request; the router stops cleanly on SIGTERM.
 
 mod serve_common;
 
 use candle_core::Device;
-use fusionloc::client::{RequestOptions, RetryPolicy, RobotClient};
+use fusionloc::client::{RequestOptions, RetryPolicy, RobotClient, Transport};
 use fusionloc::model::{build_model, model_to_bytes, ModelConfig, Variant};
 use fusionloc::registry::Registry;
 use fusionloc::sensor::ImageFormat;
@@ -65,14 +67,22 @@ fn log_of(dir: &Path, id: &str) -> String {
     )
 }
 
+/// Per robot, what came back in each phase of the test.
 #[derive(Default)]
 struct Counts {
-    ok_before: AtomicUsize,
-    ok_after: AtomicUsize,
+    /// Poses for requests sent in phase 0 (all up), 1 (after the kill -9)
+    /// and 2 (after the SIGTERM).
+    ok: [AtomicUsize; 3],
     /// Requests that got no pose after all retries (must stay 0).
     failed: AtomicUsize,
     /// Attempts that failed and were sent again.
     retried: AtomicUsize,
+}
+
+impl Counts {
+    fn ok_in(&self, phase: usize) -> usize {
+        self.ok[phase].load(Ordering::SeqCst)
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -137,7 +147,7 @@ async fn killing_a_server_under_load_loses_no_request() {
     };
 
     let body = async {
-        // The robots, connected to the router only.
+        // The robots, connected to the router only; odd ones use pub/sub.
         let mut robots = Vec::new();
         for i in 0..SITES * ROBOTS_PER_SITE {
             let c = RobotClient::connect(
@@ -147,12 +157,20 @@ async fn killing_a_server_under_load_loses_no_request() {
             )
             .await
             .unwrap();
-            robots.push(Arc::new(c));
+            let opts = RequestOptions {
+                transport: if i % 2 == 1 {
+                    Transport::PubSub
+                } else {
+                    Transport::Query
+                },
+                ..Default::default()
+            };
+            robots.push((Arc::new(c), opts));
         }
         // All three servers up (their tokens reach the router).
         let until = Instant::now() + Duration::from_secs(30);
         loop {
-            let s = robots[0].servers(Duration::from_secs(1)).await.unwrap();
+            let s = robots[0].0.servers(Duration::from_secs(1)).await.unwrap();
             if s.len() == 3 {
                 break;
             }
@@ -169,21 +187,14 @@ async fn killing_a_server_under_load_loses_no_request() {
             deadline: Duration::from_secs(10),
         };
         // Warm-up: each robot's first pose (servers are still claiming sites).
-        for r in &robots {
+        for (r, opts) in &robots {
             let warm = RetryPolicy {
                 retries: 100,
                 deadline: Duration::from_secs(30),
                 ..policy
             };
             let got = r
-                .relocalize_retrying(
-                    &image,
-                    ImageFormat::Png,
-                    &sc,
-                    per_try,
-                    RequestOptions::default(),
-                    &warm,
-                )
+                .relocalize_retrying(&image, ImageFormat::Png, &sc, per_try, *opts, &warm)
                 .await;
             assert!(
                 got.result.is_ok(),
@@ -195,43 +206,44 @@ async fn killing_a_server_under_load_loses_no_request() {
 
         // Load: every robot sends back to back (always one request in
         // flight), with the retry policy.
-        let killed = Arc::new(parking_lot::Mutex::new(None::<Instant>));
+        let phase = Arc::new(AtomicUsize::new(0));
         let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let counts: Arc<Vec<Counts>> =
             Arc::new((0..robots.len()).map(|_| Counts::default()).collect());
         let mut tasks = Vec::new();
-        for (i, r) in robots.iter().enumerate() {
-            let (r, image, sc, killed, stop, counts) = (
+        for (i, (r, opts)) in robots.iter().enumerate() {
+            let (r, opts, image, sc, phase, stop, counts) = (
                 r.clone(),
+                *opts,
                 image.clone(),
                 sc.clone(),
-                killed.clone(),
+                phase.clone(),
                 stop.clone(),
                 counts.clone(),
             );
             tasks.push(tokio::spawn(async move {
                 while !stop.load(Ordering::SeqCst) {
-                    let sent_after_kill = killed.lock().is_some();
+                    let sent_in = phase.load(Ordering::SeqCst);
                     let got = r
-                        .relocalize_retrying(
-                            &image,
-                            ImageFormat::Png,
-                            &sc,
-                            per_try,
-                            RequestOptions::default(),
-                            &policy,
-                        )
+                        .relocalize_retrying(&image, ImageFormat::Png, &sc, per_try, opts, &policy)
                         .await;
+                    for e in &got.failed_attempts {
+                        eprintln!(
+                            "phase {sent_in} {} ({:?}) retried after: {e}",
+                            r.robot(),
+                            opts.transport
+                        );
+                    }
                     let c = &counts[i];
                     c.retried
                         .fetch_add(got.failed_attempts.len(), Ordering::SeqCst);
                     match got.result {
-                        Ok(_) if sent_after_kill => c.ok_after.fetch_add(1, Ordering::SeqCst),
-                        Ok(_) => c.ok_before.fetch_add(1, Ordering::SeqCst),
+                        Ok(_) => c.ok[sent_in].fetch_add(1, Ordering::SeqCst),
                         Err(e) => {
                             eprintln!(
-                                "{}: request failed after {} attempts: {e}",
+                                "{} ({:?}): request failed after {} attempts: {e}",
                                 r.robot(),
+                                opts.transport,
                                 got.attempts
                             );
                             c.failed.fetch_add(1, Ordering::SeqCst)
@@ -240,17 +252,21 @@ async fn killing_a_server_under_load_loses_no_request() {
                 }
             }));
         }
-        // Under load for a moment, then SIGKILL the busiest server but s0
-        // (whose admin API the test reads later): Zenoh sends each query to
-        // one owner of its site, so that one has requests in flight.
-        let until = Instant::now() + Duration::from_secs(20);
-        while counts
-            .iter()
-            .any(|c| c.ok_before.load(Ordering::SeqCst) < 3)
-        {
-            assert!(Instant::now() < until, "no steady load");
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
+        let wait_for = |phase: usize, n: usize, what: &'static str| {
+            let counts = counts.clone();
+            async move {
+                let until = Instant::now() + Duration::from_secs(30);
+                while counts.iter().any(|c| c.ok_in(phase) < n) {
+                    assert!(Instant::now() < until, "{what}");
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                }
+            }
+        };
+        wait_for(0, 3, "no steady load").await;
+
+        // SIGKILL the busiest server but s0 (whose admin API the test
+        // reads): Zenoh sends each query to its site's primary, so that one
+        // has requests in flight.
         let http = reqwest::Client::new();
         let mut handled = vec![0u64; ids.len()];
         for (i, a) in admin.iter().enumerate() {
@@ -267,44 +283,17 @@ async fn killing_a_server_under_load_loses_no_request() {
             }
         }
         let v = if handled[1] >= handled[2] { 1 } else { 2 };
-        let (victim_id, survivor) = (ids[v], 3 - v);
-        eprintln!("requests handled per server {handled:?}; killing {victim_id}");
-        let victim = servers[v].take().unwrap();
-        let mut victim = victim;
+        let survivor = 3 - v;
+        eprintln!(
+            "requests handled per server {handled:?}; killing {}",
+            ids[v]
+        );
+        let mut victim = servers[v].take().unwrap();
         victim.0.kill().unwrap();
-        *killed.lock() = Some(Instant::now());
+        phase.store(1, Ordering::SeqCst);
         let _ = victim.0.wait();
         drop(victim);
-        // Every robot gets at least 5 poses sent after the kill.
-        let until = Instant::now() + Duration::from_secs(30);
-        while counts.iter().any(|c| c.ok_after.load(Ordering::SeqCst) < 5) {
-            assert!(
-                Instant::now() < until,
-                "robots stopped getting poses after the kill"
-            );
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-        stop.store(true, Ordering::SeqCst);
-        for t in tasks {
-            t.await.unwrap();
-        }
-        let sum = |f: fn(&Counts) -> &AtomicUsize| -> usize {
-            counts.iter().map(|c| f(c).load(Ordering::SeqCst)).sum()
-        };
-        let (before, after, failed, retried) = (
-            sum(|c| &c.ok_before),
-            sum(|c| &c.ok_after),
-            sum(|c| &c.failed),
-            sum(|c| &c.retried),
-        );
-        eprintln!(
-            "poses before the kill {before}, after {after}; failed attempts retried {retried}; failed requests {failed}"
-        );
-        assert_eq!(failed, 0, "requests failed despite the retry policy");
-        assert!(
-            retried > 0,
-            "no request was in flight at the killed server (nothing was retried)"
-        );
+        wait_for(1, 5, "robots stopped getting poses after the kill").await;
 
         // One admin view: the survivors own every site, two each.
         let until = Instant::now() + Duration::from_secs(15);
@@ -329,22 +318,18 @@ async fn killing_a_server_under_load_loses_no_request() {
             if good {
                 break;
             }
-            if Instant::now() > until {
-                let _ = std::fs::copy(dir.path().join("s0.log"), "/tmp/shard-s0.log");
-                panic!("placement never converged: {sites}");
-            }
+            assert!(Instant::now() < until, "placement never converged: {sites}");
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
 
-        // Activation through the other survivor's admin API: both owners
-        // hot-swap to it.
-        let v2 = tiny_model(2);
+        // Activation through the other survivor's admin API, under load:
+        // both owners hot-swap to it.
         let resp = http
             .post(format!(
                 "http://{}/v1/sites/site-3/models?activate=true",
                 admin[survivor]
             ))
-            .body(v2)
+            .body(tiny_model(2))
             .send()
             .await
             .unwrap();
@@ -374,18 +359,55 @@ async fn killing_a_server_under_load_loses_no_request() {
                 tokio::time::sleep(Duration::from_millis(100)).await;
             }
         }
-        let r = robots[3]
-            .relocalize_retrying(
-                &image,
-                ImageFormat::Png,
-                &sc,
-                per_try,
-                RequestOptions::default(),
-                &policy,
-            )
+        let (r3, o3) = &robots[3];
+        let r = r3
+            .relocalize_retrying(&image, ImageFormat::Png, &sc, per_try, *o3, &policy)
             .await;
         assert_eq!(r.result.unwrap().model_version, "2");
-        for r in robots {
+
+        // A graceful stop (SIGTERM) of the other survivor under load: it
+        // withdraws its keys first, drains, and exits 0; s0 takes every site.
+        let mut stopping = servers[survivor].take().unwrap();
+        let term = Command::new("kill")
+            .args(["-TERM", &stopping.0.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(term.success());
+        phase.store(2, Ordering::SeqCst);
+        wait_for(2, 3, "robots stopped getting poses after the SIGTERM").await;
+        let until = Instant::now() + Duration::from_secs(15);
+        let status = loop {
+            if let Some(s) = stopping.0.try_wait().unwrap() {
+                break s;
+            }
+            assert!(Instant::now() < until, "the server did not stop on SIGTERM");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        };
+        assert!(status.success(), "server exit after SIGTERM: {status:?}");
+        drop(stopping);
+
+        stop.store(true, Ordering::SeqCst);
+        for t in tasks {
+            t.await.unwrap();
+        }
+        let ok = |p: usize| -> usize { counts.iter().map(|c| c.ok_in(p)).sum() };
+        let failed: usize = counts.iter().map(|c| c.failed.load(Ordering::SeqCst)).sum();
+        let retried: usize = counts
+            .iter()
+            .map(|c| c.retried.load(Ordering::SeqCst))
+            .sum();
+        eprintln!(
+            "poses: all up {}, after the kill {}, after the SIGTERM {}; failed attempts retried {retried}; failed requests {failed}",
+            ok(0),
+            ok(1),
+            ok(2)
+        );
+        assert_eq!(failed, 0, "requests failed despite the retry policy");
+        assert!(
+            retried > 0,
+            "no request was in flight at the killed server (nothing was retried)"
+        );
+        for (r, _) in robots {
             if let Ok(c) = Arc::try_unwrap(r) {
                 let _ = c.close().await;
             }

@@ -117,6 +117,7 @@ pub struct Server {
     session: zenoh::Session,
     server_id: String,
     only_own_sites: bool,
+    sharded: bool,
     runtime: tokio::runtime::Handle,
     token: parking_lot::Mutex<Option<LivelinessToken>>,
     /// Key expression prefix (`*` or a site id) -> its declarations.
@@ -162,6 +163,7 @@ impl Server {
             session,
             server_id,
             only_own_sites: opts.only_own_sites || opts.sharded,
+            sharded: opts.sharded,
             runtime,
             token: parking_lot::Mutex::new(None),
             declared: tokio::sync::Mutex::new(BTreeMap::new()),
@@ -303,11 +305,22 @@ impl Server {
     /// Graceful shutdown: withdraws the liveliness token, answers every
     /// accepted request (new ones get SHUTTING_DOWN) for at most `timeout`,
     /// then closes the session. Returns whether every request was answered.
+    /// A sharded server also withdraws its sites' keys before it drains, so
+    /// that Zenoh routes new requests to the sites' other owners at once.
     pub async fn shutdown(&self, timeout: Duration) -> bool {
         let token = self.token.lock().take();
         if let Some(t) = token {
             if let Err(e) = t.undeclare().await {
                 tracing::warn!(error = %e, "cannot withdraw liveliness token");
+            }
+        }
+        if self.sharded {
+            let declared = std::mem::take(&mut *self.declared.lock().await);
+            for (_, d) in declared {
+                if let Some(s) = d.subscriber {
+                    let _ = s.undeclare().await;
+                }
+                let _ = d.queryable.undeclare().await;
             }
         }
         let drained = self.service.shutdown(timeout).await;
