@@ -265,6 +265,12 @@ impl ModelManager {
         }
     }
 
+    /// With a shared registry, re-reads `site` from the folder (another
+    /// server changed it); a no-op otherwise. Loads nothing.
+    pub fn reread(&self, site: &str) -> Result<(), ModelsError> {
+        self.refresh(site)
+    }
+
     /// Every site of the registry (re-listing the folder when it is shared).
     pub fn registry_sites(&self) -> Vec<String> {
         let mut reg = self.registry.lock();

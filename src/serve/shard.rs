@@ -398,6 +398,9 @@ impl Controller {
                     }
                 }
                 (Some(_), None) => {
+                    if changed {
+                        self.reread(&site).await;
+                    }
                     if let Err(e) = self.server.set_site_role(&site, None).await {
                         tracing::error!(site = %site, error = %e, "cannot undeclare the site's keys");
                     }
@@ -407,12 +410,23 @@ impl Controller {
                 }
                 (None, None) => {
                     if changed {
+                        // Keep this server's view (its admin API) current.
+                        self.reread(&site).await;
                         // E.g. activated through this server's admin API:
                         // the owners serve it, this server need not hold it.
                         self.unload_when_drained(&site);
                     }
                 }
             }
+        }
+    }
+
+    async fn reread(&self, site: &str) {
+        let (manager, s) = (self.manager.clone(), site.to_string());
+        match tokio::task::spawn_blocking(move || manager.reread(&s)).await {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => tracing::warn!(site, error = %e, "cannot re-read the site"),
+            Err(e) => tracing::error!(site, error = %e, "re-read task failed"),
         }
     }
 
