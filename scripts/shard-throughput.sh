@@ -3,7 +3,9 @@
 # behind a `fusionloc router`, all on this machine, with one robots process per
 # site. Numbers for docs/PERFORMANCE.md ("Sharded servers").
 #   BIN=target/release/fusionloc scripts/shard-throughput.sh
-# SERVERS="1 2 3" SITES=6 ROBOTS=4 RATE=5 DURATION=20 override the run.
+# SERVERS="1 2 3" SITES=6 ROBOTS=4 RATE=5 DURATION=20 override the run;
+# KILL_AFTER=S sends SIGKILL to the last server S seconds into each run with
+# 2 or more servers (failover under load, robots with --retry $RETRY).
 set -euo pipefail
 BIN=${BIN:-target/release/fusionloc}
 OUT=${OUT:-/tmp/fusionloc-shard}
@@ -12,6 +14,8 @@ SITES=${SITES:-6}
 ROBOTS=${ROBOTS:-4}        # per site
 RATE=${RATE:-5}            # requests/s per robot
 DURATION=${DURATION:-20}   # seconds per run
+KILL_AFTER=${KILL_AFTER:-}
+RETRY=${RETRY:-2}
 export FUSIONLOC_LOG=${FUSIONLOC_LOG:-warn}
 mkdir -p "$OUT"
 data="$OUT/set01"
@@ -37,6 +41,7 @@ for n in $SERVERS; do
     a="127.0.0.1:$(port)"; admin+=("$a")
     "$BIN" serve --shard --replicas 2 --server-id "s$i" --zenoh-connect "$router" \
       --admin-listen "$a" --registry "$reg" --stats-interval 0 2>"$OUT/serve-$n-$i.log" & pids+=($!)
+    last=$!
   done
   for _ in $(seq 1 100); do curl -sf "http://${admin[0]}/healthz" >/dev/null && break; sleep 0.1; done
   for k in $(seq 0 $((SITES - 1))); do
@@ -46,8 +51,11 @@ for n in $SERVERS; do
   jobs=()
   for k in $(seq 0 $((SITES - 1))); do
     "$BIN" robots --zenoh-connect "$router" --data "$data" --site "site-$k" --robot-prefix "r$k-" \
-      --count "$ROBOTS" --rate "$RATE" --duration "$DURATION" --retry 2 --json >"$OUT/robots-$n-$k.json" & jobs+=($!)
+      --count "$ROBOTS" --rate "$RATE" --duration "$DURATION" --retry "$RETRY" --json >"$OUT/robots-$n-$k.json" & jobs+=($!)
   done
+  if [[ -n "$KILL_AFTER" && "$n" -ge 2 ]]; then
+    sleep "$KILL_AFTER"; kill -9 "$last"; echo "killed server s$n after $KILL_AFTER s" >&2
+  fi
   for j in "${jobs[@]}"; do wait "$j" || true; done
   jq -s --arg n "$n" '{servers: ($n|tonumber),
       offered_rps: (map(.robots * .rate_hz) | add),
