@@ -322,6 +322,21 @@ async fn killing_a_server_under_load_loses_no_request() {
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
 
+        // Each survivor is ready: it serves the active version of every site
+        // it owns (the sites it does not own do not count).
+        for a in [&admin[0], &admin[survivor]] {
+            let until = Instant::now() + Duration::from_secs(15);
+            loop {
+                let r = http.get(format!("http://{a}/readyz")).send().await.unwrap();
+                if r.status().is_success() {
+                    break;
+                }
+                let body = r.text().await.unwrap_or_default();
+                assert!(Instant::now() < until, "{a} never ready: {body}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+
         // Activation through the other survivor's admin API, under load:
         // both owners hot-swap to it.
         let resp = http

@@ -206,7 +206,7 @@ pub struct ModelManager {
     on_new_site: OnceLock<NewSiteHook>,
     /// Set when the registry folder is shared with other servers.
     on_change: OnceLock<ChangeHook>,
-    placement: OnceLock<PlacementHook>,
+    placement: OnceLock<(String, PlacementHook)>,
 }
 
 impl ModelManager {
@@ -238,9 +238,25 @@ impl ModelManager {
         let _ = self.on_change.set(Box::new(on_change));
     }
 
-    /// Names the servers serving a site, for [`Models::sites`]. Set once.
-    pub fn set_placement(&self, placement: impl Fn(&str) -> Vec<String> + Send + Sync + 'static) {
-        let _ = self.placement.set(Box::new(placement));
+    /// Sharding: `placement` names the servers serving a site (for
+    /// [`Models::sites`]); this server is `server_id`, and
+    /// [`Models::readiness`] then only counts the sites placed on it. Set once.
+    pub fn set_placement(
+        &self,
+        server_id: &str,
+        placement: impl Fn(&str) -> Vec<String> + Send + Sync + 'static,
+    ) {
+        let _ = self
+            .placement
+            .set((server_id.to_string(), Box::new(placement)));
+    }
+
+    /// Whether this server should serve `site` (always, unless sharded).
+    fn placed_here(&self, site: &str) -> bool {
+        match self.placement.get() {
+            Some((me, p)) => p(site).iter().any(|s| s == me),
+            None => true,
+        }
     }
 
     fn shared(&self) -> bool {
@@ -474,7 +490,7 @@ impl Models for ModelManager {
         };
         for s in &mut out {
             s.loaded_version = self.loaded_version(&s.site);
-            s.served_by = self.placement.get().map(|p| p(&s.site));
+            s.served_by = self.placement.get().map(|(_, p)| p(&s.site));
         }
         out
     }
@@ -615,8 +631,11 @@ impl Models for ModelManager {
             .filter(|s| {
                 // The version site.json names, intact or not: a corrupt or
                 // missing active version is "not ready", not "no model".
-                reg.recorded_active(s)
-                    .is_some_and(|v| self.loaded_version(s) != Some(ModelVersion::Stored(v)))
+                // Sharded: only the sites this server owns.
+                self.placed_here(s)
+                    && reg
+                        .recorded_active(s)
+                        .is_some_and(|v| self.loaded_version(s) != Some(ModelVersion::Stored(v)))
             })
             .collect();
         let problems = reg
@@ -875,7 +894,7 @@ mod tests {
         let t = told.clone();
         a.share_registry(move |c| t.lock().push(c.clone()));
         b.share_registry(|_| {});
-        b.set_placement(|site| vec![format!("owner-of-{site}")]);
+        b.set_placement("owner-of-cafe", |site| vec![format!("owner-of-{site}")]);
         a.upload("cafe", b"M-one", "ops", ACTIVATE).unwrap();
         assert_eq!(
             *told.lock(),
@@ -908,13 +927,21 @@ mod tests {
         assert!(b.unload("cafe"));
         assert!(!b.unload("cafe"));
         assert_eq!(serving(&b, "cafe"), None);
+        assert_eq!(b.readiness().not_ready, vec!["cafe"], "b owns cafe");
+        a.upload("deli", b"M-deli", "ops", ACTIVATE).unwrap();
+        b.reread("deli").unwrap();
+        assert!(
+            !b.readiness().not_ready.contains(&"deli".to_string()),
+            "not b's site"
+        );
         let kinds: Vec<_> = told.lock().iter().map(|c| (c.kind, c.version)).collect();
         assert_eq!(
             kinds,
             vec![
                 (SiteChangeKind::Activated, 1),
                 (SiteChangeKind::Stored, 2),
-                (SiteChangeKind::Activated, 2)
+                (SiteChangeKind::Activated, 2),
+                (SiteChangeKind::Activated, 1)
             ]
         );
     }

@@ -183,7 +183,7 @@ impl Shard {
             }
         });
         let l = live.clone();
-        manager.set_placement(move |site| owners(site, l.lock().iter(), replicas));
+        manager.set_placement(&me, move |site| owners(site, l.lock().iter(), replicas));
 
         let t = tx.clone();
         let liveliness = session
