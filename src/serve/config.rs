@@ -455,6 +455,36 @@ mod tests {
     }
 
     #[test]
+    fn shard_settings_need_servers_that_see_each_other() {
+        let mut cfg: ServeConfig = toml::from_str(
+            r#"
+            [shard]
+            enabled = true
+            replicas = 3
+            [zenoh]
+            mode = "client"
+            listen = []
+            connect = ["tcp/router:7447"]
+            "#,
+        )
+        .unwrap();
+        cfg.validate().unwrap();
+        assert_eq!(cfg.shard.replicas, 3);
+        assert_eq!(cfg.shard.rescan_interval_s, 30);
+        // Peers behind a router without listen endpoints never see each other.
+        cfg.zenoh.mode = "peer".into();
+        assert!(cfg.validate().is_err());
+        cfg.zenoh.mode = "bogus".into();
+        assert!(cfg.validate().is_err());
+        cfg.zenoh.mode = "client".into();
+        cfg.shard.replicas = 0;
+        assert!(cfg.validate().is_err());
+        let off: ServeConfig = toml::from_str("").unwrap();
+        assert!(!off.shard.enabled);
+        assert_eq!(off.shard.replicas, 2);
+    }
+
+    #[test]
     fn precision_is_fp32_unless_set_and_per_site() {
         let cfg: ServeConfig = toml::from_str("").unwrap();
         assert_eq!(cfg.precision_policy().for_site("x"), Precision::Fp32);
