@@ -1,5 +1,8 @@
 //! The robot-side client: sends a camera image and a laser scan to the fleet
 //! server over Zenoh and waits for the pose (docs/PROTOCOL.md).
+//! [`RobotClient::relocalize_retrying`] adds the retry policy
+//! ([`RetryPolicy`]) that rides out a server's death or a site moving
+//! between sharded servers.
 //!
 //! ```no_run
 //! # async fn f(jpeg: Vec<u8>, scan: fusionloc::sensor::LaserScan) -> Result<(), fusionloc::client::ClientError> {

@@ -30,8 +30,9 @@ pub struct RetryPolicy {
     /// (jitter: robots that failed together do not retry together).
     pub initial_backoff: Duration,
     pub max_backoff: Duration,
-    /// Overall budget from the first send: no attempt starts after it, and
-    /// each attempt's timeout is cut to what is left of it.
+    /// Overall budget from the first send: no retry starts after it, and
+    /// each retry's timeout is cut to what is left of it (the first
+    /// attempt always waits its full `timeout`).
     pub deadline: Duration,
 }
 
