@@ -418,6 +418,9 @@ async fn killing_a_server_under_load_loses_no_request() {
             ok(2)
         );
         assert_eq!(failed, 0, "requests failed despite the retry policy");
+        // Ownership is deterministic (fixed ids and site names): s1 is the
+        // primary of pub/sub sites 3 and 7, s2 of pub/sub site 1, so either
+        // victim leaves pub/sub requests unanswered that must be retried.
         assert!(
             retried > 0,
             "no request was in flight at the killed server (nothing was retried)"
