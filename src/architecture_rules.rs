@@ -313,7 +313,7 @@ fn samples_are_prepared_only_through_the_input_spec() {
         );
     }
     forbid(
-        "a dataset sample is read and decoded once, by data::read_sample",
+        "a dataset sample is read and decoded once, by data::read_raw_sample (which data::read_sample prepares)",
         "train",
         &[],
         &["decode_image", "LaserScan::read_file"],

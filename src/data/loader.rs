@@ -371,22 +371,25 @@ fn prepare_sample(
     }
 }
 
-/// Reads one dataset sample from disk and prepares it for a model reading
-/// `inputs`: the one decode + prepare of dataset samples (the loader and
-/// evaluation's `train::prepare_sample` use it). Only the inputs the model
-/// reads are read and decoded; `crop` and `augment` (applied to the 8-bit
-/// crop) as in [`InputSpec::image_pixels_augmented`].
-pub fn read_sample(
-    smp: &Sample,
-    inputs: &InputSpec,
-    crop: Crop,
-    augment: impl FnOnce(&mut RgbImage),
-) -> Result<PreparedSample, DataError> {
+/// A dataset sample's files read and decoded, nothing prepared.
+#[derive(Debug, Clone)]
+pub struct RawSample {
+    /// The camera image (when asked for), full size, 8-bit RGB.
+    pub image: Option<RgbImage>,
+    /// The laser scan (when asked for), robot frame.
+    pub scan: Option<LaserScan>,
+}
+
+/// Reads and decodes one dataset sample's image (when `image`) and scan
+/// (when `scan`): the one decode of dataset files, which [`read_sample`]
+/// prepares for a model and the training-free baselines
+/// (`train::baselines`) use as they are.
+pub fn read_raw_sample(smp: &Sample, image: bool, scan: bool) -> Result<RawSample, DataError> {
     let err = |p: &std::path::Path, m: String| DataError::Sample {
         path: p.to_path_buf(),
         message: m,
     };
-    let image = if inputs.image {
+    let image = if image {
         let bytes = std::fs::read(&smp.image).map_err(|e| DataError::Io {
             path: smp.image.clone(),
             source: e,
@@ -397,16 +400,36 @@ pub fn read_sample(
     } else {
         None
     };
-    let scan = if inputs.scan {
+    let scan = if scan {
         Some(LaserScan::read_file(&smp.scan).map_err(|e| err(&smp.scan, e.to_string()))?)
     } else {
         None
     };
+    Ok(RawSample { image, scan })
+}
+
+/// Reads one dataset sample from disk and prepares it for a model reading
+/// `inputs`: the one decode ([`read_raw_sample`]) + prepare of dataset
+/// samples (the loader and evaluation's `train::prepare_sample` use it).
+/// Only the inputs the model reads are read and decoded; `crop` and
+/// `augment` (applied to the 8-bit crop) as in
+/// [`InputSpec::image_pixels_augmented`].
+pub fn read_sample(
+    smp: &Sample,
+    inputs: &InputSpec,
+    crop: Crop,
+    augment: impl FnOnce(&mut RgbImage),
+) -> Result<PreparedSample, DataError> {
+    let err = |p: &std::path::Path, m: String| DataError::Sample {
+        path: p.to_path_buf(),
+        message: m,
+    };
+    let raw = read_raw_sample(smp, inputs.image, inputs.scan)?;
     let points = inputs
-        .scan_points(scan.as_ref())
+        .scan_points(raw.scan.as_ref())
         .map_err(|e| err(&smp.scan, e.to_string()))?;
     let image = inputs
-        .image_pixels_augmented(image.as_ref(), crop, augment)
+        .image_pixels_augmented(raw.image.as_ref(), crop, augment)
         .map_err(|e| err(&smp.image, e.to_string()))?;
     Ok(PreparedSample { image, points })
 }

@@ -18,8 +18,8 @@ pub use self::format::{
     parse_stamp, CameraInfo, LidarInfo, PoseRow, SequencePaths, SiteMeta, Splits,
 };
 pub use self::loader::{
-    color_jitter, hsv_to_rgb, read_sample, rgb_to_hsv, Batch, ColorJitter, EpochIter, Loader,
-    LoaderConfig,
+    color_jitter, hsv_to_rgb, read_raw_sample, read_sample, rgb_to_hsv, Batch, ColorJitter,
+    EpochIter, Loader, LoaderConfig, RawSample,
 };
 
 use std::path::PathBuf;

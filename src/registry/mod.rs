@@ -578,9 +578,24 @@ impl Registry {
         })
     }
 
+    /// Re-lists the store's sites (read-only, like [`Registry::refresh`],
+    /// which it calls): picks up sites other servers created and forgets
+    /// vanished ones. Returns the sites that were not known before.
+    pub fn refresh_sites(&mut self) -> Result<Vec<String>, RegistryError> {
+        let before: std::collections::BTreeSet<String> = self.sites.keys().cloned().collect();
+        self.refresh()?;
+        Ok(self
+            .sites
+            .keys()
+            .filter(|s| !before.contains(*s))
+            .cloned()
+            .collect())
+    }
+
     /// Re-reads one site from the store (its manifest and versions); a site
-    /// the store does not have is dropped from the index.
-    pub fn refresh_site(&mut self, site: &str) -> Result<(), RegistryError> {
+    /// the store does not have is dropped from the index. Read-only: safe
+    /// while other servers write. Returns whether the store has the site.
+    pub fn refresh_site(&mut self, site: &str) -> Result<bool, RegistryError> {
         validate_site_id(site)?;
         let store = self.store.clone();
         let name = site.to_string();
@@ -595,10 +610,11 @@ impl Registry {
         self.problems.extend(problems);
         if entry.versions.is_empty() && entry.state == SiteState::default().with_next(1) {
             self.sites.remove(site);
+            Ok(false)
         } else {
             self.sites.insert(site.to_string(), entry);
+            Ok(true)
         }
-        Ok(())
     }
 
     /// Where the registry is (`file://...`, `s3://...`).
@@ -1030,5 +1046,24 @@ mod tests {
             reg.activate("nope", 1),
             Err(RegistryError::UnknownSite(_))
         ));
+    }
+
+    #[test]
+    fn a_second_handle_sees_the_first_ones_writes_after_a_refresh() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut a = Registry::open(dir.path()).unwrap();
+        let mut b = Registry::open(dir.path()).unwrap();
+        put(&mut a, "cafe", b"one");
+        assert!(b.sites().is_empty());
+        assert_eq!(b.refresh_sites().unwrap(), vec!["cafe".to_string()]);
+        assert_eq!(b.versions("cafe").unwrap().len(), 1);
+        put(&mut a, "cafe", b"two");
+        a.activate("cafe", 2).unwrap();
+        assert_eq!(b.active("cafe"), None, "b has not looked yet");
+        assert!(b.refresh_site("cafe").unwrap());
+        assert_eq!(b.active("cafe").map(|m| m.version), Some(2));
+        std::fs::remove_dir_all(dir.path().join("cafe")).unwrap();
+        assert!(!b.refresh_site("cafe").unwrap());
+        assert!(b.sites().is_empty());
     }
 }

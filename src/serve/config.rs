@@ -294,6 +294,31 @@ impl Default for AdminSettings {
     }
 }
 
+/// Sites sharded over several servers sharing one registry folder
+/// (`[shard]`, `fusionloc serve --shard`; docs/OPERATIONS.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ShardSettings {
+    /// Shard the registry's sites over the live servers (off: this server
+    /// serves every site it knows).
+    pub enabled: bool,
+    /// Servers per site (rendezvous hashing over the live servers).
+    pub replicas: usize,
+    /// Seconds between re-listings of the registry folder, for sites whose
+    /// announcement this server missed.
+    pub rescan_interval_s: u64,
+}
+
+impl Default for ShardSettings {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            replicas: 2,
+            rescan_interval_s: 30,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ServeConfig {
@@ -323,6 +348,7 @@ pub struct ServeConfig {
     pub ros2: Ros2Settings,
     /// When site models are loaded and how many stay in memory.
     pub loading: LoadPolicy,
+    pub shard: ShardSettings,
 }
 
 impl Default for ServeConfig {
@@ -339,6 +365,7 @@ impl Default for ServeConfig {
             admin: AdminSettings::default(),
             ros2: Ros2Settings::default(),
             loading: LoadPolicy::default(),
+            shard: ShardSettings::default(),
         }
     }
 }
@@ -404,6 +431,23 @@ impl ServeConfig {
             if let Err(e) = crate::proto::keys::validate_id(id) {
                 return bad(format!("server_id {id:?}: {e}"));
             }
+        }
+        if self.shard.replicas == 0 || self.shard.rescan_interval_s == 0 {
+            return bad("[shard] replicas and rescan_interval_s must be >= 1".into());
+        }
+        if !["peer", "client", "router"].contains(&self.zenoh.mode.as_str()) {
+            return bad(format!(
+                "zenoh.mode {:?}: use \"peer\", \"client\" or \"router\"",
+                self.zenoh.mode
+            ));
+        }
+        if self.shard.enabled
+            && self.zenoh.mode == "peer"
+            && self.zenoh.listen.is_empty()
+            && !self.zenoh.multicast_scouting
+        {
+            // Such peers never see each other's liveliness tokens.
+            return bad("[shard] needs servers that see each other: zenoh.mode = \"client\", connected to a router".into());
         }
         if let Err(e) = self.loading.validate() {
             return bad(e);
@@ -519,6 +563,36 @@ mod tests {
         let mut bad = cfg;
         bad.loading.memory_budget_bytes = Some(0);
         assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn shard_settings_need_servers_that_see_each_other() {
+        let mut cfg: ServeConfig = toml::from_str(
+            r#"
+            [shard]
+            enabled = true
+            replicas = 3
+            [zenoh]
+            mode = "client"
+            listen = []
+            connect = ["tcp/router:7447"]
+            "#,
+        )
+        .unwrap();
+        cfg.validate().unwrap();
+        assert_eq!(cfg.shard.replicas, 3);
+        assert_eq!(cfg.shard.rescan_interval_s, 30);
+        // Peers behind a router without listen endpoints never see each other.
+        cfg.zenoh.mode = "peer".into();
+        assert!(cfg.validate().is_err());
+        cfg.zenoh.mode = "bogus".into();
+        assert!(cfg.validate().is_err());
+        cfg.zenoh.mode = "client".into();
+        cfg.shard.replicas = 0;
+        assert!(cfg.validate().is_err());
+        let off: ServeConfig = toml::from_str("").unwrap();
+        assert!(!off.shard.enabled);
+        assert_eq!(off.shard.replicas, 2);
     }
 
     #[test]

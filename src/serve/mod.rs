@@ -24,6 +24,7 @@ mod outbox;
 mod rate;
 pub mod ros2;
 mod service;
+mod shard;
 mod site;
 mod slot;
 mod stats;
@@ -35,16 +36,17 @@ pub use backend::{
 };
 pub use config::{
     validate_reject_above_percentile, AdminSettings, BatchConfig, ConfigError, Limits, LoadMode,
-    LoadPolicy, PolicyError, ServeConfig, SiteSettings, Token, ZenohSettings,
+    LoadPolicy, PolicyError, ServeConfig, ShardSettings, SiteSettings, Token, ZenohSettings,
 };
-pub use endpoint::{server_zenoh_config, Server, ServerError, ServerOptions};
+pub use endpoint::{server_zenoh_config, Server, ServerError, ServerOptions, SiteRole};
 pub use fusionloc::{FusionLocBackend, PrecisionPolicy, PredictorLoader};
 pub use models::{
-    Activation, LoadOutcome, LoadedStats, ModelManager, Models, ModelsError, Readiness, SiteModels,
-    SitePolicy, UploadOptions, Uploaded,
+    Activation, LoadOutcome, LoadedStats, ModelManager, Models, ModelsError, Readiness, SiteChange,
+    SiteChangeKind, SiteModels, SitePolicy, UploadOptions, Uploaded,
 };
 pub use outbox::OutboxCounters;
 pub use service::{ColdStart, ColdStartError, Reply, Service, ServiceError, UNROUTED};
+pub use shard::{owners, rendezvous_weight, role_of, Shard, ShardOptions};
 pub use site::{Site, SiteError};
 pub use slot::ModelSlot;
 pub use stats::{SiteStats, SiteStatsSnapshot, LATENCY_BUCKETS_MS};

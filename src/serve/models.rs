@@ -193,6 +193,28 @@ pub struct SiteModels {
     pub active_version: Option<u64>,
     /// The version the service is serving right now.
     pub loaded_version: Option<ModelVersion>,
+    /// With sharding ([`ModelManager::set_placement`]): the servers that
+    /// serve the site now, primary first. `None`: not sharded.
+    pub served_by: Option<Vec<String>>,
+}
+
+/// A change a manager made to the (shared) registry, as told to the hook of
+/// [`ModelManager::share_registry`] once it is recorded.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct SiteChange {
+    pub site: String,
+    pub kind: SiteChangeKind,
+    pub version: u64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SiteChangeKind {
+    /// A new version was stored (not activated).
+    Stored,
+    /// `version` is now the site's active version (also a roll-back).
+    Activated,
+    Deleted,
 }
 
 /// Whether every site serves its active version.
@@ -250,6 +272,8 @@ pub trait Models: Send + Sync + 'static {
 }
 
 type NewSiteHook = Box<dyn Fn(&str) + Send + Sync>;
+type ChangeHook = Box<dyn Fn(&SiteChange) + Send + Sync>;
+type PlacementHook = Box<dyn Fn(&str) -> Vec<String> + Send + Sync>;
 
 /// The one owner of the model lifecycle (see the module docs).
 pub struct ModelManager {
@@ -269,6 +293,9 @@ pub struct ModelManager {
     /// Site -> (version, when) of the last failed load on demand.
     failed_loads: Mutex<HashMap<String, (u64, Instant)>>,
     self_ref: OnceLock<Weak<ModelManager>>,
+    /// Set when the registry is shared with other servers.
+    on_change: OnceLock<ChangeHook>,
+    placement: OnceLock<(String, PlacementHook)>,
 }
 
 impl ModelManager {
@@ -291,6 +318,94 @@ impl ModelManager {
             cold_loads: Mutex::new(HashMap::new()),
             failed_loads: Mutex::new(HashMap::new()),
             self_ref: OnceLock::new(),
+            on_change: OnceLock::new(),
+            placement: OnceLock::new(),
+        }
+    }
+
+    /// Declares the registry shared with other servers (sharding): from now
+    /// on the manager re-reads a site from the store before changing it,
+    /// lists sites other servers added, and calls `on_change` after each
+    /// recorded upload, activation or deletion (the shard controller
+    /// publishes it to the other servers). Set once.
+    pub fn share_registry(&self, on_change: impl Fn(&SiteChange) + Send + Sync + 'static) {
+        let _ = self.on_change.set(Box::new(on_change));
+    }
+
+    /// Sharding: `placement` names the servers serving a site (for
+    /// [`Models::sites`]); this server is `server_id`, and
+    /// [`Models::readiness`] then only counts the sites placed on it. Set once.
+    pub fn set_placement(
+        &self,
+        server_id: &str,
+        placement: impl Fn(&str) -> Vec<String> + Send + Sync + 'static,
+    ) {
+        let _ = self
+            .placement
+            .set((server_id.to_string(), Box::new(placement)));
+    }
+
+    /// Whether this server should serve `site` (always, unless sharded).
+    fn placed_here(&self, site: &str) -> bool {
+        match self.placement.get() {
+            Some((me, p)) => p(site).iter().any(|s| s == me),
+            None => true,
+        }
+    }
+
+    fn shared(&self) -> bool {
+        self.on_change.get().is_some()
+    }
+
+    /// With a shared registry, re-reads `site` from the store (a no-op otherwise).
+    fn refresh(&self, site: &str) -> Result<(), ModelsError> {
+        if self.shared() {
+            self.registry.lock().refresh_site(site)?;
+        }
+        Ok(())
+    }
+
+    fn changed(&self, site: &str, kind: SiteChangeKind, version: u64) {
+        if let Some(hook) = self.on_change.get() {
+            hook(&SiteChange {
+                site: site.to_string(),
+                kind,
+                version,
+            });
+        }
+    }
+
+    /// With a shared registry, re-reads `site` from the store (another
+    /// server changed it); a no-op otherwise. Loads nothing.
+    pub fn reread(&self, site: &str) -> Result<(), ModelsError> {
+        self.refresh(site)
+    }
+
+    /// Every site of the registry (re-listing the store when it is shared).
+    pub fn registry_sites(&self) -> Vec<String> {
+        let mut reg = self.registry.lock();
+        if self.shared() {
+            if let Err(e) = reg.refresh_sites() {
+                tracing::warn!(error = %e, "cannot re-list the shared registry");
+            }
+        }
+        reg.sites()
+    }
+
+    /// Makes this server serve `site`'s active version now (a new owner
+    /// under sharding): [`Self::invalidate`] (a hot swap when another
+    /// stored version is being served), then [`Self::ensure_loaded`] (a load
+    /// when the slot is empty). A site without an active version is added
+    /// to the service and served without a model (`Ok(None)`). Blocking.
+    pub fn serve_active(&self, site: &str) -> Result<Option<ModelVersion>, ModelsError> {
+        self.invalidate(site)?;
+        match self.ensure_loaded(site) {
+            Ok(o) => Ok(Some(o.version)),
+            Err(ModelsError::NoActiveVersion(_)) => {
+                self.add_site(site)?;
+                Ok(None)
+            }
+            Err(e) => Err(e),
         }
     }
 
@@ -740,6 +855,7 @@ impl ModelManager {
 
 impl Models for ModelManager {
     fn sites(&self) -> Vec<SiteModels> {
+        self.registry_sites();
         let mut out: Vec<SiteModels> = {
             let reg = self.registry.lock();
             reg.sites()
@@ -748,12 +864,14 @@ impl Models for ModelManager {
                     versions: reg.versions(&site).map(|v| v.len()).unwrap_or(0),
                     active_version: reg.active(&site).map(|m| m.version),
                     loaded_version: None,
+                    served_by: None,
                     site,
                 })
                 .collect()
         };
         for s in &mut out {
             s.loaded_version = self.loaded_version(&s.site);
+            s.served_by = self.placement.get().map(|(_, p)| p(&s.site));
         }
         out
     }
@@ -782,6 +900,7 @@ impl Models for ModelManager {
             return Err(ModelsError::EmptyUpload);
         }
         let sha = sha256_hex(bytes);
+        self.refresh(site)?;
         let stored = self.registry.lock().find_by_sha256(site, &sha);
         if let Some(meta) = stored {
             tracing::info!(
@@ -811,6 +930,7 @@ impl Models for ModelManager {
             }
         }
         let _g = self.lifecycle.lock();
+        self.refresh(site)?;
         let meta = self.registry.lock().put(
             site,
             bytes,
@@ -819,7 +939,14 @@ impl Models for ModelManager {
             loaded.summary.training.clone(),
         )?;
         if options.activate {
-            self.activate_loaded(site, meta.version, loaded)?;
+            let stored = self.activate_loaded(site, meta.version, loaded);
+            if stored.is_err() {
+                self.changed(site, SiteChangeKind::Stored, meta.version);
+            }
+            stored?;
+            self.changed(site, SiteChangeKind::Activated, meta.version);
+        } else {
+            self.changed(site, SiteChangeKind::Stored, meta.version);
         }
         Ok(Uploaded {
             active_version: self.active_version(site),
@@ -830,13 +957,19 @@ impl Models for ModelManager {
 
     fn activate(&self, site: &str, version: u64) -> Result<Activation, ModelsError> {
         let _g = self.lifecycle.lock();
+        self.refresh(site)?;
         let loaded = self.load_stored(site, version)?;
-        self.activate_loaded(site, version, loaded)
+        let a = self.activate_loaded(site, version, loaded)?;
+        self.changed(site, SiteChangeKind::Activated, version);
+        Ok(a)
     }
 
     fn delete(&self, site: &str, version: u64) -> Result<(), ModelsError> {
         let _g = self.lifecycle.lock();
-        Ok(self.registry.lock().delete(site, version)?)
+        self.refresh(site)?;
+        self.registry.lock().delete(site, version)?;
+        self.changed(site, SiteChangeKind::Deleted, version);
+        Ok(())
     }
 
     fn policy(&self, site: &str) -> Result<SitePolicy, ModelsError> {
@@ -882,12 +1015,15 @@ impl Models for ModelManager {
                 // missing active version is "not ready", not "no model".
                 // With lazy loading an intact active version not in memory
                 // is ready: its first request loads it.
-                reg.recorded_active(s)
-                    .is_some_and(|v| match self.loaded_version(s) {
-                        Some(ModelVersion::Stored(x)) => x != v,
-                        None => !(lazy && reg.active(s).is_some()),
-                        Some(_) => false,
-                    })
+                // Sharded: only the sites this server owns.
+                self.placed_here(s)
+                    && reg
+                        .recorded_active(s)
+                        .is_some_and(|v| match self.loaded_version(s) {
+                            Some(ModelVersion::Stored(x)) => x != v,
+                            None => !(lazy && reg.active(s).is_some()),
+                            Some(_) => false,
+                        })
             })
             .collect();
         let problems = reg
@@ -1305,5 +1441,75 @@ mod tests {
             .unwrap_err();
         assert!(matches!(e, ModelsError::BudgetFull { .. }), "{e}");
         assert_eq!(m.loaded_sites(), vec!["b", "c"]);
+    }
+
+    #[test]
+    fn two_managers_sharing_a_registry_see_each_others_changes() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, _) = manager(dir.path());
+        let (b, b_loads) = manager(dir.path());
+        let told = Arc::new(Mutex::new(Vec::new()));
+        let t = told.clone();
+        a.share_registry(move |c| t.lock().push(c.clone()));
+        b.share_registry(|_| {});
+        b.set_placement("owner-of-cafe", |site| vec![format!("owner-of-{site}")]);
+        a.upload("cafe", b"M-one", "ops", ACTIVATE).unwrap();
+        assert_eq!(
+            *told.lock(),
+            vec![SiteChange {
+                site: "cafe".into(),
+                kind: SiteChangeKind::Activated,
+                version: 1
+            }]
+        );
+        // b learns of the site from the folder and loads it on demand.
+        let sites = b.sites();
+        assert_eq!(sites.len(), 1);
+        assert_eq!(sites[0].served_by, Some(vec!["owner-of-cafe".to_string()]));
+        assert_eq!(
+            b.serve_active("cafe").unwrap(),
+            Some(ModelVersion::Stored(1))
+        );
+        assert_eq!(serving(&b, "cafe"), Some(ModelVersion::Stored(1)));
+        let loads = b_loads.loads.load(Ordering::SeqCst);
+        assert_eq!(
+            b.serve_active("cafe").unwrap(),
+            Some(ModelVersion::Stored(1))
+        );
+        assert_eq!(b_loads.loads.load(Ordering::SeqCst), loads, "no reload");
+        // An activation through a, then b hot-swaps on serve_active.
+        a.upload("cafe", b"M-two!", "ops", UploadOptions::default())
+            .unwrap();
+        a.activate("cafe", 2).unwrap();
+        assert_eq!(
+            b.serve_active("cafe").unwrap(),
+            Some(ModelVersion::Stored(2))
+        );
+        assert_eq!(serving(&b, "cafe"), Some(ModelVersion::Stored(2)));
+        // b's version numbers follow a's (it re-reads before storing).
+        let up = b
+            .upload("cafe", b"M-three", "ops", UploadOptions::default())
+            .unwrap();
+        assert_eq!(up.meta.version, 3);
+        assert!(b.unload("cafe"));
+        assert!(!b.unload("cafe"));
+        assert_eq!(serving(&b, "cafe"), None);
+        assert_eq!(b.readiness().not_ready, vec!["cafe"], "b owns cafe");
+        a.upload("deli", b"M-deli", "ops", ACTIVATE).unwrap();
+        b.reread("deli").unwrap();
+        assert!(
+            !b.readiness().not_ready.contains(&"deli".to_string()),
+            "not b's site"
+        );
+        let kinds: Vec<_> = told.lock().iter().map(|c| (c.kind, c.version)).collect();
+        assert_eq!(
+            kinds,
+            vec![
+                (SiteChangeKind::Activated, 1),
+                (SiteChangeKind::Stored, 2),
+                (SiteChangeKind::Activated, 2),
+                (SiteChangeKind::Activated, 1)
+            ]
+        );
     }
 }

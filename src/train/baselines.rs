@@ -17,8 +17,8 @@
 
 use super::metrics::SampleError;
 use super::TrainError;
-use crate::data::{DataError, Dataset, Sample};
-use crate::sensor::{decode_image, wrap_angle, ImageLimits, LaserScan, Pose2};
+use crate::data::{read_raw_sample, DataError, Dataset, Sample};
+use crate::sensor::{wrap_angle, LaserScan, Pose2};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::f64::consts::TAU;
@@ -136,14 +136,11 @@ fn best_rotation(query: &[f32], reference: &[f32]) -> f64 {
 /// Downscaled grey image, zero mean and unit norm (all zeros for a flat
 /// image).
 fn image_descriptor(sample: &Sample) -> Result<Vec<f32>, DataError> {
-    let bytes = std::fs::read(&sample.image).map_err(|e| DataError::Io {
-        path: sample.image.clone(),
-        source: e,
-    })?;
-    let rgb =
-        decode_image(&bytes, None, &ImageLimits::default()).map_err(|e| DataError::Sample {
+    let rgb = read_raw_sample(sample, true, false)?
+        .image
+        .ok_or_else(|| DataError::Sample {
             path: sample.image.clone(),
-            message: e.to_string(),
+            message: "no image".into(),
         })?;
     let grey = image::imageops::grayscale(&rgb);
     let thumb = image::imageops::resize(
@@ -163,10 +160,12 @@ fn image_descriptor(sample: &Sample) -> Result<Vec<f32>, DataError> {
 }
 
 fn read_scan(sample: &Sample) -> Result<LaserScan, DataError> {
-    LaserScan::read_file(&sample.scan).map_err(|e| DataError::Sample {
-        path: sample.scan.clone(),
-        message: e.to_string(),
-    })
+    read_raw_sample(sample, false, true)?
+        .scan
+        .ok_or_else(|| DataError::Sample {
+            path: sample.scan.clone(),
+            message: "no scan".into(),
+        })
 }
 
 /// The mean pose of `poses`: arithmetic mean of x and y, circular mean of θ
