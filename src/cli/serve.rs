@@ -60,7 +60,7 @@ pub struct ServeArgs {
     /// Name of the liveliness token fusionloc/@server/<ID>.
     #[arg(long)]
     pub server_id: Option<String>,
-    /// Shard the sites of a registry folder shared by several servers over
+    /// Shard the sites of a registry (folder or bucket) shared by several servers over
     /// the live servers, each site on --replicas of them (docs/OPERATIONS.md).
     #[arg(long)]
     pub shard: bool,
