@@ -97,12 +97,8 @@ fn deviation(errors: &[SampleError], base: &[SampleError]) -> serde_json::Value 
     let mut dq: Vec<f64> = Vec::with_capacity(errors.len());
     for (a, b) in errors.iter().zip(base) {
         let (p, q) = (&a.predicted, &b.predicted);
-        dp.push(((p.x - q.x).powi(2) + (p.y - q.y).powi(2)).sqrt() * 100.0);
-        dq.push(
-            fusionloc::sensor::angle_diff(p.theta, q.theta)
-                .abs()
-                .to_degrees(),
-        );
+        dp.push(p.position_error(q) * 100.0);
+        dq.push(p.orientation_error_deg(q));
     }
     let (pmax, p99) = max_p99(&mut dp);
     let (qmax, q99) = max_p99(&mut dq);
@@ -128,14 +124,9 @@ fn file_stem(s: &str) -> String {
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     let dataset =
         Dataset::open(&a.data).with_context(|| format!("opening dataset {}", a.data.display()))?;
-    let baselines = if a.baselines {
-        Some(run_baselines(&dataset, &a.split)?)
-    } else {
-        None
-    };
     let Some(model) = a.model.clone() else {
         // Baselines only (`--model` is required without `--baselines`).
-        let (json, text) = baselines.unwrap_or_default();
+        let (json, text) = run_baselines(&dataset, &a.split)?;
         let json = serde_json::json!({
             "data": a.data.display().to_string(),
             "split": a.split,
@@ -150,19 +141,20 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         }
         return Ok(());
     };
-    run_model(&a, &model, &dataset, baselines)
+    run_model(&a, &model, &dataset)
 }
 
-fn run_model(
-    a: &EvalArgs,
-    model: &std::path::Path,
-    dataset: &Dataset,
-    baselines: Option<(serde_json::Value, String)>,
-) -> anyhow::Result<()> {
+fn run_model(a: &EvalArgs, model: &std::path::Path, dataset: &Dataset) -> anyhow::Result<()> {
     let device = super::parse_device(&a.device)?;
     let predictor = Predictor::load(model, &device)
         .and_then(|p| p.with_precision(a.precision))
         .with_context(|| format!("loading model {}", model.display()))?;
+    // After the model loaded: a bad model file fails before any baseline runs.
+    let baselines = if a.baselines {
+        Some(run_baselines(dataset, &a.split)?)
+    } else {
+        None
+    };
     let cfg = predictor.config();
     if let Some(site) = &cfg.site_id {
         if site != &dataset.meta.name {

@@ -178,7 +178,7 @@ pub fn summarize_pose_errors(pairs: &[(Pose2, Pose2)]) -> PoseErrorSummary {
     }
 }
 
-fn error_name(e: &ClientError) -> String {
+pub(super) fn error_name(e: &ClientError) -> String {
     match e {
         ClientError::Server { status, .. } => status.code_name().to_string(),
         ClientError::Timeout(_) => "timeout".into(),

@@ -555,11 +555,7 @@ pub async fn run_ros2_fleet(
                         }
                         Ok((a.response.success, a.response.message))
                     }
-                    Err(e) => Err(match e {
-                        ClientError::Timeout(_) => "timeout".to_string(),
-                        ClientError::BadReply(_) => "bad_reply".to_string(),
-                        _ => "transport".to_string(),
-                    }),
+                    Err(e) => Err(super::fleet::error_name(&e)),
                 };
                 out.push(Call {
                     latency,

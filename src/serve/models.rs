@@ -593,14 +593,7 @@ impl ModelManager {
     /// sorted. Serves nothing by itself: [`ModelManager::ensure_loaded`]
     /// adds a site to the service and loads it. Blocking (store I/O).
     pub fn refresh_sites(&self) -> Result<Vec<String>, ModelsError> {
-        let mut reg = self.registry.lock();
-        let before = reg.sites();
-        reg.refresh()?;
-        Ok(reg
-            .sites()
-            .into_iter()
-            .filter(|s| before.binary_search(s).is_err())
-            .collect())
+        Ok(self.registry.lock().refresh_sites()?)
     }
 
     /// The lazy-loading counters (also in `/metrics`).

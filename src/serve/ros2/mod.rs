@@ -451,7 +451,7 @@ enum Topic {
 /// Checks a received key's type and hash against what the topic expects.
 fn check_key(ctx: &Ctx, key: &str, e: &Expect) -> bool {
     let (ty, hash) = match rmw::parse_data_key(key) {
-        Ok((_, _, ty, hash)) => (ty.to_string(), hash.to_string()),
+        Ok((_, _, ty, hash)) => (ty, hash),
         Err(_) => {
             ctx.counters.add("wrong_type");
             return false;
@@ -460,7 +460,7 @@ fn check_key(ctx: &Ctx, key: &str, e: &Expect) -> bool {
     if ty != e.dds_type {
         ctx.counters.add("wrong_type");
         if let Some(suppressed) = ctx.warn.allow("ros2-wrong-type") {
-            tracing::warn!(topic = %e.name, got = %truncate_for_log(&ty, 96), want = %e.dds_type, suppressed, "ROS 2 message of the wrong type ignored");
+            tracing::warn!(topic = %e.name, got = %truncate_for_log(ty, 96), want = %e.dds_type, suppressed, "ROS 2 message of the wrong type ignored");
         }
         return false;
     }
@@ -475,7 +475,7 @@ fn check_key(ctx: &Ctx, key: &str, e: &Expect) -> bool {
     if hash != e.hash && hash != typehash::HASH_NOT_SUPPORTED {
         ctx.counters.add("wrong_type_hash");
         if let Some(suppressed) = ctx.warn.allow("ros2-wrong-hash") {
-            tracing::warn!(topic = %e.name, got = %truncate_for_log(&hash, 96), want = %e.hash, suppressed, "ROS 2 message with another definition of its type (type hash differs) ignored");
+            tracing::warn!(topic = %e.name, got = %truncate_for_log(hash, 96), want = %e.hash, suppressed, "ROS 2 message with another definition of its type (type hash differs) ignored");
         }
         return false;
     }
