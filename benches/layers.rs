@@ -9,14 +9,23 @@
 //!   `elem/s` reads as FLOP/s.
 //! * `backbone/{packed,amx_bf16,candle}/{1,8}`: the whole fused ResNet-34.
 //! * `pool/max_3x3s2`, `fusion/block`, `heads/pose`: the rest of the network.
+//! * `train_conv/<shape>/{kernels,im2col}`: one training convolution,
+//!   forward and backward (both gradients; the stem's input has none), at
+//!   batch 8 through the packed training kernels (`fast::train`) and through
+//!   im2col + candle's matmul under candle's autograd (the path before issue
+//!   16). FLOP = 3x the forward's.
+//! * `train_backbone/resnet34_b8`: the whole backbone's training forward and
+//!   backward at 256 x 256 (set `FUSIONLOC_NO_TRAIN_KERNELS=1` for the old
+//!   path).
 //!
 //! Run: `cargo bench --bench layers` (`FUSIONLOC_BENCH_SECS` sets the
 //! measurement time per point, default 3 s; results in docs/PERFORMANCE.md).
 
+use candle_core::Var;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Module, VarBuilder, VarMap};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use fusionloc::model::fast::{amx, gemm, ConvEngine, FusedConv, Nhwc};
+use fusionloc::model::fast::{self, amx, gemm, ConvEngine, FusedConv, Nhwc};
 use fusionloc::model::BatchNorm;
 use fusionloc::model::FusionBlock;
 use fusionloc::model::PoseHeads;
@@ -190,5 +199,86 @@ fn others(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, convs, backbone, others);
+fn train_convs(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let mut shapes: Vec<ConvLayerShape> = Vec::new();
+    for l in conv_layers(Backbone::Resnet34, 256) {
+        if !shapes.contains(&l) {
+            shapes.push(l);
+        }
+    }
+    let mut g = c.benchmark_group("train_conv");
+    g.sample_size(10)
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(secs());
+    let b = 8;
+    type ConvFn = fn(&Tensor, &Tensor, usize, usize) -> candle_core::Result<Tensor>;
+    let mut paths: Vec<(&str, ConvFn)> = vec![("im2col", fast::conv2d_nhwc_im2col)];
+    if fast::train::available() {
+        paths.insert(0, ("kernels", fast::train::conv2d));
+    }
+    for l in shapes {
+        let x = Tensor::randn(0f32, 1.0, (b, l.size_in, l.size_in, l.cin), &dev).expect("x");
+        // as in training: the image needs no gradient, every activation does
+        let x = if l.cin == 3 {
+            x
+        } else {
+            Var::from_tensor(&x).expect("var").as_tensor().clone()
+        };
+        let w = Var::from_tensor(
+            &Tensor::randn(0f32, 0.05, (l.cout, l.cin, l.k, l.k), &dev).expect("w"),
+        )
+        .expect("var");
+        g.throughput(Throughput::Elements(3 * 2 * l.macs() * b as u64));
+        let id = format!("{}_b{b}", name(&l));
+        for (path, f) in &paths {
+            g.bench_function(BenchmarkId::new(&id, path), |bn| {
+                bn.iter(|| {
+                    let y = f(&x, w.as_tensor(), l.stride, l.pad).expect("conv");
+                    y.sum_all().expect("sum").backward().expect("backward")
+                })
+            });
+        }
+    }
+    g.finish();
+}
+
+fn train_backbone(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+    let net = ResNet::new(Backbone::Resnet34, vb).expect("resnet");
+    let b = 8;
+    let x = Tensor::randn(0f32, 1.0, (b, 3, 256, 256), &dev).expect("x");
+    let macs: u64 = conv_layers(Backbone::Resnet34, 256)
+        .iter()
+        .map(|l| l.macs())
+        .sum();
+    let mut g = c.benchmark_group("train_backbone");
+    g.sample_size(10)
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(secs());
+    g.throughput(Throughput::Elements(3 * 2 * macs * b as u64));
+    let path = if fast::train::enabled() {
+        "kernels"
+    } else {
+        "candle_ops"
+    };
+    g.bench_function(BenchmarkId::new(format!("resnet34_b{b}"), path), |bn| {
+        bn.iter(|| {
+            let y = net.forward(&x, true).expect("forward");
+            y.sum_all().expect("sum").backward().expect("backward")
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(
+    benches,
+    convs,
+    backbone,
+    others,
+    train_convs,
+    train_backbone
+);
 criterion_main!(benches);

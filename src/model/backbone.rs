@@ -6,6 +6,7 @@
 //! `C = widths[3]` (512 for ResNet-18/34, 64 for `small`).
 
 use super::config::Backbone;
+use super::fast::train as fast_train;
 use super::fast::{conv2d_nhwc, ConvEngine, FusedBlock, FusedConv, FusedResNet};
 use super::layers::BatchNorm;
 use candle_core::{Result, Tensor};
@@ -81,12 +82,12 @@ impl BasicBlock {
         })
     }
 
-    /// NHWC version (CPU): same maths, channel-last.
+    /// NHWC version (CPU): same maths, channel-last, on the fused kernels
+    /// of `fast::train` (BN + ReLU, add + ReLU).
     fn forward_nhwc(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let y = self
             .bn1
-            .forward_axis(&conv_nhwc(&self.conv1, x)?, 3, train)?
-            .relu()?;
+            .forward_axis_relu(&conv_nhwc(&self.conv1, x)?, 3, train)?;
         let y = self
             .bn2
             .forward_axis(&conv_nhwc(&self.conv2, &y)?, 3, train)?;
@@ -94,7 +95,11 @@ impl BasicBlock {
             Some((c, bn)) => bn.forward_axis(&conv_nhwc(c, x)?, 3, train)?,
             None => x.clone(),
         };
-        (y + id)?.relu()
+        if fast_train::enabled() {
+            fast_train::add_relu(&y, &id)
+        } else {
+            (y + id)?.relu()
+        }
     }
 
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
@@ -189,11 +194,14 @@ impl ResNet {
         let x = x.permute((0, 2, 3, 1))?.contiguous()?;
         let x = self
             .bn1
-            .forward_axis(&conv_nhwc(&self.conv1, &x)?, 3, train)?
-            .relu()?;
-        // MaxPool2d(3, 2, padding=1) on post-ReLU values: zero padding == -inf padding.
-        let x = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
-        let mut x = max_pool_3x3_s2_dims(&x, 1, 2)?;
+            .forward_axis_relu(&conv_nhwc(&self.conv1, &x)?, 3, train)?;
+        let mut x = if fast_train::enabled() {
+            fast_train::max_pool_3x3_s2_train(&x)?
+        } else {
+            // MaxPool2d(3, 2, padding=1) on post-ReLU values: zero padding == -inf padding.
+            let x = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
+            max_pool_3x3_s2_dims(&x, 1, 2)?
+        };
         for stage in &self.layers {
             for b in stage {
                 x = b.forward_nhwc(&x, train)?;
@@ -234,7 +242,7 @@ fn max_pool_3x3_s2_diff(x: &Tensor) -> Result<Tensor> {
 }
 
 /// The same pool over spatial axes `dh`, `dw` of any layout.
-fn max_pool_3x3_s2_dims(x: &Tensor, dh: usize, dw: usize) -> Result<Tensor> {
+pub(crate) fn max_pool_3x3_s2_dims(x: &Tensor, dh: usize, dw: usize) -> Result<Tensor> {
     let pool = |x: &Tensor, dim: usize| -> Result<Tensor> {
         let n = x.dim(dim)?;
         let out = (n - 3) / 2 + 1;

@@ -6,6 +6,7 @@
 //! layout; candle-nn's fused `layer_norm` op has no backward pass. Both are
 //! therefore written here from differentiable primitives.
 
+use super::fast::train::{self as train_kernels, BnStatsCell};
 use candle_core::{DType, Result, Tensor, Var, D};
 use candle_nn::{Init, VarBuilder};
 
@@ -52,6 +53,16 @@ impl BatchNorm {
     /// stats become `(1-m)*old + m*batch` with the unbiased variance (torch).
     /// Eval: running statistics, as one scale and shift.
     pub fn forward_axis(&self, x: &Tensor, axis: usize, train: bool) -> Result<Tensor> {
+        self.forward_axis_act(x, axis, train, false)
+    }
+
+    /// [`BatchNorm::forward_axis`] followed by ReLU; one fused op in train
+    /// mode on a channel-last CPU tensor.
+    pub fn forward_axis_relu(&self, x: &Tensor, axis: usize, train: bool) -> Result<Tensor> {
+        self.forward_axis_act(x, axis, train, true)
+    }
+
+    fn forward_axis_act(&self, x: &Tensor, axis: usize, train: bool, relu: bool) -> Result<Tensor> {
         let rank = x.rank();
         if axis >= rank || x.dim(axis)? != self.channels {
             candle_core::bail!(
@@ -70,6 +81,28 @@ impl BatchNorm {
                     "batch norm in train mode needs more than one value per channel, got {n} \
                      (use a batch of at least 2)"
                 );
+            }
+            if axis + 1 == rank
+                && x.device().is_cpu()
+                && x.dtype() == DType::F32
+                && train_kernels::enabled()
+            {
+                // Channel-last on the CPU: the fused kernels of fast::train.
+                let cell = BnStatsCell::default();
+                let y =
+                    train_kernels::batch_norm(x, &self.weight, &self.bias, self.eps, relu, &cell)?;
+                let stats = cell
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .take()
+                    .ok_or_else(|| {
+                        candle_core::Error::Msg("batch norm left no statistics".into())
+                    })?;
+                let dev = x.device();
+                let mean = Tensor::from_vec(stats.mean, self.channels, dev)?;
+                let var = Tensor::from_vec(stats.var, self.channels, dev)?;
+                self.update_running(&mean, &var, n)?;
+                return Ok(y);
             }
             let (mean, xc, var) = if axis + 1 == rank {
                 // Channel-last: statistics as `ones(1, R) @ X`, a GEMV that is
@@ -91,21 +124,39 @@ impl BatchNorm {
                 let var = (xc.sqr()?.sum_keepdim(dims)? / n as f64)?;
                 (mean, xc, var)
             };
-            let m = self.momentum;
-            let new_mean = ((self.running_mean.as_detached_tensor() * (1.0 - m))?
-                + (mean.detach().flatten_all()? * m)?)?;
-            let new_var = ((self.running_var.as_detached_tensor() * (1.0 - m))?
-                + (var.detach().flatten_all()? * (m * n as f64 / (n as f64 - 1.0)))?)?;
-            self.running_mean.set(&new_mean)?;
-            self.running_var.set(&new_var)?;
+            self.update_running(&mean, &var, n)?;
             let y = xc.broadcast_div(&(var + self.eps)?.sqrt()?)?;
-            y.broadcast_mul(&self.weight.reshape(target.as_slice())?)?
-                .broadcast_add(&self.bias.reshape(target.as_slice())?)
+            let y = y
+                .broadcast_mul(&self.weight.reshape(target.as_slice())?)?
+                .broadcast_add(&self.bias.reshape(target.as_slice())?)?;
+            if relu {
+                y.relu()
+            } else {
+                Ok(y)
+            }
         } else {
             let (scale, shift) = self.eval_scale_shift()?;
-            x.broadcast_mul(&scale.reshape(target.as_slice())?)?
-                .broadcast_add(&shift.reshape(target.as_slice())?)
+            let y = x
+                .broadcast_mul(&scale.reshape(target.as_slice())?)?
+                .broadcast_add(&shift.reshape(target.as_slice())?)?;
+            if relu {
+                y.relu()
+            } else {
+                Ok(y)
+            }
         }
+    }
+
+    /// Running stats `(1-m)*old + m*batch`, with the batch's biased variance
+    /// `var` over `n` values made unbiased (torch).
+    fn update_running(&self, mean: &Tensor, var: &Tensor, n: usize) -> Result<()> {
+        let m = self.momentum;
+        let new_mean = ((self.running_mean.as_detached_tensor() * (1.0 - m))?
+            + (mean.detach().flatten_all()? * m)?)?;
+        let new_var = ((self.running_var.as_detached_tensor() * (1.0 - m))?
+            + (var.detach().flatten_all()? * (m * n as f64 / (n as f64 - 1.0)))?)?;
+        self.running_mean.set(&new_mean)?;
+        self.running_var.set(&new_var)
     }
 
     /// Eval-mode affine form: `y = x * scale + shift`, both `(C,)`.

@@ -14,7 +14,8 @@
 
 use super::tensorfile::{read_safetensors, write_safetensors};
 use super::TrainError;
-use candle_core::{backprop::GradStore, Tensor, Var};
+use candle_core::{backprop::GradStore, CpuStorage, InplaceOp3, Layout, Tensor, Var};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -81,6 +82,122 @@ struct Param {
     m: Tensor,
     v: Tensor,
     step: u64,
+}
+
+/// Whether the fused in-place CPU step applies: every tensor on the CPU,
+/// f32, contiguous from offset 0, and of one size.
+fn fused_cpu(ts: &[&Tensor]) -> bool {
+    let n = ts[0].elem_count();
+    ts.iter().all(|t| {
+        t.device().is_cpu()
+            && t.dtype() == candle_core::DType::F32
+            && t.elem_count() == n
+            && t.layout().contiguous_offsets() == Some((0, n))
+    })
+}
+
+fn cpu_f32<'a>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [f32]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s.as_slice::<f32>()?[a..b]),
+        None => candle_core::bail!("fused Adam needs contiguous tensors"),
+    }
+}
+
+fn cpu_f32_mut<'a>(s: &'a mut CpuStorage, l: &Layout) -> candle_core::Result<&'a mut [f32]> {
+    match (l.contiguous_offsets(), s) {
+        (Some((a, b)), CpuStorage::F32(v)) => Ok(&mut v[a..b]),
+        _ => candle_core::bail!("fused Adam needs contiguous f32 tensors"),
+    }
+}
+
+/// Elements per parallel chunk of the fused passes.
+const ADAM_CHUNK: usize = 1 << 15;
+
+/// `m <- beta * m + (1 - beta) * g'` (`square`: `g'^2`), `g' = g + wd * p`,
+/// in place on `m`; sources `(g, p)`. The float operations are those of the
+/// tensor-op path.
+struct FusedMoment {
+    beta: f64,
+    weight_decay: f64,
+    square: bool,
+}
+
+impl InplaceOp3 for FusedMoment {
+    fn name(&self) -> &'static str {
+        "adam-moment"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sm: &mut CpuStorage,
+        lm: &Layout,
+        sg: &CpuStorage,
+        lg: &Layout,
+        sp: &CpuStorage,
+        lp: &Layout,
+    ) -> candle_core::Result<()> {
+        let g = cpu_f32(sg, lg)?;
+        let p = cpu_f32(sp, lp)?;
+        let m = cpu_f32_mut(sm, lm)?;
+        let (beta, one_minus, wd) = (
+            self.beta as f32,
+            (1.0 - self.beta) as f32,
+            self.weight_decay as f32,
+        );
+        let (decay, square) = (self.weight_decay != 0.0, self.square);
+        m.par_chunks_mut(ADAM_CHUNK)
+            .zip(g.par_chunks(ADAM_CHUNK).zip(p.par_chunks(ADAM_CHUNK)))
+            .for_each(|(m, (g, p))| {
+                for ((m, g), p) in m.iter_mut().zip(g).zip(p) {
+                    let g = if decay { g + p * wd } else { *g };
+                    let g = if square { g * g } else { g };
+                    *m = *m * beta + g * one_minus;
+                }
+            });
+        Ok(())
+    }
+}
+
+/// `p <- p - step_size * m / (sqrt(v) / bias2_sqrt + eps)` in place on `p`;
+/// sources `(m, v)`.
+struct FusedParam {
+    step_size: f64,
+    bias2_sqrt: f64,
+    eps: f64,
+}
+
+impl InplaceOp3 for FusedParam {
+    fn name(&self) -> &'static str {
+        "adam-param"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sp: &mut CpuStorage,
+        lp: &Layout,
+        sm: &CpuStorage,
+        lm: &Layout,
+        sv: &CpuStorage,
+        lv: &Layout,
+    ) -> candle_core::Result<()> {
+        let m = cpu_f32(sm, lm)?;
+        let v = cpu_f32(sv, lv)?;
+        let p = cpu_f32_mut(sp, lp)?;
+        let (step, inv_b2, eps) = (
+            self.step_size as f32,
+            (1.0 / self.bias2_sqrt) as f32,
+            self.eps as f32,
+        );
+        p.par_chunks_mut(ADAM_CHUNK)
+            .zip(m.par_chunks(ADAM_CHUNK).zip(v.par_chunks(ADAM_CHUNK)))
+            .for_each(|(p, (m, v))| {
+                for ((p, m), v) in p.iter_mut().zip(m).zip(v) {
+                    let denom = v.sqrt() * inv_b2 + eps;
+                    *p -= (m / denom) * step;
+                }
+            });
+        Ok(())
+    }
 }
 
 /// Adam over named candle variables.
@@ -159,19 +276,51 @@ impl Adam {
             let Some(g) = grads.get(p.var.as_tensor()) else {
                 continue;
             };
+            p.step += 1;
+            let t = p.step as i32;
+            let bias1 = 1.0 - beta1.powi(t);
+            let bias2_sqrt = (1.0 - beta2.powi(t)).sqrt();
+            let step_size = lr / bias1;
+            if fused_cpu(&[p.var.as_tensor(), g, &p.m, &p.v]) {
+                // three in-place passes, no temporaries (same arithmetic as below)
+                let theta = p.var.as_tensor();
+                p.m.inplace_op3(
+                    g,
+                    theta,
+                    &FusedMoment {
+                        beta: beta1,
+                        weight_decay,
+                        square: false,
+                    },
+                )?;
+                p.v.inplace_op3(
+                    g,
+                    theta,
+                    &FusedMoment {
+                        beta: beta2,
+                        weight_decay,
+                        square: true,
+                    },
+                )?;
+                theta.inplace_op3(
+                    &p.m,
+                    &p.v,
+                    &FusedParam {
+                        step_size,
+                        bias2_sqrt,
+                        eps,
+                    },
+                )?;
+                continue;
+            }
             let theta = p.var.as_tensor().detach();
             let g = if weight_decay != 0.0 {
                 (g + theta.affine(weight_decay, 0.0)?)?
             } else {
                 g.clone()
             };
-            p.step += 1;
-            let t = p.step as i32;
             let m = ((&p.m * beta1)? + (&g * (1.0 - beta1))?)?;
             let v = ((&p.v * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
-            let bias1 = 1.0 - beta1.powi(t);
-            let bias2_sqrt = (1.0 - beta2.powi(t)).sqrt();
-            let step_size = lr / bias1;
             let denom = ((v.sqrt()? / bias2_sqrt)? + eps)?;
             let update = ((&m / &denom)? * step_size)?;
             p.var.set(&(theta - update)?)?;
@@ -194,6 +343,8 @@ impl Adam {
     }
 
     /// The moment tensors, named `optim.m.<param>` and `optim.v.<param>`.
+    /// They share storage with the optimizer's, which the next CPU step
+    /// updates in place: write them out before stepping again.
     pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
         let mut out = Vec::with_capacity(self.params.len() * 2);
         for p in &self.params {

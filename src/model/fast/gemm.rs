@@ -175,6 +175,49 @@ impl PackedB {
         Self { data, k, n }
     }
 
+    /// Packs the `(rows, depth)` matrix a [`RowSource`] describes as `B`
+    /// (`k` = its rows, `n` = its depth), into `buf` when it is big enough
+    /// (its old contents are overwritten). Used by training for the weight
+    /// gradient, whose `B` is an im2col matrix that is never stored whole.
+    pub fn from_rows<A: RowSource>(src: &A, buf: AlignedBuf) -> Self {
+        let (k, n) = (src.rows(), src.depth());
+        let panels = n.div_ceil(NR);
+        let len = panels * k * NR;
+        let mut data = buf;
+        if data.len() >= len {
+            data.len = len;
+        } else {
+            data = AlignedBuf::zeros(len);
+        }
+        let dptr = OutPtr(data.as_mut_slice().as_mut_ptr());
+        // one task per block of rows: gather each row whole, then cut it into
+        // its panels (the padded columns of the last panel are zeroed)
+        const ROWS: usize = 64;
+        (0..k.div_ceil(ROWS)).into_par_iter().for_each(|t| {
+            let mut row = vec![0f32; panels * NR];
+            for kk in t * ROWS..k.min((t + 1) * ROWS) {
+                src.gather(kk, 0, &mut row[..n]);
+                for j in 0..panels {
+                    // SAFETY: row `kk` of panel `j` is written by this task
+                    // only, and lies inside `data` (`(j * k + kk + 1) * NR <= len`).
+                    unsafe {
+                        std::ptr::copy_nonoverlapping(
+                            row.as_ptr().add(j * NR),
+                            dptr.at((j * k + kk) * NR),
+                            NR,
+                        );
+                    }
+                }
+            }
+        });
+        Self { data, k, n }
+    }
+
+    /// The buffer back, for reuse by [`PackedB::from_rows`].
+    pub fn into_buf(self) -> AlignedBuf {
+        self.data
+    }
+
     /// The `(k, n)` row-major weights back.
     pub fn unpack(&self) -> Vec<f32> {
         let d = self.data.as_slice();
@@ -239,6 +282,31 @@ impl RowSource for StridedRows<'_> {
     fn gather(&self, m: usize, k0: usize, dst: &mut [f32]) {
         let src = m * self.ld + self.off + k0;
         dst.copy_from_slice(&self.x[src..src + dst.len()]);
+    }
+}
+
+/// The transpose of a row-major `(k, n)` matrix: row `m` is column `m`
+/// (a strided gather; each cache line serves 16 consecutive rows).
+#[derive(Debug, Clone, Copy)]
+pub struct TransposedRows<'a> {
+    pub x: &'a [f32],
+    pub k: usize,
+    pub n: usize,
+}
+
+impl RowSource for TransposedRows<'_> {
+    fn rows(&self) -> usize {
+        self.n
+    }
+
+    fn depth(&self) -> usize {
+        self.k
+    }
+
+    fn gather(&self, m: usize, k0: usize, dst: &mut [f32]) {
+        for (i, d) in dst.iter_mut().enumerate() {
+            *d = self.x[(k0 + i) * self.n + m];
+        }
     }
 }
 

@@ -13,6 +13,7 @@ pub mod gemm;
 mod precision;
 #[cfg(test)]
 mod test_support;
+pub mod train;
 
 use super::layers::BatchNorm;
 use amx::PackedBf16;
@@ -117,45 +118,81 @@ impl CustomOp1 for Col2ImNhwc {
                 b * ho * wo * row
             );
         }
-        let mut out = vec![0f32; b * h * w * c];
-        // One output image row (b, iy) per task: its contributions come from
-        // the output rows oy with oy*st + kh - pad == iy.
-        out.par_chunks_mut(w * c).enumerate().for_each(|(r, dst)| {
-            let bi = r / h;
-            let iy = r % h;
-            for kh in 0..k {
-                let t = iy + pad;
-                if t < kh || (t - kh) % st != 0 {
-                    continue;
-                }
-                let oy = (t - kh) / st;
-                if oy >= ho {
-                    continue;
-                }
-                for ox in 0..wo {
-                    let src_row = &g[((bi * ho + oy) * wo + ox) * row..][..row];
-                    for kw in 0..k {
-                        let ix = (ox * st + kw) as isize - pad as isize;
-                        if ix < 0 || ix >= w as isize {
-                            continue;
-                        }
-                        let d = &mut dst[ix as usize * c..][..c];
-                        let sv = &src_row[(kh * k + kw) * c..][..c];
-                        for (a, v) in d.iter_mut().zip(sv) {
-                            *a += *v;
-                        }
-                    }
-                }
-            }
-        });
+        let out = col2im(g, self.dims, k, st, pad);
         Ok((CpuStorage::F32(out), Shape::from((b, h, w, c))))
     }
 }
 
+/// col2im: sums the rows of an im2col gradient `g` (`(b*ho*wo, k*k*c)`,
+/// columns `(kh, kw, c)`) back into a `(b, h, w, c)` image (the adjoint of
+/// [`ImageRows::gather`]). One image row per task, summed in a fixed order.
+fn col2im(
+    g: &[f32],
+    (b, h, w, c): (usize, usize, usize, usize),
+    k: usize,
+    st: usize,
+    pad: usize,
+) -> Vec<f32> {
+    let ho = (h + 2 * pad - k) / st + 1;
+    let wo = (w + 2 * pad - k) / st + 1;
+    let row = k * k * c;
+    debug_assert_eq!(g.len(), b * ho * wo * row);
+    let mut out = vec![0f32; b * h * w * c];
+    // One output image row (b, iy) per task: its contributions come from
+    // the output rows oy with oy*st + kh - pad == iy.
+    out.par_chunks_mut(w * c).enumerate().for_each(|(r, dst)| {
+        let bi = r / h;
+        let iy = r % h;
+        for kh in 0..k {
+            let t = iy + pad;
+            if t < kh || (t - kh) % st != 0 {
+                continue;
+            }
+            let oy = (t - kh) / st;
+            if oy >= ho {
+                continue;
+            }
+            for ox in 0..wo {
+                let src_row = &g[((bi * ho + oy) * wo + ox) * row..][..row];
+                for kw in 0..k {
+                    let ix = (ox * st + kw) as isize - pad as isize;
+                    if ix < 0 || ix >= w as isize {
+                        continue;
+                    }
+                    let d = &mut dst[ix as usize * c..][..c];
+                    let sv = &src_row[(kh * k + kw) * c..][..c];
+                    for (a, v) in d.iter_mut().zip(sv) {
+                        *a += *v;
+                    }
+                }
+            }
+        }
+    });
+    out
+}
+
 /// A differentiable conv (no bias) on NHWC activations with a torch-layout
 /// weight `(C_out, C_in, k, k)`: im2col + one GEMM. `(B, H, W, C_in)` ->
-/// `(B, H', W', C_out)`. Used for training and un-frozen eval on the CPU.
+/// `(B, H', W', C_out)`. Used for training and un-frozen eval on the CPU:
+/// the packed kernels of [`train`] where the CPU has AVX-512F, else im2col
+/// and candle's matmul.
 pub fn conv2d_nhwc(x: &Tensor, weight: &Tensor, stride: usize, pad: usize) -> Result<Tensor> {
+    if train::available() && train::enabled() {
+        train::conv2d(x, weight, stride, pad)
+    } else {
+        conv2d_nhwc_im2col(x, weight, stride, pad)
+    }
+}
+
+/// [`conv2d_nhwc`] as im2col + candle's matmul, differentiable through
+/// candle's autograd (any CPU; the reference of the training kernels' tests
+/// and benchmarks).
+pub fn conv2d_nhwc_im2col(
+    x: &Tensor,
+    weight: &Tensor,
+    stride: usize,
+    pad: usize,
+) -> Result<Tensor> {
     let (cout, cin, k, k2) = weight.dims4()?;
     if k != k2 {
         candle_core::bail!("conv2d_nhwc needs square kernels");

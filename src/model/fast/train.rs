@@ -1,0 +1,1100 @@
+//! Training kernels of the NHWC CPU backbone (x86-64 with AVX-512F): each
+//! layer is a candle custom op whose backward pass is also custom ops, so
+//! candle's autograd drives them and the rest of the model is unchanged.
+//!
+//! * Convolution (no bias) on the packed GEMM of [`super::gemm`], weights
+//!   repacked every call (they change every step; packing costs well under
+//!   1 % of the GEMM):
+//!   - forward: `Y = im2col(X) . W`, the im2col gathered on the fly;
+//!   - input gradient: for stride 1 a convolution of `dY` with the flipped,
+//!     transposed weights (same kernel, same gather); for stride 2 `dY . Wᵀ`
+//!     followed by col2im;
+//!   - weight gradient: `dWᵀ = dYᵀ . im2col(X)`, with `im2col(X)` packed
+//!     straight into the GEMM's `B` panels (never stored row-major).
+//! * Batch norm with batch statistics over the last axis, ReLU optionally
+//!   fused, in three passes forward and two backward; the statistics leave
+//!   through [`BnStatsCell`] for the running averages.
+//! * Residual add + ReLU, and torch's `MaxPool2d(3, 2, padding=1)` with
+//!   torch's backward (each gradient to the first maximum of its window).
+//!
+//! Every sum runs in a fixed order over fixed chunks, so results do not
+//! depend on the number of threads. Gradients equal candle's autograd path
+//! ([`super::conv2d_nhwc`] and [`crate::model::layers::BatchNorm`]'s
+//! tensor-op form) within float summation order (tests below).
+
+use super::gemm::{self, AlignedBuf, Epilogue, ImageRows, PackedB, StridedRows, TransposedRows};
+use super::{col2im, f32_contiguous, max_pool_3x3_s2, pool_hw};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+use std::cell::RefCell;
+use std::sync::{Arc, Mutex};
+
+/// Set (to anything) to train on candle's tensor ops instead of these
+/// kernels: im2col + matmul convolutions, batch norm from tensor ops. For
+/// A/B measurements and as a fallback; results agree within float rounding.
+pub const NO_TRAIN_KERNELS_ENV: &str = "FUSIONLOC_NO_TRAIN_KERNELS";
+
+/// Whether this CPU runs the convolution kernels (AVX-512F).
+pub fn available() -> bool {
+    gemm::available()
+}
+
+/// Whether the model uses these kernels: not turned off by
+/// [`NO_TRAIN_KERNELS_ENV`] (read once). Batch norm, add + ReLU and max pool
+/// need only this; the convolutions also need [`available`].
+pub fn enabled() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var_os(NO_TRAIN_KERNELS_ENV).is_none())
+}
+
+thread_local! {
+    /// Grow-only scratch for the weight gradient's packed im2col (75 MiB
+    /// for ResNet's first stage at batch 8; fresh pages would fault every step).
+    static COLS: RefCell<Option<AlignedBuf>> = const { RefCell::new(None) };
+}
+
+fn dims4(l: &Layout) -> Result<(usize, usize, usize, usize)> {
+    l.shape().dims4()
+}
+
+/// torch `(C_out, C_in, k, k)` -> row-major `(k*k*C_in, C_out)`, rows `(kh, kw, ci)`.
+fn weight_kn(w: &[f32], (cout, cin, k): (usize, usize, usize)) -> Vec<f32> {
+    let mut kn = vec![0f32; k * k * cin * cout];
+    for co in 0..cout {
+        for ci in 0..cin {
+            for t in 0..k * k {
+                kn[(t * cin + ci) * cout + co] = w[(co * cin + ci) * k * k + t];
+            }
+        }
+    }
+    kn
+}
+
+/// The stride-1 input-gradient weights: row-major `(k*k*C_out, C_in)`, rows
+/// `(kh, kw, co)`, holding `w[co, ci, k-1-kh, k-1-kw]`.
+fn weight_flipped(w: &[f32], (cout, cin, k): (usize, usize, usize)) -> Vec<f32> {
+    let mut out = vec![0f32; k * k * cout * cin];
+    for co in 0..cout {
+        for ci in 0..cin {
+            for t in 0..k * k {
+                let flip = k * k - 1 - t;
+                out[(flip * cout + co) * cin + ci] = w[(co * cin + ci) * k * k + t];
+            }
+        }
+    }
+    out
+}
+
+/// torch `(C_out, C_in, k, k)` -> row-major `(C_out, k*k*C_in)`, columns `(kh, kw, ci)`.
+fn weight_nk(w: &[f32], (cout, cin, k): (usize, usize, usize)) -> Vec<f32> {
+    let mut out = vec![0f32; cout * k * k * cin];
+    for co in 0..cout {
+        for ci in 0..cin {
+            for t in 0..k * k {
+                out[co * k * k * cin + t * cin + ci] = w[(co * cin + ci) * k * k + t];
+            }
+        }
+    }
+    out
+}
+
+fn no_bias(n: usize) -> Vec<f32> {
+    vec![0f32; n]
+}
+
+/// Convolution without bias: `x` NHWC `(B, H, W, C_in)`, `w` torch layout
+/// `(C_out, C_in, k, k)` -> `(B, H', W', C_out)`, zero padding.
+#[derive(Debug, Clone, Copy)]
+struct Conv {
+    k: usize,
+    stride: usize,
+    pad: usize,
+}
+
+impl Conv {
+    fn out_hw(&self, h: usize, w: usize) -> Result<(usize, usize)> {
+        if h + 2 * self.pad < self.k || w + 2 * self.pad < self.k {
+            candle_core::bail!(
+                "conv: a {h}x{w} input is smaller than the {0}x{0} kernel",
+                self.k
+            );
+        }
+        Ok((
+            (h + 2 * self.pad - self.k) / self.stride + 1,
+            (w + 2 * self.pad - self.k) / self.stride + 1,
+        ))
+    }
+
+    fn check_weight(&self, lw: &Layout, cin: usize) -> Result<usize> {
+        let (cout, wcin, k, k2) = dims4(lw)?;
+        if k != self.k || k2 != self.k || wcin != cin {
+            candle_core::bail!(
+                "conv: weight {:?} does not fit a {k}x{k} kernel over {cin} channels",
+                lw.dims(),
+                k = self.k
+            );
+        }
+        Ok(cout)
+    }
+}
+
+impl CustomOp2 for Conv {
+    fn name(&self) -> &'static str {
+        "conv-nhwc-train"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sw: &CpuStorage,
+        lw: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_contiguous(sx, lx)?;
+        let w = f32_contiguous(sw, lw)?;
+        let (b, h, wd, c) = dims4(lx)?;
+        let cout = self.check_weight(lw, c)?;
+        let (ho, wo) = self.out_hw(h, wd)?;
+        let (k, stride, pad) = (self.k, self.stride, self.pad);
+        let packed = PackedB::new(&weight_kn(w, (cout, c, k)), k * k * c, cout);
+        let rows = ImageRows {
+            x,
+            b,
+            h,
+            w: wd,
+            c,
+            k,
+            stride,
+            pad,
+        };
+        let mut out = vec![0f32; b * ho * wo * cout];
+        let bias = no_bias(cout);
+        let epi = Epilogue {
+            bias: &bias,
+            residual: None,
+            relu: false,
+        };
+        gemm::gemm(&rows, &packed, &epi, &mut out, cout);
+        Ok((CpuStorage::F32(out), Shape::from((b, ho, wo, cout))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dy = dy.contiguous()?;
+        let (_, h, wd, _) = x.dims4()?;
+        let dx = if x.track_op() {
+            Some(dy.apply_op2_no_bwd(
+                w,
+                &ConvInputGrad {
+                    conv: *self,
+                    in_hw: (h, wd),
+                },
+            )?)
+        } else {
+            None
+        };
+        let dw = if w.track_op() {
+            Some(x.apply_op2_no_bwd(&dy, &ConvWeightGrad { conv: *self })?)
+        } else {
+            None
+        };
+        Ok((dx, dw))
+    }
+}
+
+/// `(dY, W)` -> `dX` `(B, H, W, C_in)` of [`Conv`].
+struct ConvInputGrad {
+    conv: Conv,
+    in_hw: (usize, usize),
+}
+
+impl CustomOp2 for ConvInputGrad {
+    fn name(&self) -> &'static str {
+        "conv-nhwc-input-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sg: &CpuStorage,
+        lg: &Layout,
+        sw: &CpuStorage,
+        lw: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = f32_contiguous(sg, lg)?;
+        let w = f32_contiguous(sw, lw)?;
+        let (b, ho, wo, cout) = dims4(lg)?;
+        let (cout_w, cin, _, _) = dims4(lw)?;
+        let Conv { k, stride, pad } = self.conv;
+        let (h, wd) = self.in_hw;
+        if cout_w != cout || self.conv.out_hw(h, wd)? != (ho, wo) {
+            candle_core::bail!(
+                "conv input gradient: dY {:?} does not fit W {:?}",
+                lg.dims(),
+                lw.dims()
+            );
+        }
+        let bias = no_bias(cin);
+        let epi = Epilogue {
+            bias: &bias,
+            residual: None,
+            relu: false,
+        };
+        let out = if stride == 1 && pad < k {
+            // a full correlation of dY with the flipped kernel
+            let packed = PackedB::new(&weight_flipped(w, (cout, cin, k)), k * k * cout, cin);
+            let rows = ImageRows {
+                x: g,
+                b,
+                h: ho,
+                w: wo,
+                c: cout,
+                k,
+                stride: 1,
+                pad: k - 1 - pad,
+            };
+            debug_assert_eq!(rows.out_hw(), (h, wd));
+            let mut out = vec![0f32; b * h * wd * cin];
+            gemm::gemm(&rows, &packed, &epi, &mut out, cin);
+            out
+        } else {
+            let kk = k * k * cin;
+            let packed = PackedB::new(&weight_nk(w, (cout, cin, k)), cout, kk);
+            let m = b * ho * wo;
+            let rows = StridedRows {
+                x: g,
+                rows: m,
+                depth: cout,
+                ld: cout,
+                off: 0,
+            };
+            let bias = no_bias(kk);
+            let epi = Epilogue { bias: &bias, ..epi };
+            let mut cols = AlignedBuf::recycled(m * kk);
+            gemm::gemm(&rows, &packed, &epi, cols.as_mut_slice(), kk);
+            col2im(cols.as_slice(), (b, h, wd, cin), k, stride, pad)
+        };
+        Ok((CpuStorage::F32(out), Shape::from((b, h, wd, cin))))
+    }
+}
+
+/// `(X, dY)` -> `dW` `(C_out, C_in, k, k)` of [`Conv`].
+struct ConvWeightGrad {
+    conv: Conv,
+}
+
+impl CustomOp2 for ConvWeightGrad {
+    fn name(&self) -> &'static str {
+        "conv-nhwc-weight-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sg: &CpuStorage,
+        lg: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_contiguous(sx, lx)?;
+        let g = f32_contiguous(sg, lg)?;
+        let (b, h, wd, cin) = dims4(lx)?;
+        let (bg, ho, wo, cout) = dims4(lg)?;
+        let Conv { k, stride, pad } = self.conv;
+        if bg != b || self.conv.out_hw(h, wd)? != (ho, wo) {
+            candle_core::bail!(
+                "conv weight gradient: dY {:?} does not fit X {:?}",
+                lg.dims(),
+                lx.dims()
+            );
+        }
+        let kk = k * k * cin;
+        let m = b * ho * wo;
+        let cols = ImageRows {
+            x,
+            b,
+            h,
+            w: wd,
+            c: cin,
+            k,
+            stride,
+            pad,
+        };
+        let scratch = COLS
+            .with(|c| c.borrow_mut().take())
+            .unwrap_or_else(|| AlignedBuf::zeros(0));
+        // B = im2col(X) (m x kk), A = dY^T (cout x m): dW^T = A . B
+        let packed = PackedB::from_rows(&cols, scratch);
+        let a = TransposedRows {
+            x: g,
+            k: m,
+            n: cout,
+        };
+        let bias = no_bias(kk);
+        let epi = Epilogue {
+            bias: &bias,
+            residual: None,
+            relu: false,
+        };
+        let mut dwt = vec![0f32; cout * kk];
+        gemm::gemm(&a, &packed, &epi, &mut dwt, kk);
+        COLS.with(|c| *c.borrow_mut() = Some(packed.into_buf()));
+        // (co, (kh, kw, ci)) -> torch (co, ci, kh, kw)
+        let mut dw = vec![0f32; cout * kk];
+        for co in 0..cout {
+            for t in 0..k * k {
+                for ci in 0..cin {
+                    dw[(co * cin + ci) * k * k + t] = dwt[co * kk + t * cin + ci];
+                }
+            }
+        }
+        Ok((CpuStorage::F32(dw), Shape::from((cout, cin, k, k))))
+    }
+}
+
+/// Differentiable convolution without bias on contiguous NHWC activations,
+/// `(B, H, W, C_in)` and a torch-layout `(C_out, C_in, k, k)` weight ->
+/// `(B, H', W', C_out)`. CPU with AVX-512F only ([`available`]).
+pub fn conv2d(x: &Tensor, weight: &Tensor, stride: usize, pad: usize) -> Result<Tensor> {
+    if !available() {
+        candle_core::bail!("the training convolution kernels need AVX-512F");
+    }
+    let (_, _, k, _) = weight.dims4()?;
+    if stride == 0 {
+        candle_core::bail!("conv: stride 0");
+    }
+    x.contiguous()?
+        .apply_op2(&weight.contiguous()?, Conv { k, stride, pad })
+}
+
+/// Rows per reduction chunk of the batch-norm passes: sums run in f32 within
+/// a chunk and in f64 across chunks, in chunk order.
+const BN_ROWS: usize = 256;
+
+/// Batch statistics of one forward pass, per channel.
+#[derive(Debug, Clone, Default)]
+pub struct BnStats {
+    pub mean: Vec<f32>,
+    /// Biased variance (divided by the number of rows), as torch normalises with.
+    pub var: Vec<f32>,
+    /// Rows the statistics are over.
+    pub rows: usize,
+}
+
+/// Where [`batch_norm`] leaves the statistics of its forward pass.
+pub type BnStatsCell = Arc<Mutex<Option<BnStats>>>;
+
+/// What the backward pass needs: per channel `mean`, `1/sqrt(var + eps)`,
+/// `gamma`, `beta`, and whether ReLU followed.
+#[derive(Debug, Clone)]
+struct BnSaved {
+    mean: Vec<f32>,
+    invstd: Vec<f32>,
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+    relu: bool,
+}
+
+impl BnSaved {
+    /// `(x̂, y)` of one value of channel `c`; the forward pass and both
+    /// backward passes use this one expression, so the ReLU mask matches.
+    #[inline(always)]
+    fn apply(&self, c: usize, x: f32) -> (f32, f32) {
+        let xh = (x - self.mean[c]) * self.invstd[c];
+        let y = xh * self.gamma[c] + self.beta[c];
+        (xh, if self.relu { y.max(0.0) } else { y })
+    }
+}
+
+/// Per-channel sums of `f(row, channel, value)` over `(rows, c)` data, in
+/// fixed chunks (f32 inside, f64 across). Returns `nsums` vectors of `c`.
+fn channel_sums<const N: usize>(
+    rows: usize,
+    c: usize,
+    f: impl Fn(usize, usize) -> [f32; N] + Sync,
+) -> [Vec<f64>; N] {
+    let chunks: Vec<[Vec<f32>; N]> = (0..rows.div_ceil(BN_ROWS))
+        .into_par_iter()
+        .map(|t| {
+            let mut acc: [Vec<f32>; N] = std::array::from_fn(|_| vec![0f32; c]);
+            for r in t * BN_ROWS..rows.min((t + 1) * BN_ROWS) {
+                for ch in 0..c {
+                    let v = f(r, ch);
+                    for (a, x) in acc.iter_mut().zip(v) {
+                        a[ch] += x;
+                    }
+                }
+            }
+            acc
+        })
+        .collect();
+    let mut out: [Vec<f64>; N] = std::array::from_fn(|_| vec![0f64; c]);
+    for part in chunks {
+        for (o, p) in out.iter_mut().zip(part) {
+            for (a, x) in o.iter_mut().zip(p) {
+                *a += x as f64;
+            }
+        }
+    }
+    out
+}
+
+/// Batch norm with batch statistics over the last axis (+ ReLU), `(…, C)`
+/// contiguous with `gamma`, `beta` `(C,)`.
+#[derive(Debug, Clone)]
+struct BatchNormTrain {
+    eps: f64,
+    relu: bool,
+    stats: BnStatsCell,
+    saved: Arc<Mutex<Option<BnSaved>>>,
+}
+
+fn vec_of(s: &CpuStorage, l: &Layout, c: usize, what: &str) -> Result<Vec<f32>> {
+    let v = f32_contiguous(s, l)?;
+    if v.len() != c {
+        candle_core::bail!("batch norm: {what} has {} values for {c} channels", v.len());
+    }
+    Ok(v.to_vec())
+}
+
+impl CustomOp3 for BatchNormTrain {
+    fn name(&self) -> &'static str {
+        "batch-norm-train-last-axis"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sg: &CpuStorage,
+        lg: &Layout,
+        sb: &CpuStorage,
+        lb: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_contiguous(sx, lx)?;
+        let c = *lx.dims().last().unwrap_or(&0);
+        if c == 0 {
+            candle_core::bail!("batch norm of an empty tensor");
+        }
+        let rows = x.len() / c;
+        if rows < 2 {
+            candle_core::bail!(
+                "batch norm in train mode needs more than one value per channel, got {rows}"
+            );
+        }
+        let gamma = vec_of(sg, lg, c, "weight")?;
+        let beta = vec_of(sb, lb, c, "bias")?;
+        let n = rows as f64;
+        let [sum] = channel_sums(rows, c, |r, ch| [x[r * c + ch]]);
+        let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+        let [sq] = channel_sums(rows, c, |r, ch| {
+            let d = x[r * c + ch] - mean[ch];
+            [d * d]
+        });
+        let var: Vec<f32> = sq.iter().map(|s| (s / n) as f32).collect();
+        let invstd = var
+            .iter()
+            .map(|v| (1.0 / (*v as f64 + self.eps).sqrt()) as f32)
+            .collect();
+        let saved = BnSaved {
+            mean: mean.clone(),
+            invstd,
+            gamma,
+            beta,
+            relu: self.relu,
+        };
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(BN_ROWS * c)
+            .zip(x.par_chunks(BN_ROWS * c))
+            .for_each(|(o, xs)| {
+                for (orow, xrow) in o.chunks_mut(c).zip(xs.chunks(c)) {
+                    for (ch, (ov, xv)) in orow.iter_mut().zip(xrow).enumerate() {
+                        *ov = saved.apply(ch, *xv).1;
+                    }
+                }
+            });
+        *lock(&self.stats) = Some(BnStats { mean, var, rows });
+        *lock(&self.saved) = Some(saved);
+        Ok((CpuStorage::F32(out), lx.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gamma: &Tensor,
+        beta: &Tensor,
+        _y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let Some(saved) = lock(&self.saved).clone() else {
+            candle_core::bail!("batch norm backward before its forward pass");
+        };
+        let dy = dy.contiguous()?;
+        let c = saved.mean.len();
+        // (2, C): sum of g, sum of g * x̂ (g = dY through the ReLU mask)
+        let sums = x.apply_op2_no_bwd(
+            &dy,
+            &BnGradSums {
+                saved: saved.clone(),
+            },
+        )?;
+        let dx = if x.track_op() {
+            let s = sums.flatten_all()?.to_vec1::<f32>()?;
+            Some(x.apply_op2_no_bwd(
+                &dy,
+                &BnInputGrad {
+                    saved,
+                    sum_g: s[..c].to_vec(),
+                    sum_gx: s[c..].to_vec(),
+                },
+            )?)
+        } else {
+            None
+        };
+        let dgamma = gamma.track_op().then(|| sums.get(1)).transpose()?;
+        let dbeta = beta.track_op().then(|| sums.get(0)).transpose()?;
+        Ok((dx, dgamma, dbeta))
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    // a poisoned lock only means another thread panicked mid-write of plain data
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// `(X, dY)` -> `(2, C)`: per channel `Σ g`, `Σ g x̂`.
+struct BnGradSums {
+    saved: BnSaved,
+}
+
+impl BnSaved {
+    /// dY of one value through the ReLU mask, and x̂.
+    #[inline(always)]
+    fn grad(&self, c: usize, x: f32, dy: f32) -> (f32, f32) {
+        let (xh, y) = self.apply(c, x);
+        let g = if self.relu && y <= 0.0 { 0.0 } else { dy };
+        (g, xh)
+    }
+}
+
+impl CustomOp2 for BnGradSums {
+    fn name(&self) -> &'static str {
+        "batch-norm-grad-sums"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sg: &CpuStorage,
+        lg: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_contiguous(sx, lx)?;
+        let dy = f32_contiguous(sg, lg)?;
+        let c = self.saved.mean.len();
+        if x.len() != dy.len() || x.len() % c != 0 {
+            candle_core::bail!("batch norm backward: X and dY differ in size");
+        }
+        let [sg, sgx] = channel_sums(x.len() / c, c, |r, ch| {
+            let (g, xh) = self.saved.grad(ch, x[r * c + ch], dy[r * c + ch]);
+            [g, g * xh]
+        });
+        let out = sg.iter().chain(&sgx).map(|v| *v as f32).collect();
+        Ok((CpuStorage::F32(out), Shape::from((2, c))))
+    }
+}
+
+/// `(X, dY)` -> `dX = γ σ⁻¹ (g - Σg/N - x̂ Σ(g x̂)/N)`.
+struct BnInputGrad {
+    saved: BnSaved,
+    sum_g: Vec<f32>,
+    sum_gx: Vec<f32>,
+}
+
+impl CustomOp2 for BnInputGrad {
+    fn name(&self) -> &'static str {
+        "batch-norm-input-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sg: &CpuStorage,
+        lg: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_contiguous(sx, lx)?;
+        let dy = f32_contiguous(sg, lg)?;
+        let s = &self.saved;
+        let c = s.mean.len();
+        if x.len() != dy.len() || x.len() % c != 0 {
+            candle_core::bail!("batch norm backward: X and dY differ in size");
+        }
+        let n = (x.len() / c) as f32;
+        let mg: Vec<f32> = self.sum_g.iter().map(|v| v / n).collect();
+        let mgx: Vec<f32> = self.sum_gx.iter().map(|v| v / n).collect();
+        let scale: Vec<f32> = (0..c).map(|ch| s.gamma[ch] * s.invstd[ch]).collect();
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(BN_ROWS * c)
+            .zip(x.par_chunks(BN_ROWS * c).zip(dy.par_chunks(BN_ROWS * c)))
+            .for_each(|(o, (xs, gs))| {
+                for ((orow, xrow), grow) in o.chunks_mut(c).zip(xs.chunks(c)).zip(gs.chunks(c)) {
+                    for ch in 0..c {
+                        let (g, xh) = s.grad(ch, xrow[ch], grow[ch]);
+                        orow[ch] = scale[ch] * (g - mg[ch] - xh * mgx[ch]);
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(out), lx.shape().clone()))
+    }
+}
+
+/// Training-mode batch norm over the last axis of a CPU f32 tensor `(…, C)`,
+/// ReLU fused when `relu`; the batch statistics of this call are left in
+/// `stats` (for the running averages). Differentiable in `x`, `gamma`, `beta`.
+pub fn batch_norm(
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    eps: f64,
+    relu: bool,
+    stats: &BnStatsCell,
+) -> Result<Tensor> {
+    let op = BatchNormTrain {
+        eps,
+        relu,
+        stats: stats.clone(),
+        saved: Arc::new(Mutex::new(None)),
+    };
+    x.contiguous()?
+        .apply_op3(&gamma.contiguous()?, &beta.contiguous()?, op)
+}
+
+/// `relu(a + b)` for same-shaped contiguous f32 tensors (a residual join).
+struct AddRelu;
+
+impl CustomOp2 for AddRelu {
+    fn name(&self) -> &'static str {
+        "add-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sa: &CpuStorage,
+        la: &Layout,
+        sb: &CpuStorage,
+        lb: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let a = f32_contiguous(sa, la)?;
+        let b = f32_contiguous(sb, lb)?;
+        if la.dims() != lb.dims() {
+            candle_core::bail!(
+                "add-relu: shapes {:?} and {:?} differ",
+                la.dims(),
+                lb.dims()
+            );
+        }
+        let mut out = vec![0f32; a.len()];
+        out.par_chunks_mut(1 << 14)
+            .zip(a.par_chunks(1 << 14).zip(b.par_chunks(1 << 14)))
+            .for_each(|(o, (a, b))| {
+                for ((o, a), b) in o.iter_mut().zip(a).zip(b) {
+                    *o = (a + b).max(0.0);
+                }
+            });
+        Ok((CpuStorage::F32(out), la.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _a: &Tensor,
+        _b: &Tensor,
+        y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = y.apply_op2_no_bwd(&dy.contiguous()?, &ReluGrad)?;
+        Ok((Some(g.clone()), Some(g)))
+    }
+}
+
+/// `(Y, dY)` -> `dY` where `Y > 0`, else 0.
+struct ReluGrad;
+
+impl CustomOp2 for ReluGrad {
+    fn name(&self) -> &'static str {
+        "relu-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sy: &CpuStorage,
+        ly: &Layout,
+        sg: &CpuStorage,
+        lg: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let y = f32_contiguous(sy, ly)?;
+        let g = f32_contiguous(sg, lg)?;
+        if y.len() != g.len() {
+            candle_core::bail!("relu backward: Y and dY differ in size");
+        }
+        let mut out = vec![0f32; y.len()];
+        out.par_chunks_mut(1 << 14)
+            .zip(y.par_chunks(1 << 14).zip(g.par_chunks(1 << 14)))
+            .for_each(|(o, (y, g))| {
+                for ((o, y), g) in o.iter_mut().zip(y).zip(g) {
+                    *o = if *y > 0.0 { *g } else { 0.0 };
+                }
+            });
+        Ok((CpuStorage::F32(out), ly.shape().clone()))
+    }
+}
+
+/// `relu(a + b)`, differentiable in both (the residual join of a BasicBlock).
+pub fn add_relu(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    a.contiguous()?.apply_op2(&b.contiguous()?, AddRelu)
+}
+
+/// torch `MaxPool2d(3, 2, padding=1)` on NHWC `(B, H, W, C)`, differentiable.
+struct MaxPool;
+
+impl CustomOp1 for MaxPool {
+    fn name(&self) -> &'static str {
+        "maxpool3x3s2-nhwc-train"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_contiguous(s, l)?;
+        let (b, h, w, c) = dims4(l)?;
+        let (ho, wo) = pool_hw(h, w);
+        let mut out = vec![0f32; b * ho * wo * c];
+        max_pool_3x3_s2(x, (b, h, w, c), &mut out);
+        Ok((CpuStorage::F32(out), Shape::from((b, ho, wo, c))))
+    }
+
+    fn bwd(&self, x: &Tensor, _y: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(x.apply_op2_no_bwd(&dy.contiguous()?, &MaxPoolGrad)?))
+    }
+}
+
+/// `(X, dY)` -> `dX` of [`MaxPool`]: each output's gradient goes to the first
+/// maximum of its window in (kh, kw) order, as torch's CPU kernel does.
+struct MaxPoolGrad;
+
+impl CustomOp2 for MaxPoolGrad {
+    fn name(&self) -> &'static str {
+        "maxpool3x3s2-nhwc-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sg: &CpuStorage,
+        lg: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_contiguous(sx, lx)?;
+        let g = f32_contiguous(sg, lg)?;
+        let (b, h, w, c) = dims4(lx)?;
+        let (ho, wo) = pool_hw(h, w);
+        if g.len() != b * ho * wo * c {
+            candle_core::bail!(
+                "max pool backward: dY {:?} does not fit X {:?}",
+                lg.dims(),
+                lx.dims()
+            );
+        }
+        let mut out = vec![0f32; x.len()];
+        // one image per task: windows overlap, images do not
+        out.par_chunks_mut(h * w * c)
+            .enumerate()
+            .for_each(|(bi, dst)| {
+                let xi = &x[bi * h * w * c..][..h * w * c];
+                for oy in 0..ho {
+                    for ox in 0..wo {
+                        let gi = ((bi * ho + oy) * wo + ox) * c;
+                        for ch in 0..c {
+                            let mut best = (usize::MAX, f32::NEG_INFINITY);
+                            for kh in 0..3 {
+                                let iy = (oy * 2 + kh) as isize - 1;
+                                if iy < 0 || iy >= h as isize {
+                                    continue;
+                                }
+                                for kw in 0..3 {
+                                    let ix = (ox * 2 + kw) as isize - 1;
+                                    if ix < 0 || ix >= w as isize {
+                                        continue;
+                                    }
+                                    let at = (iy as usize * w + ix as usize) * c + ch;
+                                    if xi[at] > best.1 || best.0 == usize::MAX {
+                                        best = (at, xi[at]);
+                                    }
+                                }
+                            }
+                            if best.0 != usize::MAX {
+                                dst[best.0] += g[gi + ch];
+                            }
+                        }
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(out), lx.shape().clone()))
+    }
+}
+
+/// torch `MaxPool2d(3, 2, padding=1)` on a contiguous NHWC `(B, H, W, C)`
+/// tensor, differentiable (torch's tie rule).
+pub fn max_pool_3x3_s2_train(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(MaxPool)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::backbone::{conv_layers, ConvLayerShape};
+    use crate::model::config::Backbone;
+    use candle_core::{Device, Var};
+
+    fn rand(shape: &[usize], seed: u64) -> Tensor {
+        let n: usize = shape.iter().product();
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let v: Vec<f32> = (0..n)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).expect("tensor")
+    }
+
+    /// max |a - b| / max(max |b|, 1e-6)
+    fn rel(a: &Tensor, b: &Tensor) -> f32 {
+        let d = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let m = b
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        d / m.max(1e-6)
+    }
+
+    /// The reference: candle's autograd over im2col + matmul.
+    fn reference_conv(x: &Tensor, w: &Tensor, stride: usize, pad: usize) -> Tensor {
+        super::super::conv2d_nhwc_im2col(x, w, stride, pad).unwrap()
+    }
+
+    fn check_conv(shape: ConvLayerShape, size: usize, batch: usize, seed: u64) {
+        let ConvLayerShape {
+            cin,
+            cout,
+            k,
+            stride,
+            pad,
+            ..
+        } = shape;
+        let x = Var::from_tensor(&rand(&[batch, size, size, cin], seed)).unwrap();
+        let w = Var::from_tensor(&(rand(&[cout, cin, k, k], seed + 1) * 0.1).unwrap()).unwrap();
+        let y = conv2d(&x, &w, stride, pad).unwrap();
+        let y_ref = reference_conv(&x, &w, stride, pad);
+        assert_eq!(y.dims(), y_ref.dims(), "{shape:?}");
+        let e = rel(&y, &y_ref);
+        assert!(e < 1e-5, "{shape:?} forward: {e}");
+        // a loss that weights every output differently
+        let r = rand(y.dims(), seed + 2);
+        let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let g_ref = (&y_ref * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for (name, v) in [("dx", &x), ("dw", &w)] {
+            let (a, b) = (g.get(v).unwrap(), g_ref.get(v).unwrap());
+            let e = rel(a, b);
+            assert!(e < 1e-4, "{shape:?} {name}: {e}");
+        }
+    }
+
+    /// Issue 16: every conv shape of ResNet-18/34 (channels, kernel, stride,
+    /// padding; a smaller map than at 256 x 256 to keep the test short),
+    /// values and both gradients against candle's autograd.
+    #[test]
+    fn conv_gradients_match_autograd_for_every_resnet_shape() {
+        if !available() {
+            eprintln!("skipped: no AVX-512F");
+            return;
+        }
+        let mut shapes: Vec<ConvLayerShape> = conv_layers(Backbone::Resnet18, 256)
+            .into_iter()
+            .chain(conv_layers(Backbone::Resnet34, 256))
+            .collect();
+        shapes.sort_by_key(|s| (s.cin, s.cout, s.k, s.stride, s.size_in));
+        shapes.dedup_by_key(|s| (s.cin, s.cout, s.k, s.stride, s.pad));
+        assert!(shapes.len() >= 8, "{shapes:?}");
+        for (i, s) in shapes.into_iter().enumerate() {
+            // at least 9x9 maps, odd sizes included; 2 images
+            let size = (s.size_in / 16).clamp(9, 16) + (i % 2);
+            check_conv(s, size, 2, 10 + i as u64);
+        }
+    }
+
+    #[test]
+    fn conv_gradients_match_on_ragged_shapes() {
+        if !available() {
+            return;
+        }
+        let cases = [
+            (3, 5, 3, 1, 1, 7),
+            (5, 3, 3, 2, 1, 8),
+            (7, 33, 1, 2, 0, 5),
+            (2, 17, 5, 1, 2, 6),
+            (4, 9, 3, 1, 0, 6),
+        ];
+        for (i, (cin, cout, k, stride, pad, size)) in cases.into_iter().enumerate() {
+            let s = ConvLayerShape {
+                cin,
+                cout,
+                k,
+                stride,
+                pad,
+                size_in: size,
+            };
+            check_conv(s, size, 3, 100 + i as u64);
+        }
+    }
+
+    fn reference_bn(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64, relu: bool) -> Tensor {
+        let c = gamma.dim(0).unwrap();
+        let x2 = x.reshape(((), c)).unwrap();
+        let mean = x2.mean_keepdim(0).unwrap();
+        let xc = x2.broadcast_sub(&mean).unwrap();
+        let var = xc.sqr().unwrap().mean_keepdim(0).unwrap();
+        let y = xc
+            .broadcast_div(&(var + eps).unwrap().sqrt().unwrap())
+            .unwrap()
+            .broadcast_mul(&gamma.reshape((1, c)).unwrap())
+            .unwrap()
+            .broadcast_add(&beta.reshape((1, c)).unwrap())
+            .unwrap();
+        let y = if relu { y.relu().unwrap() } else { y };
+        y.reshape(x.dims()).unwrap()
+    }
+
+    #[test]
+    fn batch_norm_matches_autograd_with_and_without_relu() {
+        for (i, relu) in [false, true].into_iter().enumerate() {
+            // 2 * 13 * 11 rows: several chunks, the last one partial
+            let x = Var::from_tensor(
+                &((rand(&[2, 13, 11, 40], 7 + i as u64) * 3.0).unwrap() + 0.5).unwrap(),
+            )
+            .unwrap();
+            let gamma = Var::from_tensor(&(rand(&[40], 8).abs().unwrap() + 0.5).unwrap()).unwrap();
+            let beta = Var::from_tensor(&rand(&[40], 9)).unwrap();
+            let cell: BnStatsCell = Arc::default();
+            let y = batch_norm(&x, &gamma, &beta, 1e-5, relu, &cell).unwrap();
+            let y_ref = reference_bn(&x, &gamma, &beta, 1e-5, relu);
+            assert!(rel(&y, &y_ref) < 1e-5, "forward");
+            let stats = cell.lock().unwrap().clone().unwrap();
+            assert_eq!(stats.rows, 2 * 13 * 11);
+            let mean_ref = x.reshape(((), 40)).unwrap().mean(0).unwrap();
+            let m = Tensor::new(stats.mean.as_slice(), &Device::Cpu).unwrap();
+            assert!(rel(&m, &mean_ref) < 1e-5, "mean");
+            let r = rand(y.dims(), 11);
+            let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let g_ref = (&y_ref * &r)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            for (name, v) in [("dx", &x), ("dgamma", &gamma), ("dbeta", &beta)] {
+                let e = rel(g.get(v).unwrap(), g_ref.get(v).unwrap());
+                assert!(e < 1e-4, "relu {relu} {name}: {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn add_relu_and_max_pool_match_autograd() {
+        let a = Var::from_tensor(&rand(&[2, 9, 7, 5], 1)).unwrap();
+        let b = Var::from_tensor(&rand(&[2, 9, 7, 5], 2)).unwrap();
+        let y = add_relu(&a, &b).unwrap();
+        let y_ref = (a.as_tensor() + b.as_tensor()).unwrap().relu().unwrap();
+        assert!(rel(&y, &y_ref) < 1e-7);
+        let r = rand(y.dims(), 3);
+        let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let g_ref = (&y_ref * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for v in [&a, &b] {
+            assert!(rel(g.get(v).unwrap(), g_ref.get(v).unwrap()) < 1e-6);
+        }
+        // distinct values (no ties), odd and even sizes
+        for (h, w) in [(9, 8), (8, 8), (7, 11)] {
+            let x = Var::from_tensor(&(rand(&[2, h, w, 6], 4 + h as u64) + 2.0).unwrap()).unwrap();
+            let y = max_pool_3x3_s2_train(&x).unwrap();
+            let padded = x
+                .pad_with_zeros(1, 1, 1)
+                .unwrap()
+                .pad_with_zeros(2, 1, 1)
+                .unwrap();
+            let y_ref = crate::model::backbone::max_pool_3x3_s2_dims(&padded, 1, 2).unwrap();
+            assert_eq!(y.dims(), y_ref.dims());
+            assert!(rel(&y, &y_ref) < 1e-7);
+            let r = rand(y.dims(), 5);
+            let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let g_ref = (&y_ref * &r)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            assert!(
+                rel(g.get(&x).unwrap(), g_ref.get(&x).unwrap()) < 1e-6,
+                "{h}x{w}"
+            );
+        }
+    }
+
+    /// Ties go to the first maximum of the window, not to every tied value.
+    #[test]
+    fn max_pool_gradient_goes_to_the_first_maximum() {
+        let x = Var::from_tensor(
+            &Tensor::zeros((1, 4, 4, 1), candle_core::DType::F32, &Device::Cpu).unwrap(),
+        )
+        .unwrap();
+        let y = max_pool_3x3_s2_train(&x).unwrap();
+        let g = y.sum_all().unwrap().backward().unwrap();
+        let dx = g
+            .get(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        // 2x2 outputs; windows start at (-1,-1), (-1,1), (1,-1), (1,1)
+        let mut want = vec![0f32; 16];
+        for at in [0, 1, 4, 5] {
+            want[at] = 1.0;
+        }
+        assert_eq!(dx, want);
+    }
+}
