@@ -553,3 +553,80 @@ fn snapshot_is_detached_from_training() {
     let after = Predictor::snapshot(&vm, &cfg, &Device::Cpu).unwrap();
     assert_ne!(after.predict(std::slice::from_ref(&s)).unwrap(), before);
 }
+
+/// Issue 16: the loss and the gradient of every trainable tensor are the
+/// same on the CPU training kernels (`fast::train`) and on candle's
+/// tensor-op path, for every variant and a ResNet-18 backbone. Each kernel
+/// is within 1e-4 of its reference (unit tests in `fast::train`); through a
+/// whole model the differences compound (batch norm over 4 rows in the
+/// fusion blocks and over 16 rows in ResNet-18's last stage at 64 x 64
+/// amplifies them: 4.7e-4 measured), so the bound here is 1e-3 of each
+/// tensor's gradient scale.
+#[test]
+fn training_kernels_give_the_gradients_of_the_tensor_op_path() {
+    use fusionloc::model::fast::train::{available, with_kernels};
+    use fusionloc::model::{Backbone, PoseLoss};
+    if !available() {
+        eprintln!("skipped: no packed GEMM on this CPU");
+        return;
+    }
+    let mut cfgs = all_variants();
+    let mut r18 = ModelConfig::tiny(Variant::FusionLoc, 64, N);
+    r18.backbone = Backbone::Resnet18;
+    cfgs.push(r18);
+    for mut cfg in cfgs {
+        cfg.dropout = 0.0;
+        let what = format!("{:?}/{:?}/{:?}", cfg.variant, cfg.norm, cfg.backbone);
+        let (vm, net, loss) = build_model(&cfg, 4, &Device::Cpu).unwrap();
+        let (img, pts) = inputs(&cfg, 4, 9);
+        let img = cfg.inputs().image.then_some(&img);
+        let pts = cfg.inputs().scan.then_some(&pts);
+        let tp = Tensor::new(
+            &[[0.5f32, -0.2], [1.0, 0.3], [-0.7, 0.1], [0.0, 0.9]],
+            &Device::Cpu,
+        )
+        .unwrap();
+        let tq = Tensor::new(&[[1f32, 0.], [0., 1.], [-1., 0.], [0.6, 0.8]], &Device::Cpu).unwrap();
+        let named = named_trainable_vars(&vm);
+        let run = |on: bool, loss: &PoseLoss| {
+            with_kernels(on, || {
+                let l = loss
+                    .forward(&net.forward(img, pts, true).unwrap(), &tp, &tq)
+                    .unwrap()
+                    .total;
+                let g = l.backward().unwrap();
+                (l.to_scalar::<f32>().unwrap(), g)
+            })
+        };
+        let (l_new, g_new) = run(true, &loss);
+        let (l_old, g_old) = run(false, &loss);
+        let mut worst = 0f32;
+        assert!(
+            (l_new - l_old).abs() <= 1e-5 * l_old.abs().max(1.0),
+            "{what}: loss {l_new} vs {l_old}"
+        );
+        for (name, v) in &named {
+            let (a, b) = (g_new.get(v), g_old.get(v));
+            let (Some(a), Some(b)) = (a, b) else {
+                assert!(
+                    a.is_none() && b.is_none(),
+                    "{what}: {name} has one gradient"
+                );
+                continue;
+            };
+            let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let scale = b.iter().fold(1e-7f32, |m, x| m.max(x.abs()));
+            let err = a
+                .iter()
+                .zip(&b)
+                .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+            worst = worst.max(err / scale);
+            assert!(
+                err <= 1e-3 * scale,
+                "{what}: {name}: max diff {err}, scale {scale}"
+            );
+        }
+        eprintln!("{what}: worst gradient difference {worst:.1e} of its tensor's scale");
+    }
+}

@@ -388,3 +388,65 @@ fn eval_baselines_need_no_model_and_the_scan_neighbour_beats_the_mean_pose() {
     assert!(!on_train.status.success());
     assert!(String::from_utf8_lossy(&on_train.stderr).contains("remember the train split"));
 }
+
+/// Issue 16: the CPU training kernels (packed convolutions, fused batch
+/// norm, fused Adam) and candle's tensor-op path (`FUSIONLOC_NO_TRAIN_KERNELS`)
+/// train the same model to the same losses over a few epochs of every layer
+/// kind. The gradients agree within 1e-4 (tests/model_core.rs), but Adam's
+/// first steps move a weight by about lr whatever its gradient's size, so
+/// rounding-level differences in near-zero gradients show up in the loss at
+/// the 1e-3 level: the tolerance here is 1 %.
+#[test]
+fn training_kernels_and_candle_ops_train_alike() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str, old_path: bool| {
+        let out = dir.path().join(format!("{name}.safetensors"));
+        let mut cmd = exe();
+        cmd.args([
+            "train",
+            "--variant",
+            "fusionloc",
+            "--norm",
+            "bn",
+            "--epochs",
+            "3",
+            "--seed",
+            "5",
+            "--quiet",
+            "--data",
+        ])
+        .arg(site_dir())
+        .args(TINY)
+        .arg("--out")
+        .arg(&out)
+        .env("FUSIONLOC_LOG", "warn");
+        if old_path {
+            cmd.env("FUSIONLOC_NO_TRAIN_KERNELS", "1");
+        }
+        let o = cmd.output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        read_records(&metrics_csv_path(&out)).unwrap()
+    };
+    let new = run("kernels", false);
+    let old = run("candle", true);
+    assert_eq!(new.len(), 3);
+    assert_eq!(old.len(), 3);
+    let mut differs = false;
+    for (a, b) in new.iter().zip(&old) {
+        differs |= a.loss != b.loss;
+        let rel = (a.loss - b.loss).abs() / b.loss.abs().max(1e-3);
+        eprintln!(
+            "epoch {}: loss {} vs {} ({rel:.1e})",
+            a.epoch, a.loss, b.loss
+        );
+        assert!(
+            rel < 1e-2,
+            "epoch {}: loss {} vs {}",
+            a.epoch,
+            a.loss,
+            b.loss
+        );
+    }
+    // else the environment variable did not switch paths
+    assert!(differs, "both runs took the same path");
+}

@@ -1,5 +1,5 @@
 //! Packed single-precision GEMM for the eval-only convolutions (x86-64 with
-//! AVX-512F, detected at run time).
+//! AVX-512F, or AVX2 + FMA, detected at run time).
 //!
 //! `C (M x N) = A (M x K) . B (K x N) + bias (N) [+ R (M x N)] [ReLU]`, all
 //! row-major. In a convolution `M` = output pixels `(b, oy, ox)`, `K` =
@@ -34,11 +34,15 @@ const A_STRIDE: usize = KC + 16;
 /// Rows per task (and per packed `A` block): 8 register tiles.
 const MC: usize = 8 * MR;
 
-/// Whether this CPU runs the packed kernels.
+/// Whether this CPU runs the packed kernels: AVX-512F, or AVX2 with FMA
+/// (a second micro-kernel over the same packed layout, same summation
+/// order, so both give the same bits).
 pub fn available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         std::arch::is_x86_feature_detected!("avx512f")
+            || (std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma"))
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -431,7 +435,8 @@ impl OutPtr {
 /// rayon's pool. Panics unless [`available`] (callers check once at load
 /// time) and the shapes agree (checked by the conv layers).
 pub fn gemm<A: RowSource>(a: &A, b: &PackedB, epi: &Epilogue<'_>, out: &mut [f32], ldc: usize) {
-    assert!(available(), "packed GEMM needs AVX-512F");
+    assert!(available(), "packed GEMM needs AVX-512F or AVX2 + FMA");
+    let tile_kernel = kernel::pick();
     let (m, n, k) = (a.rows(), b.n(), b.k());
     assert_eq!(a.depth(), k, "gemm: depth mismatch");
     assert!(ldc >= n, "gemm: output row stride");
@@ -488,11 +493,11 @@ pub fn gemm<A: RowSource>(a: &A, b: &PackedB, epi: &Epilogue<'_>, out: &mut [f32
                         let off = r0 * ldc + j * NR;
                         let bias = &epi.bias[j * NR..];
                         let res = epi.residual.map(|r| &r[off..]);
-                        // SAFETY: AVX-512F was checked above; the tile
+                        // SAFETY: the kernel's features were checked above; the tile
                         // `rows r0..r0+tile_rows, cols j*NR..+cols` lies inside
                         // `out` (and `res`), and no other task writes it.
                         unsafe {
-                            kernel::tile_14x32(
+                            tile_kernel(
                                 kc,
                                 ap.as_ptr(),
                                 bp.as_ptr(),
@@ -516,6 +521,115 @@ pub fn gemm<A: RowSource>(a: &A, b: &PackedB, epi: &Epilogue<'_>, out: &mut [f32
 mod kernel {
     use super::{A_STRIDE, MR, NR};
     use std::arch::x86_64::*;
+
+    /// The signature of the tile kernels below.
+    pub(super) type Tile = unsafe fn(
+        usize,
+        *const f32,
+        *const f32,
+        *mut f32,
+        usize,
+        usize,
+        usize,
+        bool,
+        Option<(*const f32, Option<*const f32>, bool)>,
+    );
+
+    /// The widest tile kernel this CPU runs (callers checked `available`).
+    pub(super) fn pick() -> Tile {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            tile_14x32
+        } else {
+            tile_14x32_avx2
+        }
+    }
+
+    /// Rows `r0..r0 + R` of a tile on AVX2: `R x NR` sums (`4 R` ymm
+    /// accumulators) into `out`, each summed over k in order.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn rows_avx2<const R: usize>(
+        kc: usize,
+        a: *const f32,
+        b: *const f32,
+        out: &mut [[f32; NR]],
+    ) {
+        let mut acc = [[_mm256_setzero_ps(); 4]; R];
+        let mut ap = a;
+        let mut bp = b;
+        for _ in 0..kc {
+            let bv = [
+                _mm256_load_ps(bp),
+                _mm256_load_ps(bp.add(8)),
+                _mm256_load_ps(bp.add(16)),
+                _mm256_load_ps(bp.add(24)),
+            ];
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let av = _mm256_broadcast_ss(&*ap.add(r * A_STRIDE));
+                for (h, acc_rh) in acc_r.iter_mut().enumerate() {
+                    *acc_rh = _mm256_fmadd_ps(av, bv[h], *acc_rh);
+                }
+            }
+            ap = ap.add(1);
+            bp = bp.add(NR);
+        }
+        for (r, acc_r) in acc.iter().enumerate() {
+            for (h, v) in acc_r.iter().enumerate() {
+                _mm256_storeu_ps(out[r].as_mut_ptr().add(8 * h), *v);
+            }
+        }
+    }
+
+    /// [`tile_14x32`] on AVX2 + FMA, same layout, contract and arithmetic
+    /// (a per-element sum over k in order, then `+ C`, `+ bias`, `+ R`,
+    /// ReLU): rows in groups of 3 (12 ymm accumulators), the sums finished
+    /// through a small buffer, so ragged tiles need no masks.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn tile_14x32_avx2(
+        kc: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        rows: usize,
+        cols: usize,
+        accumulate: bool,
+        epi: Option<(*const f32, Option<*const f32>, bool)>,
+    ) {
+        let mut sums = [[0f32; NR]; MR];
+        // 14 = 4 x 3 + 2; groups past `rows` are skipped
+        for r0 in (0..MR).step_by(3) {
+            if r0 >= rows {
+                break;
+            }
+            let ar = a.add(r0 * A_STRIDE);
+            if MR - r0 >= 3 {
+                rows_avx2::<3>(kc, ar, b, &mut sums[r0..r0 + 3]);
+            } else {
+                rows_avx2::<2>(kc, ar, b, &mut sums[r0..r0 + 2]);
+            }
+        }
+        for (r, row) in sums.iter().enumerate().take(rows) {
+            let cr = c.add(r * ldc);
+            for (j, s) in row.iter().enumerate().take(cols) {
+                let mut v = *s;
+                if accumulate {
+                    v += *cr.add(j);
+                }
+                if let Some((bias, res, relu)) = epi {
+                    v += *bias.add(j);
+                    if let Some(res) = res {
+                        v += *res.add(r * ldc + j);
+                    }
+                    if relu {
+                        v = v.max(0.0);
+                    }
+                }
+                *cr.add(j) = v;
+            }
+        }
+    }
 
     /// One `MR x NR` tile: `C = [C +] A_panel . B_panel`, then optionally
     /// `+ bias [+ R]` and ReLU. `a`: `MR` rows `A_STRIDE` apart, `kc` deep;
@@ -592,6 +706,22 @@ mod kernel {
 
 #[cfg(not(target_arch = "x86_64"))]
 mod kernel {
+    pub(super) type Tile = unsafe fn(
+        usize,
+        *const f32,
+        *const f32,
+        *mut f32,
+        usize,
+        usize,
+        usize,
+        bool,
+        Option<(*const f32, Option<*const f32>, bool)>,
+    );
+
+    pub(super) fn pick() -> Tile {
+        tile_14x32
+    }
+
     /// Never called: [`super::available`] is false off x86-64.
     #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn tile_14x32(
@@ -605,7 +735,7 @@ mod kernel {
         _accumulate: bool,
         _epi: Option<(*const f32, Option<*const f32>, bool)>,
     ) {
-        unreachable!("packed GEMM needs AVX-512F")
+        unreachable!("packed GEMM needs x86-64")
     }
 }
 
@@ -617,7 +747,7 @@ mod tests {
     #[test]
     fn packed_gemm_matches_a_triple_loop_on_ragged_shapes() {
         if !available() {
-            eprintln!("no AVX-512F: packed GEMM not tested on this CPU");
+            eprintln!("no AVX-512F or AVX2: packed GEMM not tested on this CPU");
             return;
         }
         check_cases(

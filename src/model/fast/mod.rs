@@ -174,7 +174,8 @@ fn col2im(
 /// A differentiable conv (no bias) on NHWC activations with a torch-layout
 /// weight `(C_out, C_in, k, k)`: im2col + one GEMM. `(B, H, W, C_in)` ->
 /// `(B, H', W', C_out)`. Used for training and un-frozen eval on the CPU:
-/// the packed kernels of [`train`] where the CPU has AVX-512F, else im2col
+/// the packed kernels of [`train`] where the CPU has AVX-512F or AVX2 + FMA,
+/// else im2col
 /// and candle's matmul.
 pub fn conv2d_nhwc(x: &Tensor, weight: &Tensor, stride: usize, pad: usize) -> Result<Tensor> {
     if train::available() && train::enabled() {
@@ -274,7 +275,7 @@ impl CustomOp1 for MaxPool3x3s2Nhwc {
 pub enum ConvEngine {
     /// Pre-packed weights and our AVX-512 GEMM with im2col fused into the
     /// packing and bias/residual/ReLU fused into the store (`gemm.rs`).
-    /// x86-64 with AVX-512F only.
+    /// x86-64 with AVX-512F or AVX2 + FMA only.
     Packed,
     /// One im2col pass and candle's matmul (the `gemm` crate); any CPU.
     Candle,
@@ -475,7 +476,7 @@ impl FusedConv {
         Self::with_engine(conv, bn, ConvEngine::best())
     }
 
-    /// `Packed` on a CPU without AVX-512F is an error.
+    /// `Packed` on a CPU without AVX-512F or AVX2 + FMA is an error.
     pub fn with_engine(conv: &Conv2d, bn: &BatchNorm, engine: ConvEngine) -> Result<Self> {
         let w = conv.weight();
         let (cout, cin, k, k2) = w.dims4()?;
@@ -530,7 +531,7 @@ impl FusedConv {
         Ok(match engine {
             ConvEngine::Packed => {
                 if !gemm::available() {
-                    candle_core::bail!("the packed conv engine needs AVX-512F");
+                    candle_core::bail!("the packed conv engine needs AVX-512F or AVX2 + FMA");
                 }
                 ConvWeights::Packed {
                     w: PackedB::new(kn, k, n),
@@ -854,7 +855,7 @@ mod tests {
         if gemm::available() {
             e.push(ConvEngine::Packed);
         } else {
-            eprintln!("no AVX-512F on this CPU: the packed engine is not tested");
+            eprintln!("no AVX-512F or AVX2 on this CPU: the packed engine is not tested");
         }
         e
     }

@@ -1,4 +1,5 @@
-//! Training kernels of the NHWC CPU backbone (x86-64 with AVX-512F): each
+//! Training kernels of the NHWC CPU backbone (x86-64 with AVX-512F or AVX2 +
+//! FMA, the packed GEMM's micro-kernels): each
 //! layer is a candle custom op whose backward pass is also custom ops, so
 //! candle's autograd drives them and the rest of the model is unchanged.
 //!
@@ -34,7 +35,7 @@ use std::sync::{Arc, Mutex};
 /// A/B measurements and as a fallback; results agree within float rounding.
 pub const NO_TRAIN_KERNELS_ENV: &str = "FUSIONLOC_NO_TRAIN_KERNELS";
 
-/// Whether this CPU runs the convolution kernels (AVX-512F).
+/// Whether this CPU runs the convolution kernels (the packed GEMM).
 pub fn available() -> bool {
     gemm::available()
 }
@@ -42,9 +43,30 @@ pub fn available() -> bool {
 /// Whether the model uses these kernels: not turned off by
 /// [`NO_TRAIN_KERNELS_ENV`] (read once). Batch norm, add + ReLU and max pool
 /// need only this; the convolutions also need [`available`].
+/// [`with_kernels`] on this thread overrides it. The choice is made as the
+/// forward graph is built, so the backward pass follows it wherever it runs.
 pub fn enabled() -> bool {
     static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *ON.get_or_init(|| std::env::var_os(NO_TRAIN_KERNELS_ENV).is_none())
+    OVERRIDE
+        .with(|o| o.get())
+        .unwrap_or_else(|| *ON.get_or_init(|| std::env::var_os(NO_TRAIN_KERNELS_ENV).is_none()))
+}
+
+thread_local! {
+    static OVERRIDE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
+}
+
+/// Runs `f` with the kernels on or off for the models built and run on this
+/// thread (A/B comparisons in one process: tests, benchmarks).
+pub fn with_kernels<T>(on: bool, f: impl FnOnce() -> T) -> T {
+    struct Restore(Option<bool>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            OVERRIDE.with(|o| o.set(self.0));
+        }
+    }
+    let _restore = Restore(OVERRIDE.with(|o| o.replace(Some(on))));
+    f()
 }
 
 thread_local! {
@@ -357,10 +379,10 @@ impl CustomOp2 for ConvWeightGrad {
 
 /// Differentiable convolution without bias on contiguous NHWC activations,
 /// `(B, H, W, C_in)` and a torch-layout `(C_out, C_in, k, k)` weight ->
-/// `(B, H', W', C_out)`. CPU with AVX-512F only ([`available`]).
+/// `(B, H', W', C_out)`. CPU with the packed GEMM only ([`available`]).
 pub fn conv2d(x: &Tensor, weight: &Tensor, stride: usize, pad: usize) -> Result<Tensor> {
     if !available() {
-        candle_core::bail!("the training convolution kernels need AVX-512F");
+        candle_core::bail!("the training convolution kernels need AVX-512F or AVX2 + FMA");
     }
     let (_, _, k, _) = weight.dims4()?;
     if stride == 0 {
@@ -936,7 +958,7 @@ mod tests {
     #[test]
     fn conv_gradients_match_autograd_for_every_resnet_shape() {
         if !available() {
-            eprintln!("skipped: no AVX-512F");
+            eprintln!("skipped: no packed GEMM on this CPU");
             return;
         }
         let mut shapes: Vec<ConvLayerShape> = conv_layers(Backbone::Resnet18, 256)
