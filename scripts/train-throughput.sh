@@ -3,16 +3,37 @@
 # the paper-scale FusionLoc / AtLoc (ResNet-34, 256 x 256, batch 8), a few
 # batches each, on the CPU. Numbers for docs/PERFORMANCE.md.
 #   BIN=target/release/fusionloc scripts/train-throughput.sh
+# Environment:
+#   ONLY=name[,name...]  run only these configs (names as printed, e.g.
+#                        ONLY=r34-fusionloc-bn-b8); default: all of them
+#   LIST=1               print "name args..." per selected config and run
+#                        nothing (scripts/train-vs-pytorch.sh reads it)
+#   BATCHES=4            batches of the small configs; R34_BATCHES=3 of the
+#                        ResNet-34 ones
 set -euo pipefail
 BIN=${BIN:-target/release/fusionloc}
 OUT=${OUT:-/tmp/fusionloc-throughput}
 BATCHES=${BATCHES:-4}
-mkdir -p "$OUT"
+R34_BATCHES=${R34_BATCHES:-3}
+ONLY=${ONLY:-}
+LIST=${LIST:-}
 data="$OUT/set01"
-[[ -f "$data/site.toml" ]] || FUSIONLOC_LOG=warn "$BIN" sim generate --site set01 --seed 0 --scale 0.05 --out "$data" >/dev/null
+if [[ -z $LIST ]]; then
+  mkdir -p "$OUT"
+  [[ -f "$data/site.toml" ]] || FUSIONLOC_LOG=warn "$BIN" sim generate --site set01 --seed 0 --scale 0.05 --out "$data" >/dev/null
+fi
+
+selected() {  # name
+  [[ -z $ONLY || ",$ONLY," == *",$1,"* ]]
+}
 
 measure() {  # name, args...
   local name=$1; shift
+  selected "$name" || return 0
+  if [[ -n $LIST ]]; then
+    echo "$name $*"
+    return 0
+  fi
   local start end
   start=$(date +%s.%N)
   FUSIONLOC_LOG=warn "$BIN" train --data "$data" --epochs 1 --quiet --out "$OUT/$name.safetensors" "$@" >/dev/null
@@ -27,6 +48,6 @@ measure compare-pointloc     --variant pointloc "${small[@]}"
 measure compare-concat       --variant concat "${small[@]}"
 measure compare-fusionloc-ln --variant fusionloc --norm ln "${small[@]}"
 measure compare-fusionloc-bn --variant fusionloc --norm bn "${small[@]}"
-r34=(--backbone resnet34 --image-size 256 --points 1024 --d-img 256 --d-scan 256 --heads 2 --layers 6 --batch 8 --max-batches 3)
+r34=(--backbone resnet34 --image-size 256 --points 1024 --d-img 256 --d-scan 256 --heads 2 --layers 6 --batch 8 --max-batches "$R34_BATCHES")
 measure r34-atloc-b8         --variant atloc "${r34[@]}"
 measure r34-fusionloc-bn-b8  --variant fusionloc --norm bn "${r34[@]}"
