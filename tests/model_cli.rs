@@ -214,3 +214,48 @@ fn import_backbone_command() {
     assert!(!ok && err.contains("no such tensor"), "{err}");
     assert_eq!(std::fs::read(&m).unwrap(), before);
 }
+
+#[test]
+fn init_defaults_to_the_paper_forms_and_takes_the_old_ones_as_options() {
+    let dir = tempfile::tempdir().unwrap();
+    let config_of = |extra: &[&str], name: &str| -> serde_json::Value {
+        let m = dir.path().join(name);
+        let mut args = vec![
+            "model",
+            "init",
+            "--variant",
+            "pointloc",
+            "--d-scan",
+            "64",
+            "--points",
+            "128",
+            "--out",
+            p(&m),
+        ];
+        args.extend_from_slice(extra);
+        let (ok, out, err) = fusionloc(&args);
+        assert!(ok, "{out}{err}");
+        let (ok, out, err) = fusionloc(&["model", "summary", "--json", p(&m)]);
+        assert!(ok, "{err}");
+        let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+        v["config"].clone()
+    };
+    let new = config_of(&[], "new.safetensors");
+    assert_eq!(new["scan_attention"], "point");
+    assert_eq!(new["loss_reduction"], "sum");
+    let old = config_of(
+        &["--scan-attention", "channel", "--loss-reduction", "mean"],
+        "old.safetensors",
+    );
+    assert_eq!(old["scan_attention"], "channel");
+    assert_eq!(old["loss_reduction"], "mean");
+    let (ok, _, err) = fusionloc(&[
+        "model",
+        "init",
+        "--scan-attention",
+        "gate",
+        "--out",
+        p(&dir.path().join("x.safetensors")),
+    ]);
+    assert!(!ok && err.contains("point|channel"), "{err}");
+}

@@ -6,7 +6,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use fusionloc::model::synthetic_sample;
 use fusionloc::model::{
-    build_model, expected_tensors, model_to_bytes, ModelConfig, PoseNet, Predictor,
+    build_model, expected_tensors, model_to_bytes, LossReduction, ModelConfig, PoseNet, Predictor,
     UncertaintyConfig, Variant,
 };
 use fusionloc::model::{read_config, with_calibration};
@@ -132,7 +132,16 @@ fn with_head_round_trips_and_answers_with_psd_covariance() {
 
 #[test]
 fn nll_trains_the_scale_branch() {
-    let cfg = tiny(Variant::Concat, true);
+    // k: the factor of the loss's L1 reduction (2 = the paper's sum over
+    // the 2 coordinates, 1 = AtLoc's mean), docs/MODEL.md "Loss".
+    for (red, k) in [(LossReduction::Sum, 2.0f64), (LossReduction::Mean, 1.0)] {
+        nll_trains_the_scale_branch_with(red, k);
+    }
+}
+
+fn nll_trains_the_scale_branch_with(red: LossReduction, k: f64) {
+    let mut cfg = tiny(Variant::Concat, true);
+    cfg.loss_reduction = red;
     let dev = Device::Cpu;
     let (vm, net, loss) = build_model(&cfg, 1, &dev).unwrap();
     let p = Predictor::snapshot(&vm, &cfg, &dev).unwrap();
@@ -158,15 +167,15 @@ fn nll_trains_the_scale_branch() {
     for i in 0..4 {
         let mut pos = 0f64;
         for a in 0..2 {
-            pos += (pp[i][a].abs() as f64) * (-s[i][a] as f64).exp() + s[i][a] as f64;
+            pos += k * (pp[i][a].abs() as f64) * (-s[i][a] as f64).exp() + s[i][a] as f64;
         }
         let r = ((qq[i][0] - tqv[i][0]).abs() + (qq[i][1] - tqv[i][1]).abs()) as f64 / 2.0;
-        want += pos / 2.0 + r * (-s[i][2] as f64).exp() + s[i][2] as f64;
+        want += pos / 2.0 + k * r * (-s[i][2] as f64).exp() + s[i][2] as f64;
     }
     want /= 4.0;
     assert!(
         (total as f64 - want).abs() < 1e-4 * want.abs().max(1.0),
-        "{total} vs {want}"
+        "{red}: {total} vs {want}"
     );
     let grads = parts.total.backward().unwrap();
     let data = vm.data().lock().unwrap();

@@ -388,3 +388,64 @@ fn eval_baselines_need_no_model_and_the_scan_neighbour_beats_the_mean_pose() {
     assert!(!on_train.status.success());
     assert!(String::from_utf8_lossy(&on_train.stderr).contains("remember the train split"));
 }
+
+/// A checkpoint written before `scan_attention` / `loss_reduction` existed
+/// (its model config lacks both keys) resumes with the same command line,
+/// in the old forms; naming a different form is refused with the setting.
+#[test]
+fn an_old_checkpoint_resumes_in_the_old_forms() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("p.safetensors");
+    let train = |epochs: &str, extra: &[&str]| {
+        exe()
+            .args([
+                "train",
+                "--variant",
+                "pointloc",
+                "--epochs",
+                epochs,
+                "--quiet",
+                "--data",
+            ])
+            .arg(site_dir())
+            .args(TINY)
+            .args(extra)
+            .arg("--out")
+            .arg(&out)
+            .env("FUSIONLOC_LOG", "warn")
+            .output()
+            .unwrap()
+    };
+    let o = train(
+        "1",
+        &["--scan-attention", "channel", "--loss-reduction", "mean"],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Make it an old checkpoint: drop the two keys from its model config.
+    let ck = checkpoint_path(&out);
+    let bytes = std::fs::read(&ck).unwrap();
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let mut md = header.metadata().clone().unwrap();
+    let mut meta: serde_json::Value = serde_json::from_str(&md["fusionloc.checkpoint"]).unwrap();
+    let mc = meta["model_config"].as_object_mut().unwrap();
+    assert_eq!(mc.remove("scan_attention").unwrap(), "channel");
+    assert_eq!(mc.remove("loss_reduction").unwrap(), "mean");
+    md.insert("fusionloc.checkpoint".into(), meta.to_string());
+    std::fs::write(&ck, safetensors::serialize(tensors, Some(md)).unwrap()).unwrap();
+    let ck_arg = ck.to_str().unwrap().to_string();
+    // A different form than the checkpoint's is refused, naming it.
+    let o = train("2", &["--resume", &ck_arg, "--loss-reduction", "sum"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("loss_reduction"), "{err}");
+    // Without the options: the checkpoint's forms.
+    let o = train("2", &["--resume", &ck_arg]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (cfg, t) = fusionloc::model::load_model_file(&out, &Device::Cpu).unwrap();
+    assert_eq!(cfg.scan_attention, fusionloc::model::ScanAttention::Channel);
+    assert_eq!(cfg.loss_reduction, fusionloc::model::LossReduction::Mean);
+    assert_eq!(t["scan.attention.out.weight"].dims(), &[64, 64]);
+    let recs = read_records(&metrics_csv_path(&out)).unwrap();
+    assert_eq!(recs.last().unwrap().epoch, 2);
+}

@@ -1,7 +1,9 @@
 //! The architecture options shared by `model init` and `train`.
 
 use clap::Args;
-use fusionloc::model::{Backbone, ModelConfig, Norm, UncertaintyConfig, Variant};
+use fusionloc::model::{
+    Backbone, LossReduction, ModelConfig, Norm, ScanAttention, UncertaintyConfig, Variant,
+};
 
 #[derive(Debug, Args)]
 pub struct ArchArgs {
@@ -30,6 +32,18 @@ pub struct ArchArgs {
     /// centroid counts of Table II (256/128/64) are capped at N/2, N/4, N/8.
     #[arg(long, default_value_t = 1024)]
     pub points: usize,
+    /// point | channel: PointLoc's attention in the scan branch, one weight
+    /// per point broadcast over the channels (the paper; default of a new
+    /// model) or a gate per point and channel (models before this option).
+    /// With `train --resume`: the checkpoint's when not given.
+    #[arg(long)]
+    pub scan_attention: Option<ScanAttention>,
+    /// sum | mean: how the loss's L1 terms reduce over the 2 coordinates,
+    /// the paper's sum (default of a new model) or torch's L1Loss mean as in
+    /// AtLoc (models before this option). With `train --resume`: the
+    /// checkpoint's when not given.
+    #[arg(long)]
+    pub loss_reduction: Option<LossReduction>,
     /// Add the uncertainty head (per-sample aleatoric scales + MC-dropout
     /// epistemic estimate; docs/MODEL.md "Uncertainty").
     #[arg(long)]
@@ -44,7 +58,8 @@ pub struct ArchArgs {
 }
 
 impl ArchArgs {
-    /// The model config these options describe (not yet validated).
+    /// The model config these options describe (not yet validated); options
+    /// not given take [`ModelConfig::new`]'s values (the paper's).
     pub fn config(&self, variant: Variant) -> ModelConfig {
         let mut cfg = ModelConfig::new(variant);
         cfg.norm = self.norm;
@@ -55,6 +70,12 @@ impl ArchArgs {
         cfg.layers = self.layers;
         cfg.preprocess.image_size = self.image_size;
         cfg.set_num_points(self.points);
+        if let Some(a) = self.scan_attention {
+            cfg.scan_attention = a;
+        }
+        if let Some(r) = self.loss_reduction {
+            cfg.loss_reduction = r;
+        }
         if self.uncertainty {
             cfg.uncertainty = Some(UncertaintyConfig {
                 samples: self.uncertainty_samples,

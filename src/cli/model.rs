@@ -166,9 +166,13 @@ fn summary(path: &PathBuf, json: bool) -> anyhow::Result<()> {
             .map(|s| format!("{}/{}/{}/{:?}", s.npoint, s.radius, s.nsample, s.mlp))
             .collect();
         outln!(
-            "scan         {} points, SA {}, group-all {:?} -> d_scan = {}",
+            "scan         {} points, SA {}, attention {}, group-all {:?} -> d_scan = {}",
             cfg.preprocess.num_points,
             sa.join(" "),
+            match cfg.scan_attention {
+                fusionloc::model::ScanAttention::Point => "point (one weight per point)",
+                fusionloc::model::ScanAttention::Channel => "channel (per-channel gate)",
+            },
             cfg.group_all,
             cfg.d_scan
         );
@@ -185,6 +189,10 @@ fn summary(path: &PathBuf, json: bool) -> anyhow::Result<()> {
         "heads        {:?} -> 2 (x2), dropout {}",
         cfg.head_hidden,
         cfg.effective_dropout()
+    );
+    outln!(
+        "loss         L1 terms: {} over the coordinates",
+        cfg.loss_reduction
     );
     outln!(
         "pose stats   mean {:?} std {:?}; site {}",

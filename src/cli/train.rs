@@ -66,7 +66,21 @@ pub struct TrainArgs {
 
 pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     let device = super::parse_device(&a.device)?;
-    let model = a.arch.config(a.variant);
+    let mut model = a.arch.config(a.variant);
+    if let Some(rp) = &a.resume {
+        // Settings added after a checkpoint may have been written: when not
+        // given, continue with the checkpoint's (an old checkpoint reads as
+        // the old forms), so `--resume` with the same command line still works.
+        if a.arch.scan_attention.is_none() || a.arch.loss_reduction.is_none() {
+            let saved = fusionloc::train::checkpoint_model_config(rp)?;
+            if a.arch.scan_attention.is_none() {
+                model.scan_attention = saved.scan_attention;
+            }
+            if a.arch.loss_reduction.is_none() {
+                model.loss_reduction = saved.loss_reduction;
+            }
+        }
+    }
     model.validate()?;
     let stop = Arc::new(AtomicBool::new(false));
     {

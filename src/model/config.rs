@@ -81,6 +81,112 @@ impl std::str::FromStr for Norm {
     }
 }
 
+/// How the L1 terms of the pose loss reduce over a sample's coordinates
+/// (`loss_reduction` in the config; docs/MODEL.md "Loss").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LossReduction {
+    /// The paper's `||p - p^||_1`: the sum over the 2 coordinates, averaged
+    /// over the batch (the default of new models).
+    Sum,
+    /// torch's `nn.L1Loss` as in AtLoc's code: the mean over batch and
+    /// coordinates, i.e. half the sum form for 2 coordinates. What every
+    /// model file written before this setting existed was trained with, so
+    /// a config without the field reads as `mean`.
+    Mean,
+}
+
+impl LossReduction {
+    /// The value a config without the field (an older model file) gets.
+    pub fn legacy() -> Self {
+        LossReduction::Mean
+    }
+
+    /// Coordinates the reduction sums over per sample, as a factor on the
+    /// mean: 2 (x and y, or cos and sin) for `sum`, 1 for `mean`.
+    pub fn per_sample_factor(&self) -> f64 {
+        match self {
+            LossReduction::Sum => 2.0,
+            LossReduction::Mean => 1.0,
+        }
+    }
+}
+
+impl std::fmt::Display for LossReduction {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            LossReduction::Sum => "sum",
+            LossReduction::Mean => "mean",
+        })
+    }
+}
+
+impl std::str::FromStr for LossReduction {
+    type Err = ModelError;
+    fn from_str(s: &str) -> Result<Self, ModelError> {
+        match s.to_ascii_lowercase().as_str() {
+            "sum" => Ok(LossReduction::Sum),
+            "mean" => Ok(LossReduction::Mean),
+            _ => Err(ModelError::Config(format!(
+                "unknown loss reduction `{s}` (sum|mean)"
+            ))),
+        }
+    }
+}
+
+/// The form of PointLoc's attention in the scan branch (`scan_attention` in
+/// the config; docs/MODEL.md "Scan branch").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ScanAttention {
+    /// The paper's form: the last 1x1 conv has one output, `sigmoid` gives
+    /// one weight per point, broadcast over the C channels
+    /// (`scan.attention.out.weight` `(1, C)`). The default of new models.
+    Point,
+    /// A per-channel gate: the last 1x1 conv has C outputs, one weight per
+    /// point and channel (`scan.attention.out.weight` `(C, C)`). What every
+    /// model file written before this setting existed has, so a config
+    /// without the field reads as `channel`.
+    Channel,
+}
+
+impl ScanAttention {
+    /// The value a config without the field (an older model file) gets.
+    pub fn legacy() -> Self {
+        ScanAttention::Channel
+    }
+
+    /// Output channels of `scan.attention.out` for `c` input channels.
+    pub fn out_channels(&self, c: usize) -> usize {
+        match self {
+            ScanAttention::Point => 1,
+            ScanAttention::Channel => c,
+        }
+    }
+}
+
+impl std::fmt::Display for ScanAttention {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            ScanAttention::Point => "point",
+            ScanAttention::Channel => "channel",
+        })
+    }
+}
+
+impl std::str::FromStr for ScanAttention {
+    type Err = ModelError;
+    fn from_str(s: &str) -> Result<Self, ModelError> {
+        match s.to_ascii_lowercase().as_str() {
+            "point" => Ok(ScanAttention::Point),
+            "channel" => Ok(ScanAttention::Channel),
+            _ => Err(ModelError::Config(format!(
+                "unknown scan attention `{s}` (point|channel)"
+            ))),
+        }
+    }
+}
+
 /// The image branch's CNN.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -223,6 +329,14 @@ pub struct ModelConfig {
     /// Hidden widths of the group-all MLP; a last layer to `d_scan` follows.
     #[serde(default = "default_group_all")]
     pub group_all: Vec<usize>,
+    /// Form of PointLoc's attention (scan branch). Absent in files written
+    /// before it existed: those read as the per-channel gate they have.
+    #[serde(default = "ScanAttention::legacy")]
+    pub scan_attention: ScanAttention,
+    /// Reduction of the loss's L1 terms. Absent in files written before it
+    /// existed: those read as the mean they were trained with.
+    #[serde(default = "LossReduction::legacy")]
+    pub loss_reduction: LossReduction,
     pub preprocess: PreprocessConfig,
     #[serde(default)]
     pub pose_stats: PoseStats,
@@ -242,7 +356,8 @@ pub struct ModelConfig {
 
 impl ModelConfig {
     /// A config with the paper's defaults for the given variant
-    /// (ResNet-34, 256x256 images, 1024 points, d = 256, N_h = 2, N_l = 6, BN).
+    /// (ResNet-34, 256x256 images, 1024 points, d = 256, N_h = 2, N_l = 6, BN,
+    /// one attention weight per point, the L1 terms summed over coordinates).
     pub fn new(variant: Variant) -> Self {
         Self {
             variant,
@@ -256,6 +371,8 @@ impl ModelConfig {
             head_hidden: default_head_hidden(),
             sa: default_sa(),
             group_all: default_group_all(),
+            scan_attention: ScanAttention::Point,
+            loss_reduction: LossReduction::Sum,
             preprocess: PreprocessConfig::default(),
             pose_stats: PoseStats::default(),
             site_id: None,
@@ -620,6 +737,44 @@ mod tests {
             .contains("image_size"));
         big.preprocess.image_size = MAX_IMAGE_SIZE;
         big.validate().unwrap();
+    }
+
+    #[test]
+    fn new_configs_are_the_paper_forms_and_old_json_reads_as_the_old_forms() {
+        // New models: the paper's forms, written explicitly into the JSON.
+        let c = ModelConfig::new(Variant::FusionLoc);
+        assert_eq!(c.scan_attention, ScanAttention::Point);
+        assert_eq!(c.loss_reduction, LossReduction::Sum);
+        let t = ModelConfig::tiny(Variant::PointLoc, 32, 64);
+        assert_eq!(
+            (t.scan_attention, t.loss_reduction),
+            (ScanAttention::Point, LossReduction::Sum)
+        );
+        let mut j = serde_json::to_value(&c).unwrap();
+        assert_eq!(j["scan_attention"], "point");
+        assert_eq!(j["loss_reduction"], "sum");
+        // A config written before the fields existed has neither key: it
+        // must read as what such a model was built and trained with.
+        let o = j.as_object_mut().unwrap();
+        o.remove("scan_attention");
+        o.remove("loss_reduction");
+        let old: ModelConfig = serde_json::from_value(j).unwrap();
+        assert_eq!(old.scan_attention, ScanAttention::Channel);
+        assert_eq!(old.loss_reduction, LossReduction::Mean);
+        // And round-trips with them now explicit.
+        let again = serde_json::to_value(&old).unwrap();
+        assert_eq!(again["scan_attention"], "channel");
+        assert_eq!(again["loss_reduction"], "mean");
+        assert_eq!(
+            "Channel".parse::<ScanAttention>().unwrap(),
+            ScanAttention::Channel
+        );
+        assert_eq!(
+            "mean".parse::<LossReduction>().unwrap(),
+            LossReduction::Mean
+        );
+        assert!("gate".parse::<ScanAttention>().is_err());
+        assert!("max".parse::<LossReduction>().is_err());
     }
 
     #[test]

@@ -23,6 +23,24 @@ fn fmt_shape(s: &[usize]) -> String {
     format!("f32 {s:?}")
 }
 
+/// The expected shape of `name` in a mismatch error, with the config setting
+/// that decides it where a shape depends on more than the layer widths.
+fn expected_desc(cfg: &ModelConfig, name: &str, shape: &[usize]) -> String {
+    if name.starts_with("scan.attention.out.") {
+        let per = match cfg.scan_attention {
+            crate::model::ScanAttention::Point => "one weight per point",
+            crate::model::ScanAttention::Channel => "one per point and channel",
+        };
+        format!(
+            "{} (the config's scan_attention = \"{}\": {per})",
+            fmt_shape(shape),
+            cfg.scan_attention
+        )
+    } else {
+        fmt_shape(shape)
+    }
+}
+
 /// Serialises named tensors with `cfg` after checking them against it.
 /// `loss.beta`/`loss.gamma`, when absent, are written with their initial values.
 pub fn tensors_to_bytes(
@@ -47,7 +65,7 @@ pub fn tensors_to_bytes(
         if t.dims() != shape.as_slice() || t.dtype() != DType::F32 {
             return Err(ModelError::Mismatch {
                 name: name.clone(),
-                expected: fmt_shape(shape),
+                expected: expected_desc(cfg, name, shape),
                 found: format!("{:?} {:?}", t.dtype(), t.dims()),
             });
         }
@@ -144,7 +162,7 @@ pub fn load_model_bytes(
         if view.dtype() != safetensors::Dtype::F32 || view.shape() != shape.as_slice() {
             return Err(ModelError::Mismatch {
                 name: name.clone(),
-                expected: fmt_shape(shape),
+                expected: expected_desc(&cfg, name, shape),
                 found: format!("{:?} {:?}", view.dtype(), view.shape()),
             });
         }

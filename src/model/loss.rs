@@ -1,16 +1,31 @@
 //! The pose loss with learnable weights (AtLoc/PointLoc, paper Sec. IV-B):
-//! `L = |p - p^|_1 e^-beta + beta + |q - q^|_1 e^-gamma + gamma`, where
-//! `|.|_1` is torch's `L1Loss` (mean absolute error over batch and both
-//! coordinates), as in AtLoc's `criterion`.
+//! `L = ||p - p^||_1 e^-beta + beta + ||q - q^||_1 e^-gamma + gamma`, batch
+//! mean of per-sample terms. How `||.||_1` reduces over a sample's two
+//! coordinates is the config's [`LossReduction`]:
+//! - `sum` (the paper's norm, default of new models): `|dx| + |dy|`,
+//!   `|dcos| + |dsin|`;
+//! - `mean` (torch's `L1Loss` as in AtLoc's `criterion`; every model file
+//!   written before the setting existed): half of that.
+//!
+//! Writing `k` = 2 (sum) or 1 (mean), `L = k M_p e^-beta + beta + k M_q
+//! e^-gamma + gamma` with `M` the mean absolute errors over batch and
+//! coordinates. Since `k e^-beta = e^-(beta - ln k)`, the sum form is the
+//! mean form with beta and gamma shifted by `ln 2` (plus a constant): the
+//! same optimum, but a start from `beta0 = 0`, `gamma0 = -3` weights both
+//! terms 2x as much as the mean form does.
 //!
 //! With the uncertainty head (`PoseOutput::log_scale` present) beta and gamma
 //! become per-sample log-scales `s = (s_x, s_y, s_q)` and the loss is the
 //! matching Laplace negative log-likelihood (constants dropped), averaged over
-//! the batch: `mean_i [ (sum_a |p_ia - p^_ia| e^-s_ia + s_ia) / 2
-//! + r_i e^-s_iq + s_iq ]` with `r_i = mean_c |q_ic - q^_ic|`. With every
-//! `s_x = s_y = beta`, `s_q = gamma` it is the loss above. `loss.beta` and
-//! `loss.gamma` are then unused (kept so every file has the same tensors).
+//! the batch: `mean_i [ (sum_a k |p_ia - p^_ia| e^-s_ia + s_ia) / 2
+//! + k r_i e^-s_iq + s_iq ]` with `r_i = mean_c |q_ic - q^_ic|`. With every
+//! `s_x = s_y = beta`, `s_q = gamma` it is the loss above, in either form.
+//! Its optimum is `e^s = k E|d|`, so a Laplace scale is `b = e^s / k`
+//! ([`LossReduction::per_sample_factor`]; the `Predictor` divides by it).
+//! `loss.beta` and `loss.gamma` are then unused (kept so every file has the
+//! same tensors).
 
+use super::config::LossReduction;
 use super::net::PoseOutput;
 use candle_core::{Result, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -23,9 +38,10 @@ pub const GAMMA0: f64 = -3.0;
 #[derive(Debug, Clone)]
 pub struct LossParts {
     pub total: Tensor,
-    /// Mean |p - p^| on normalised positions.
+    /// Mean |p - p^| on normalised positions over batch and coordinates
+    /// (whatever the reduction of the loss: comparable across models).
     pub position: Tensor,
-    /// Mean |q - q^|.
+    /// Mean |q - q^| over batch and coordinates.
     pub orientation: Tensor,
 }
 
@@ -35,16 +51,23 @@ pub struct LossParts {
 pub struct PoseLoss {
     beta: Tensor,
     gamma: Tensor,
+    reduction: LossReduction,
 }
 
 impl PoseLoss {
-    /// `vb` is the model's root builder; tensors go under `loss.`.
-    pub fn new(vb: VarBuilder) -> Result<Self> {
+    /// `vb` is the model's root builder; tensors go under `loss.` (the same
+    /// two in either reduction). `reduction`: the config's `loss_reduction`.
+    pub fn new(vb: VarBuilder, reduction: LossReduction) -> Result<Self> {
         let vb = vb.pp("loss");
         Ok(Self {
             beta: vb.get_with_hints(1, "beta", Init::Const(BETA0))?,
             gamma: vb.get_with_hints(1, "gamma", Init::Const(GAMMA0))?,
+            reduction,
         })
+    }
+
+    pub fn reduction(&self) -> LossReduction {
+        self.reduction
     }
 
     /// `target_p_norm`: `(B, 2)` normalised positions; `target_q`: `(B, 2)` `(cos, sin)`.
@@ -58,13 +81,17 @@ impl PoseLoss {
         let dq = (&out.orientation - target_q)?.abs()?;
         let lp = dp.mean_all()?;
         let lq = dq.mean_all()?;
+        let k = self.reduction.per_sample_factor();
         if let Some(s) = &out.log_scale {
             // (B, 2) position log-scales, (B,) orientation log-scale.
             let sp = s.narrow(1, 0, 2)?;
             let sq = s.narrow(1, 2, 1)?.squeeze(1)?;
             let rq = dq.mean(1)?;
-            let pos = ((dp * sp.neg()?.exp()?)? + &sp)?.mean(1)?;
-            let ori = ((rq * sq.neg()?.exp()?)? + &sq)?;
+            // `k = 1` (mean) multiplies by nothing, so the pre-existing
+            // computation and its rounding are unchanged.
+            let scaled = |t: Tensor| if k == 1.0 { Ok(t) } else { t.affine(k, 0.0) };
+            let pos = (scaled((dp * sp.neg()?.exp()?)?)? + &sp)?.mean(1)?;
+            let ori = (scaled((rq * sq.neg()?.exp()?)?)? + &sq)?;
             let total = (pos + ori)?.mean_all()?;
             return Ok(LossParts {
                 total,
@@ -74,8 +101,15 @@ impl PoseLoss {
         }
         let beta = self.beta.reshape(())?;
         let gamma = self.gamma.reshape(())?;
+        // The per-sample sum over the 2 coordinates, averaged over the
+        // batch, is k times the mean over both (`k = 1`: left untouched).
+        let (tp, tq) = if k == 1.0 {
+            (lp.clone(), lq.clone())
+        } else {
+            (lp.affine(k, 0.0)?, lq.affine(k, 0.0)?)
+        };
         let total =
-            ((((&lp * beta.neg()?.exp()?)? + &beta)? + (&lq * gamma.neg()?.exp()?)?)? + &gamma)?;
+            ((((&tp * beta.neg()?.exp()?)? + &beta)? + (&tq * gamma.neg()?.exp()?)?)? + &gamma)?;
         Ok(LossParts {
             total,
             position: lp,

@@ -24,7 +24,9 @@ mod spec;
 mod uncertainty;
 mod validate;
 
-pub use config::{Backbone, ModelConfig, Norm, PoseStats, SaConfig, Variant};
+pub use config::{
+    Backbone, LossReduction, ModelConfig, Norm, PoseStats, SaConfig, ScanAttention, Variant,
+};
 pub use error::ModelError;
 pub use io::{
     fill_varmap, import_torchvision, load_model_bytes, load_model_file, model_to_bytes,

@@ -175,6 +175,7 @@ impl PoseNet {
                 &cfg.sa,
                 &cfg.group_all,
                 cfg.d_scan,
+                cfg.scan_attention,
                 vb.pp("scan"),
             )?)
         } else {
@@ -621,7 +622,7 @@ pub fn count_macs(cfg: &ModelConfig) -> MacCount {
             + SelfAttention::macs(cfg.d_img, 1);
     }
     if inputs.scan {
-        m.scan = ScanBranch::macs(&cfg.sa, &cfg.group_all, cfg.d_scan);
+        m.scan = ScanBranch::macs(&cfg.sa, &cfg.group_all, cfg.d_scan, cfg.scan_attention);
     }
     let d = cfg.feature_dim();
     if cfg.variant == Variant::FusionLoc {

@@ -344,10 +344,13 @@ impl Predictor {
         }
         let pose = self.pose_of(&r.p, &r.q);
         let st = &self.cfg.pose_stats;
-        // Laplace scales b; sigma = sqrt(2) b. Positions: normalised units times
-        // the pose std. Heading: the loss scales r = (|dcos| + |dsin|) / 2,
-        // which is |dtheta| (|cos| + |sin|) / 2 to first order.
-        let b = |k: usize| (r.s[k] as f64).clamp(-30.0, 30.0).exp();
+        // Laplace scales b; sigma = sqrt(2) b. The loss's optimum is
+        // e^s = k E|d| (k = 2 for the sum reduction, 1 for the mean; see
+        // `loss`), so b = e^s / k. Positions: normalised units times the pose
+        // std. Heading: b scales r = (|dcos| + |dsin|) / 2, which is
+        // |dtheta| (|cos| + |sin|) / 2 to first order.
+        let k_red = self.cfg.loss_reduction.per_sample_factor();
+        let b = |k: usize| (r.s[k] as f64).clamp(-30.0, 30.0).exp() / k_red;
         let kappa = pose.theta.cos().abs() + pose.theta.sin().abs();
         let sqrt2 = std::f64::consts::SQRT_2;
         let aleatoric_std = [

@@ -63,7 +63,7 @@ fn recorded(cfg: &ModelConfig) -> Result<BTreeMap<String, (Vec<usize>, Init)>, M
     let map: Recorded = Arc::new(Mutex::new(BTreeMap::new()));
     let vb = VarBuilder::from_backend(Box::new(Recorder(map.clone())), DType::F32, Device::Cpu);
     PoseNet::new(vb.clone(), cfg)?;
-    PoseLoss::new(vb)?;
+    PoseLoss::new(vb, cfg.loss_reduction)?;
     let out = map.lock().clone();
     Ok(out)
 }
@@ -135,7 +135,7 @@ pub fn build_model(
     let varmap = init_varmap(cfg, seed, device)?;
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
     let net = PoseNet::new(vb.clone(), cfg)?;
-    let loss = PoseLoss::new(vb)?;
+    let loss = PoseLoss::new(vb, cfg.loss_reduction)?;
     Ok((varmap, net, loss))
 }
 

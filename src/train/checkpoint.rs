@@ -104,6 +104,29 @@ pub fn save_checkpoint(
     )
 }
 
+/// The model config stored in a checkpoint, from its header alone (no
+/// tensors are read into memory beyond the file itself). Settings missing
+/// from an older checkpoint take their serde defaults (the old forms).
+pub fn checkpoint_model_config(path: &Path) -> Result<crate::model::ModelConfig, TrainError> {
+    let bytes = std::fs::read(path).map_err(|e| TrainError::io(path, e))?;
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| TrainError::format(path, format!("not a safetensors file: {e}")))?;
+    let json = header
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(CHECKPOINT_METADATA_KEY))
+        .ok_or_else(|| {
+            TrainError::format(
+                path,
+                format!("not a checkpoint: no {CHECKPOINT_METADATA_KEY} metadata"),
+            )
+        })?;
+    let meta: CheckpointMeta = serde_json::from_str(json)
+        .map_err(|e| TrainError::format(path, format!("bad checkpoint metadata: {e}")))?;
+    serde_json::from_value(meta.model_config)
+        .map_err(|e| TrainError::format(path, format!("checkpoint model config: {e}")))
+}
+
 /// Reads a checkpoint written by [`save_checkpoint`].
 pub fn load_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint, TrainError> {
     let (tensors, meta) = read_safetensors(path, device)?;

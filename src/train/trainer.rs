@@ -378,7 +378,7 @@ fn build(cfg: &ModelConfig, seed: u64, device: &Device) -> Result<Model, TrainEr
 fn rebuild_with(cfg: &ModelConfig, device: &Device, varmap: VarMap) -> Result<Model, TrainError> {
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
     let net = PoseNet::new(vb.clone(), cfg)?;
-    let loss = PoseLoss::new(vb)?;
+    let loss = PoseLoss::new(vb, cfg.loss_reduction)?;
     Ok(Model {
         varmap,
         net,
