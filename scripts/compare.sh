@@ -41,6 +41,8 @@ LAYERS=${LAYERS:-2}
 DEVICE=${DEVICE:-cpu}
 JITTER=${JITTER:-1}          # 0: no colour jitter (random crops stay on)
 UNCERTAINTY=${UNCERTAINTY:-0} # 1: train with --uncertainty (docs/MODEL.md)
+SCAN_ATTENTION=${SCAN_ATTENTION:-point}  # point (the paper) | channel (models before the option)
+LOSS_REDUCTION=${LOSS_REDUCTION:-sum}    # sum (the paper) | mean (AtLoc's L1Loss; models before the option)
 
 if [[ -z "$BIN" ]]; then
   cargo build --release --quiet
@@ -51,7 +53,7 @@ jitter=()
 [[ "$JITTER" == 0 ]] && jitter=(--no-jitter)
 [[ "$UNCERTAINTY" == 1 ]] && jitter+=(--uncertainty)
 mkdir -p "$OUT/data" "$OUT/models" "$OUT/results" "$OUT/plots"
-echo "settings: epochs=$EPOCHS batch=$BATCH lr=$LR wd=$WD backbone=$BACKBONE image=$IMAGE_SIZE points=$POINTS d=$D heads=$HEADS layers=$LAYERS jitter=$JITTER uncertainty=$UNCERTAINTY seed=$SEED scale01=$SCALE01 stride01=$STRIDE01 scale02=$SCALE02 stride02=$STRIDE02" | tee "$OUT/settings.txt"
+echo "settings: epochs=$EPOCHS batch=$BATCH lr=$LR wd=$WD backbone=$BACKBONE image=$IMAGE_SIZE points=$POINTS d=$D heads=$HEADS layers=$LAYERS jitter=$JITTER uncertainty=$UNCERTAINTY scan_attention=$SCAN_ATTENTION loss_reduction=$LOSS_REDUCTION seed=$SEED scale01=$SCALE01 stride01=$STRIDE01 scale02=$SCALE02 stride02=$STRIDE02" | tee "$OUT/settings.txt"
 
 for site in $SITES; do
   case $site in
@@ -84,6 +86,7 @@ for site in $SITES; do
       --d-img "$D" --d-scan "$D" --heads "$HEADS" --layers "$LAYERS" \
       --epochs "$EPOCHS" --batch "$BATCH" --lr "$LR" --weight-decay "$WD" \
       --seed "$SEED" --eval-every "$EVAL_EVERY" --device "$DEVICE" --quiet "${jitter[@]}" \
+      --scan-attention "$SCAN_ATTENTION" --loss-reduction "$LOSS_REDUCTION" \
       --out "$model"
     echo "$site $method: $(( $(date +%s) - start )) s" | tee -a "$OUT/times.txt"
     "$BIN" eval --data "$data" --model "$model" --plots "$OUT/plots/$site-$method" \

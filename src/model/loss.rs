@@ -17,8 +17,9 @@
 //! With the uncertainty head (`PoseOutput::log_scale` present) beta and gamma
 //! become per-sample log-scales `s = (s_x, s_y, s_q)` and the loss is the
 //! matching Laplace negative log-likelihood (constants dropped), averaged over
-//! the batch: `mean_i [ (sum_a k |p_ia - p^_ia| e^-s_ia + s_ia) / 2
-//! + k r_i e^-s_iq + s_iq ]` with `r_i = mean_c |q_ic - q^_ic|`. With every
+//! the batch:
+//! `mean_i [ (sum_a k |p_ia - p^_ia| e^-s_ia + s_ia) / 2 + k r_i e^-s_iq + s_iq ]`
+//! with `r_i = mean_c |q_ic - q^_ic|`. With every
 //! `s_x = s_y = beta`, `s_q = gamma` it is the loss above, in either form.
 //! Its optimum is `e^s = k E|d|`, so a Laplace scale is `b = e^s / k`
 //! ([`LossReduction::per_sample_factor`]; the `Predictor` divides by it).

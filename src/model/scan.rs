@@ -8,9 +8,10 @@ use candle_core::{Result, Tensor, D};
 use candle_nn::{Linear, Module, VarBuilder};
 
 /// PointLoc's self-attention on features `f` `(B, M, C)`: a weight
-/// `w = sigmoid(out(MLP(f)))`, output `f * w` (same shape). MLP = 1x1 conv
-/// + BN + ReLU (`mlp.0`, C -> C), then a 1x1 conv with bias (`out`) whose
-/// width the form decides:
+/// `w = sigmoid(out(MLP(f)))`, output `f * w` (same shape). MLP = one 1x1
+/// conv, BN and ReLU (`mlp.0`, C -> C), then a 1x1 conv with bias (`out`)
+/// whose width the form decides:
+///
 /// - [`ScanAttention::Point`] (the paper): `out` C -> 1, `w` `(B, M, 1)`,
 ///   one weight per point broadcast over the C channels;
 /// - [`ScanAttention::Channel`]: `out` C -> C, `w` `(B, M, C)`, a gate per
