@@ -72,7 +72,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         // given, continue with the checkpoint's (an old checkpoint reads as
         // the old forms), so `--resume` with the same command line still works.
         if a.arch.scan_attention.is_none() || a.arch.loss_reduction.is_none() {
-            let saved = fusionloc::train::checkpoint_model_config(rp)?;
+            let saved = fusionloc::train::checkpoint::checkpoint_model_config(rp)?;
             if a.arch.scan_attention.is_none() {
                 model.scan_attention = saved.scan_attention;
             }

@@ -17,7 +17,6 @@ mod tensorfile;
 mod trainer;
 pub mod uncertainty;
 
-pub use checkpoint::checkpoint_model_config;
 pub use trainer::{
     evaluate_samples, evaluate_split, pose_stats, prepare_sample, train, train_until, TrainConfig,
     TrainOutcome, TrainRun,
