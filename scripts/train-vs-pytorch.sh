@@ -13,6 +13,9 @@
 #                                   (the paper-scale lines; "all" = every config there)
 #   THREADS=2                       torch.set_num_threads of the peer
 #   OUT=/tmp/fusionloc-vs-pytorch   data set, models, raw results (results.csv)
+#   OPS=1                           also run our trainer on candle's tensor ops
+#                                   (FUSIONLOC_NO_TRAIN_KERNELS=1, the path before
+#                                   issue 16) as a third side, "rust-ops"
 # The Rust side runs scripts/train-throughput.sh with ONLY=<config>: its
 # samples/s is metrics.csv's, i.e. every batch of the one epoch (the first
 # included) over the epoch's wall time, loader included. The peer runs the
@@ -32,6 +35,7 @@ ROUNDS=${ROUNDS:-3}
 CONFIGS=${CONFIGS:-r34-atloc-b8,r34-fusionloc-bn-b8}
 THREADS=${THREADS:-2}
 OUT=${OUT:-/tmp/fusionloc-vs-pytorch}
+OPS=${OPS:-0}
 peer="$root/benches/peers/fusionloc_train.py"
 
 [[ -x $BIN ]] || { echo "no binary at BIN=$BIN (cargo build --release)" >&2; exit 1; }
@@ -76,9 +80,12 @@ for ((r = 1; r <= ROUNDS; r++)); do
     name=${words[0]}
     args=("${words[@]:1}")
     if ((r % 2)); then order=(rust torch); else order=(torch rust); fi
+    ((OPS)) && order+=(rust-ops)
     for side in "${order[@]}"; do
       if [[ $side == rust ]]; then
         echo "$r,$name,rust,$(run_rust "$name")," >>"$results"
+      elif [[ $side == rust-ops ]]; then
+        echo "$r,$name,rust-ops,$(FUSIONLOC_NO_TRAIN_KERNELS=1 run_rust "$name")," >>"$results"
       else
         IFS=, read -r mean median < <(run_torch "$name" "${args[@]}")
         echo "$r,$name,torch-mean,$mean," >>"$results"
@@ -104,6 +111,10 @@ for line in "${lines[@]}"; do
   read -r rm rlo rhi < <(stats rust)
   read -r tm tlo thi < <(stats torch-mean)
   read -r dm dlo dhi < <(stats torch-median)
+  if ((OPS)); then
+    read -r om olo ohi < <(stats rust-ops)
+    printf '%-24s rust on tensor ops: %.2f [%.2f, %.2f] samples/s\n' "$name" "$om" "$olo" "$ohi"
+  fi
   printf '%-24s %-26s %-26s %-26s %s\n' "$name" \
     "$(printf '%.2f [%.2f, %.2f]' "$rm" "$rlo" "$rhi")" \
     "$(printf '%.2f [%.2f, %.2f]' "$tm" "$tlo" "$thi")" \
