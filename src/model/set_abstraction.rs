@@ -3,7 +3,8 @@
 //!
 //! Farthest point sampling and ball query are index computations done on the
 //! CPU over the `(B, N, 2)` coordinates (no gradient flows through indices);
-//! features are gathered with `index_select`, so gradients reach every MLP.
+//! on the CPU the grouping is one gather op with a scatter-add backward
+//! ([`GroupGather`]), elsewhere `index_select`; gradients reach every MLP.
 //! Layout is channel-last: features `(B, M, C)`, groups `(B, M, K, C)`.
 
 use super::config::SaConfig;
@@ -11,6 +12,7 @@ use super::layers::BatchNorm;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Device, Layout, Result, Shape, Tensor, D};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
+use std::sync::Arc;
 
 /// Farthest point sampling on `n` points (`xy` = `n*2` interleaved). Starts
 /// at point 0 (fixed, so the same input always gives the same output); each
@@ -207,6 +209,402 @@ fn index_tensor(batch_idx: &[Vec<usize>], per_batch: usize, dev: &Device) -> Res
     Tensor::from_vec(flat, n, dev)
 }
 
+/// Row indices of one set-abstraction layer's groups over the batch's
+/// flattened `(B·N, ·)` rows, batch-major: `rows[(b·M + m)·K + k]` is
+/// neighbour `k` of centre `m` of sample `b` (a row in `b·N..(b+1)·N`),
+/// `centres[b·M + m]` that centre's row.
+#[derive(Debug)]
+struct GroupIndex {
+    b: usize,
+    n: usize,
+    m: usize,
+    k: usize,
+    rows: Vec<u32>,
+    centres: Vec<u32>,
+}
+
+impl GroupIndex {
+    /// From per-sample indices (`group_idx[b]`: `M·K` point indices in
+    /// `0..N`, `centre_idx[b]`: `M`).
+    fn new(
+        group_idx: &[Vec<usize>],
+        centre_idx: &[Vec<usize>],
+        n: usize,
+        m: usize,
+        k: usize,
+    ) -> Result<Self> {
+        let b = group_idx.len();
+        if centre_idx.len() != b
+            || group_idx.iter().any(|g| g.len() != m * k)
+            || centre_idx.iter().any(|c| c.len() != m)
+            || group_idx
+                .iter()
+                .chain(centre_idx)
+                .flatten()
+                .any(|&i| i >= n)
+            || b * n > u32::MAX as usize
+        {
+            candle_core::bail!("group index: inconsistent indices for B={b} N={n} M={m} K={k}");
+        }
+        let flat = |v: &[Vec<usize>]| -> Vec<u32> {
+            v.iter()
+                .enumerate()
+                .flat_map(|(bi, v)| v.iter().map(move |&i| (bi * n + i) as u32))
+                .collect()
+        };
+        Ok(Self {
+            b,
+            n,
+            m,
+            k,
+            rows: flat(group_idx),
+            centres: flat(centre_idx),
+        })
+    }
+
+    /// Rows of the grouped output `(B·M·K)`.
+    fn out_rows(&self) -> usize {
+        self.b * self.m * self.k
+    }
+
+    /// The grouped `(B·M·K, 2 + C)` rows: `xy[row] - xy[centre]` then
+    /// `feats[row]` (`xy` `(B·N, 2)`, `feats` `(B·N, C)`, both row-major).
+    fn gather(&self, xy: &[f32], feats: Option<(&[f32], usize)>) -> Vec<f32> {
+        let c = feats.map_or(0, |f| f.1);
+        let w = 2 + c;
+        let (mk, k) = (self.m * self.k, self.k);
+        let mut out = vec![0f32; self.out_rows() * w];
+        if mk == 0 || w == 0 {
+            return out;
+        }
+        out.par_chunks_mut(mk * w)
+            .enumerate()
+            .for_each(|(bi, dst)| {
+                let rows = &self.rows[bi * mk..][..mk];
+                let centres = &self.centres[bi * self.m..][..self.m];
+                for (r, (d, &src)) in dst.chunks_exact_mut(w).zip(rows).enumerate() {
+                    let (s, ctr) = (src as usize, centres[r / k] as usize);
+                    d[0] = xy[2 * s] - xy[2 * ctr];
+                    d[1] = xy[2 * s + 1] - xy[2 * ctr + 1];
+                    if let Some((f, c)) = feats {
+                        d[2..].copy_from_slice(&f[s * c..][..c]);
+                    }
+                }
+            });
+        out
+    }
+
+    /// Backward of [`Self::gather`] for the features: `(B·N, C)`, each
+    /// row the sum of the gradient rows (columns `2..2+C` of `grad`
+    /// `(B·M·K, 2+C)`) that gathered it, summed in group order.
+    fn scatter_feats(&self, grad: &[f32], c: usize) -> Vec<f32> {
+        let w = 2 + c;
+        let mk = self.m * self.k;
+        let mut out = vec![0f32; self.b * self.n * c];
+        if c == 0 || self.n == 0 {
+            return out;
+        }
+        out.par_chunks_mut(self.n * c)
+            .enumerate()
+            .for_each(|(bi, dst)| {
+                let base = bi * self.n;
+                let rows = &self.rows[bi * mk..][..mk];
+                let g = &grad[bi * mk * w..][..mk * w];
+                for (gr, &src) in g.chunks_exact(w).zip(rows) {
+                    let d = &mut dst[(src as usize - base) * c..][..c];
+                    for (a, v) in d.iter_mut().zip(&gr[2..]) {
+                        *a += *v;
+                    }
+                }
+            });
+        out
+    }
+
+    /// Backward of [`Self::gather`] for the coordinates: `(B·N, 2)`, `+g`
+    /// at each gathered row and `-g` at its centre.
+    fn scatter_xy(&self, grad: &[f32], w: usize) -> Vec<f32> {
+        let (mk, k) = (self.m * self.k, self.k);
+        let mut out = vec![0f32; self.b * self.n * 2];
+        if self.n == 0 {
+            return out;
+        }
+        out.par_chunks_mut(self.n * 2)
+            .enumerate()
+            .for_each(|(bi, dst)| {
+                let base = bi * self.n;
+                let rows = &self.rows[bi * mk..][..mk];
+                let centres = &self.centres[bi * self.m..][..self.m];
+                let g = &grad[bi * mk * w..][..mk * w];
+                for (r, (gr, &src)) in g.chunks_exact(w).zip(rows).enumerate() {
+                    let (s, ctr) = (src as usize - base, centres[r / k] as usize - base);
+                    dst[2 * s] += gr[0];
+                    dst[2 * s + 1] += gr[1];
+                    dst[2 * ctr] -= gr[0];
+                    dst[2 * ctr + 1] -= gr[1];
+                }
+            });
+        out
+    }
+}
+
+/// The grouping of a set-abstraction layer as one op: `(B·N, 2)`
+/// coordinates (and `(B·N, C)` features) -> `(B·M·K, 2 + C)` rows of
+/// relative coordinates and features, with a scatter-add backward. Replaces
+/// two `index_select`s, a broadcast subtraction and a concatenation (and
+/// their backward chains) on the CPU.
+struct GroupGather(Arc<GroupIndex>);
+
+/// Backward of [`GroupGather`]: the gradient `(B·M·K, 2 + C)` scattered to
+/// the coordinates (`feats: None`) or to the `C` feature channels.
+struct GroupScatter {
+    index: Arc<GroupIndex>,
+    feats: Option<usize>,
+}
+
+fn check_rows(idx: &GroupIndex, l: &Layout, w: usize, what: &str) -> Result<()> {
+    let (r, c) = l.shape().dims2()?;
+    if r != idx.b * idx.n || c != w {
+        candle_core::bail!(
+            "group gather: {what} has shape {:?}, want ({}, {w})",
+            l.shape(),
+            idx.b * idx.n
+        );
+    }
+    Ok(())
+}
+
+impl CustomOp1 for GroupGather {
+    fn name(&self) -> &'static str {
+        "group-gather"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        check_rows(&self.0, l, 2, "xy")?;
+        let out = self.0.gather(f32_slice(s, l)?, None);
+        Ok((CpuStorage::F32(out), Shape::from((self.0.out_rows(), 2))))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        if !arg.track_op() {
+            return Ok(None);
+        }
+        let op = GroupScatter {
+            index: self.0.clone(),
+            feats: None,
+        };
+        Ok(Some(grad_res.contiguous()?.apply_op1_no_bwd(&op)?))
+    }
+}
+
+impl CustomOp2 for GroupGather {
+    fn name(&self) -> &'static str {
+        "group-gather"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        check_rows(&self.0, l1, 2, "xy")?;
+        let c = l2.shape().dims2()?.1;
+        check_rows(&self.0, l2, c, "features")?;
+        let out = self
+            .0
+            .gather(f32_slice(s1, l1)?, Some((f32_slice(s2, l2)?, c)));
+        Ok((
+            CpuStorage::F32(out),
+            Shape::from((self.0.out_rows(), 2 + c)),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        xy: &Tensor,
+        feats: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = grad_res.contiguous()?;
+        let gxy = if xy.track_op() {
+            let op = GroupScatter {
+                index: self.0.clone(),
+                feats: None,
+            };
+            Some(g.apply_op1_no_bwd(&op)?)
+        } else {
+            None
+        };
+        let gf = if feats.track_op() {
+            let op = GroupScatter {
+                index: self.0.clone(),
+                feats: Some(feats.dim(1)?),
+            };
+            Some(g.apply_op1_no_bwd(&op)?)
+        } else {
+            None
+        };
+        Ok((gxy, gf))
+    }
+}
+
+impl CustomOp1 for GroupScatter {
+    fn name(&self) -> &'static str {
+        "group-scatter"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = f32_slice(s, l)?;
+        let (r, w) = l.shape().dims2()?;
+        let c = self.feats.unwrap_or(w.saturating_sub(2));
+        if r != self.index.out_rows() || w != 2 + c {
+            candle_core::bail!("group scatter: gradient shape {:?} mismatch", l.shape());
+        }
+        let rows = self.index.b * self.index.n;
+        Ok(match self.feats {
+            Some(c) => (
+                CpuStorage::F32(self.index.scatter_feats(g, c)),
+                Shape::from((rows, c)),
+            ),
+            None => (
+                CpuStorage::F32(self.index.scatter_xy(g, w)),
+                Shape::from((rows, 2)),
+            ),
+        })
+    }
+}
+
+/// The grouped rows of a set-abstraction layer, `(B·M·K, 2 + C)`: for
+/// neighbour `k` of centre `m` of sample `b`, the neighbour's coordinates
+/// relative to the centre, then its `C` features (none when `feats` is
+/// `None`). `xy` `(B·N, 2)`, `feats` `(B·N, C)`; `centre_idx[b]` (`M`) and
+/// `group_idx[b]` (`M·K`) index the sample's `N` points; `nmk` = `(N, M, K)`.
+/// One [`GroupGather`] op on the CPU; elsewhere [`group_points_reference`].
+fn group_points(
+    xy: &Tensor,
+    feats: Option<&Tensor>,
+    centre_idx: &[Vec<usize>],
+    group_idx: &[Vec<usize>],
+    nmk: (usize, usize, usize),
+) -> Result<Tensor> {
+    let f32_cpu = |t: &Tensor| t.device().is_cpu() && t.dtype() == candle_core::DType::F32;
+    if !f32_cpu(xy) || !feats.is_none_or(f32_cpu) {
+        return group_points_reference(xy, feats, centre_idx, group_idx, nmk);
+    }
+    let (n, m, k) = nmk;
+    let op = GroupGather(Arc::new(GroupIndex::new(group_idx, centre_idx, n, m, k)?));
+    let xy = xy.contiguous()?;
+    match feats {
+        Some(f) => xy.apply_op2(&f.contiguous()?, op),
+        None => xy.apply_op1(op),
+    }
+}
+
+/// [`group_points`] from generic (any-device) ops: `index_select` of the
+/// coordinates, centres and features, a broadcast subtraction and a
+/// concatenation; the reference the CPU op is tested against.
+fn group_points_reference(
+    xy: &Tensor,
+    feats: Option<&Tensor>,
+    centre_idx: &[Vec<usize>],
+    group_idx: &[Vec<usize>],
+    (n, m, k): (usize, usize, usize),
+) -> Result<Tensor> {
+    let dev = xy.device();
+    let b = group_idx.len();
+    let centres = xy
+        .index_select(&index_tensor(centre_idx, n, dev)?, 0)?
+        .reshape((b, m, 1, 2))?;
+    let gidx = index_tensor(group_idx, n, dev)?;
+    let rel = xy
+        .index_select(&gidx, 0)?
+        .reshape((b, m, k, 2))?
+        .broadcast_sub(&centres)?
+        .reshape((b * m * k, 2))?;
+    match feats {
+        Some(f) => Tensor::cat(&[&rel, &f.index_select(&gidx, 0)?], D::Minus1),
+        None => Ok(rel),
+    }
+}
+
+/// Elements per rayon task of the element-wise ops below.
+const ELEMWISE_CHUNK: usize = 1 << 14;
+
+/// ReLU as one op whose backward is one pass, `grad * (x >= 0)` (candle's
+/// own convention at 0), instead of candle's chain of five element-wise
+/// ops (`zeros_like`, `ge`, `to_dtype`, `mul`, ...). f32 on the CPU.
+struct Relu;
+
+impl CustomOp1 for Relu {
+    fn name(&self) -> &'static str {
+        "relu-fast"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s, l)?;
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(ELEMWISE_CHUNK)
+            .zip(x.par_chunks(ELEMWISE_CHUNK))
+            .for_each(|(d, x)| {
+                for (d, v) in d.iter_mut().zip(x) {
+                    *d = v.max(0.0);
+                }
+            });
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(
+            arg.apply_op2_no_bwd(&grad_res.contiguous()?, &ReluBwd)?,
+        ))
+    }
+}
+
+struct ReluBwd;
+
+impl CustomOp2 for ReluBwd {
+    fn name(&self) -> &'static str {
+        "relu-fast-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1)?;
+        let g = f32_slice(s2, l2)?;
+        if x.len() != g.len() {
+            candle_core::bail!("relu backward: gradient shape mismatch");
+        }
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(ELEMWISE_CHUNK)
+            .zip(
+                x.par_chunks(ELEMWISE_CHUNK)
+                    .zip(g.par_chunks(ELEMWISE_CHUNK)),
+            )
+            .for_each(|(d, (x, g))| {
+                for ((d, x), g) in d.iter_mut().zip(x).zip(g) {
+                    *d = if *x >= 0.0 { *g } else { 0.0 };
+                }
+            });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// ReLU: [`Relu`] for f32 on the CPU, candle's `relu` elsewhere.
+fn relu(x: &Tensor) -> Result<Tensor> {
+    if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
+        x.contiguous()?.apply_op1(Relu)
+    } else {
+        x.relu()
+    }
+}
+
 /// Shared MLP = 1x1 conv (no bias) + BN + ReLU per layer, on the last axis.
 /// Tensors `{i}.weight` `(out, in)` and `{i}.bn.*`.
 #[derive(Debug, Clone)]
@@ -242,7 +640,7 @@ impl SharedMlp {
         let rows = x.elem_count() / cin.max(1);
         let mut y = x.reshape((rows, cin))?;
         for (w, bn) in &self.layers {
-            y = bn.forward_axis(&y.matmul(&w.t()?)?, 1, train)?.relu()?;
+            y = relu(&bn.forward_axis(&y.matmul(&w.t()?)?, 1, train)?)?;
         }
         if let (Some(last), Some((w, _))) = (dims.last_mut(), self.layers.last()) {
             *last = w.dim(0)?;
@@ -313,27 +711,27 @@ impl SetAbstraction {
             new_xy.push(cxy);
             group_idx.push(g);
         }
-        let xyz_flat = xyz.reshape((b * n, 2))?;
+        let xyz_flat = xyz.reshape((b * n, 2))?.contiguous()?;
         let new_xyz = xyz_flat
             .index_select(&index_tensor(&centre_idx, n, dev)?, 0)?
             .reshape((b, m, 2))?;
-        let gidx = index_tensor(&group_idx, n, dev)?;
-        let rel = xyz_flat
-            .index_select(&gidx, 0)?
-            .reshape((b, m, k, 2))?
-            .broadcast_sub(&new_xyz.unsqueeze(2)?)?;
-        let grouped = match feats {
+        let feats_flat = match feats {
             Some(f) => {
                 let c = f.dim(2)?;
-                let g = f
-                    .reshape((b * n, c))?
-                    .index_select(&gidx, 0)?
-                    .reshape((b, m, k, c))?;
-                Tensor::cat(&[&rel, &g], D::Minus1)?
+                Some(f.reshape((b * n, c))?)
             }
-            None => rel,
+            None => None,
         };
-        let y = group_max(&self.mlp.forward(&grouped, train)?, 2)?;
+        let grouped = group_points(
+            &xyz_flat,
+            feats_flat.as_ref(),
+            &centre_idx,
+            &group_idx,
+            (n, m, k),
+        )?;
+        let y = self.mlp.forward(&grouped, train)?;
+        let cout = y.dim(1)?;
+        let y = group_max(&y.reshape((b, m, k, cout))?, 2)?;
         Ok((new_xy, new_xyz, y))
     }
 }
@@ -352,6 +750,120 @@ mod tests {
         let dx = xy[2 * i] - xy[2 * j];
         let dy = xy[2 * i + 1] - xy[2 * j + 1];
         dx * dx + dy * dy
+    }
+
+    fn random_tensor(shape: &[usize], seed: u64) -> Tensor {
+        let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| r.random_range(-1.0f32..1.0)).collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    fn assert_close(got: &Tensor, want: &Tensor, what: &str) {
+        assert_eq!(got.dims(), want.dims(), "{what}: shape");
+        let g: Vec<f32> = got.flatten_all().unwrap().to_vec1().unwrap();
+        let w: Vec<f32> = want.flatten_all().unwrap().to_vec1().unwrap();
+        let scale = w.iter().fold(0f32, |a, v| a.max(v.abs())).max(1e-12);
+        for (i, (a, b)) in g.iter().zip(&w).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-5 * scale,
+                "{what}[{i}]: {a} vs {b} (scale {scale})"
+            );
+        }
+    }
+
+    /// Per-sample FPS centres and ball-query groups, as `SetAbstraction`.
+    fn sample_groups(
+        xy: &[Vec<f32>],
+        m: usize,
+        r: f32,
+        k: usize,
+    ) -> (Vec<Vec<usize>>, Vec<Vec<usize>>) {
+        xy.iter()
+            .map(|p| {
+                let c = farthest_point_sample(p, m);
+                let g = ball_query(p, &gather_xy(p, &c), r, k);
+                (c, g)
+            })
+            .unzip()
+    }
+
+    #[test]
+    fn group_gather_matches_index_select_in_value_and_gradient() {
+        let (b, n, m, k) = (3, 150, 40, 8);
+        for (seed, c) in [(0u64, 0usize), (1, 5), (2, 16)] {
+            let xy_t = (random_tensor(&[b * n, 2], seed) * 2.0).unwrap();
+            let xy_cpu: Vec<Vec<f32>> = xy_t.reshape((b, n * 2)).unwrap().to_vec2().unwrap();
+            let (centres, groups) = sample_groups(&xy_cpu, m, 0.5, k);
+            let xy = candle_core::Var::from_tensor(&xy_t).unwrap();
+            let feats = candle_core::Var::from_tensor(&random_tensor(&[b * n, c.max(1)], seed + 7))
+                .unwrap();
+            let f = (c > 0).then(|| feats.as_tensor());
+            let got = group_points(xy.as_tensor(), f, &centres, &groups, (n, m, k)).unwrap();
+            let want =
+                group_points_reference(xy.as_tensor(), f, &centres, &groups, (n, m, k)).unwrap();
+            assert_close(&got, &want, "grouped values");
+            let w = random_tensor(got.dims(), seed + 100);
+            let gg = (&got * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            let gw = (&want * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            assert_close(gg.get(&xy).unwrap(), gw.get(&xy).unwrap(), "xy gradient");
+            if c > 0 {
+                assert_close(
+                    gg.get(&feats).unwrap(),
+                    gw.get(&feats).unwrap(),
+                    "feature gradient",
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn group_gather_skips_gradients_of_untracked_inputs() {
+        let (b, n, m, k) = (2, 60, 10, 4);
+        let xy_t = random_tensor(&[b * n, 2], 3);
+        let xy_cpu: Vec<Vec<f32>> = xy_t.reshape((b, n * 2)).unwrap().to_vec2().unwrap();
+        let (centres, groups) = sample_groups(&xy_cpu, m, 0.8, k);
+        let feats = candle_core::Var::from_tensor(&random_tensor(&[b * n, 3], 4)).unwrap();
+        let got =
+            group_points(&xy_t, Some(feats.as_tensor()), &centres, &groups, (n, m, k)).unwrap();
+        let want =
+            group_points_reference(&xy_t, Some(feats.as_tensor()), &centres, &groups, (n, m, k))
+                .unwrap();
+        let w = random_tensor(got.dims(), 5);
+        let gg = (&got * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let gw = (&want * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(gg.get(&xy_t).is_none());
+        assert_close(
+            gg.get(&feats).unwrap(),
+            gw.get(&feats).unwrap(),
+            "feature gradient",
+        );
+    }
+
+    #[test]
+    fn fast_relu_matches_candle_relu_in_value_and_gradient() {
+        let x = candle_core::Var::from_tensor(&random_tensor(&[70_000], 9)).unwrap();
+        let w = random_tensor(&[70_000], 10);
+        let got = relu(x.as_tensor()).unwrap();
+        let want = x.as_tensor().relu().unwrap();
+        assert_close(&got, &want, "relu values");
+        let gg = (&got * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let gw = (&want * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        assert_close(gg.get(&x).unwrap(), gw.get(&x).unwrap(), "relu gradient");
+    }
+
+    #[test]
+    fn group_max_matches_candle_max_on_random_input() {
+        // Random values have no ties, so candle's max and its gradient are a
+        // reference for the custom op in both directions.
+        let x = candle_core::Var::from_tensor(&random_tensor(&[4, 30, 8, 20], 11)).unwrap();
+        let w = random_tensor(&[4, 30, 20], 12);
+        let got = group_max(x.as_tensor(), 2).unwrap();
+        let want = x.as_tensor().max(2).unwrap();
+        assert_close(&got, &want, "max values");
+        let gg = (&got * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let gw = (&want * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        assert_close(gg.get(&x).unwrap(), gw.get(&x).unwrap(), "max gradient");
     }
 
     #[test]
