@@ -401,6 +401,31 @@ pub fn train_until(run: &TrainRun, stop: &AtomicBool) -> Result<TrainOutcome, Tr
     train(run, &|_, _| stop.load(Ordering::SeqCst))
 }
 
+/// Keeps freed heap memory in the process for the rest of the run (glibc
+/// only). Training allocates and frees the same multi-megabyte tensors every
+/// step; with glibc's defaults each one above the (adaptive) mmap threshold
+/// is a fresh `mmap` whose pages fault in zeroed, and the heap top is
+/// trimmed back to the kernel between steps. A profile of the small PointLoc
+/// config spent ~15 % of its time in page faults and page clearing.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // glibc caps the mmap threshold at 32 MiB on 64-bit.
+        let settings = [
+            (libc::M_MMAP_THRESHOLD, 32 << 20),
+            (libc::M_TRIM_THRESHOLD, 1 << 30),
+            (libc::M_TOP_PAD, 64 << 20),
+        ];
+        for (param, value) in settings {
+            // SAFETY: mallopt only changes allocator tunables; it is safe to
+            // call at any time from any thread.
+            if unsafe { libc::mallopt(param, value) } != 1 {
+                tracing::debug!(param, value, "mallopt refused a setting");
+            }
+        }
+    }
+}
+
 /// Runs (or resumes) a training run. `should_stop(epoch, batches_done)` is
 /// asked after every batch (`batches_done` counts the epoch's batches so
 /// far); when it says yes the run saves a checkpoint and the model and returns.
@@ -410,6 +435,7 @@ pub fn train(
 ) -> Result<TrainOutcome, TrainError> {
     let tc = &run.train;
     tc.adam.validate()?;
+    keep_freed_memory();
     if tc.batch < 2 {
         return Err(TrainError::Invalid(
             "batch must be at least 2 (batch norm needs batch statistics)".into(),
