@@ -544,8 +544,10 @@ mod kernel {
         }
     }
 
-    /// Rows `r0..r0 + R` of a tile on AVX2: `R x NR` sums (`4 R` ymm
-    /// accumulators) into `out`, each summed over k in order.
+    /// Rows `0..R` (from `a`) by one 16-column half of a panel (from `b`,
+    /// rows `NR` apart) on AVX2: `2 R` ymm accumulators (12 for `R = 6`, the
+    /// classic 6x16 register tile), each sum over k in order, stored into
+    /// `out[r][16 * half..][..16]`.
     #[target_feature(enable = "avx2,fma")]
     #[inline]
     unsafe fn rows_avx2<const R: usize>(
@@ -553,37 +555,42 @@ mod kernel {
         a: *const f32,
         b: *const f32,
         out: &mut [[f32; NR]],
+        half: usize,
     ) {
-        let mut acc = [[_mm256_setzero_ps(); 4]; R];
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
         let mut ap = a;
         let mut bp = b;
-        for _ in 0..kc {
-            let bv = [
-                _mm256_load_ps(bp),
-                _mm256_load_ps(bp.add(8)),
-                _mm256_load_ps(bp.add(16)),
-                _mm256_load_ps(bp.add(24)),
-            ];
+        // two k per iteration: the next B row loads while this one's FMAs run
+        let step = |acc: &mut [[__m256; 2]; R], ap: *const f32, bp: *const f32| {
+            let b0 = _mm256_load_ps(bp);
+            let b1 = _mm256_load_ps(bp.add(8));
             for (r, acc_r) in acc.iter_mut().enumerate() {
                 let av = _mm256_broadcast_ss(&*ap.add(r * A_STRIDE));
-                for (h, acc_rh) in acc_r.iter_mut().enumerate() {
-                    *acc_rh = _mm256_fmadd_ps(av, bv[h], *acc_rh);
-                }
+                acc_r[0] = _mm256_fmadd_ps(av, b0, acc_r[0]);
+                acc_r[1] = _mm256_fmadd_ps(av, b1, acc_r[1]);
             }
-            ap = ap.add(1);
-            bp = bp.add(NR);
+        };
+        for _ in 0..kc / 2 {
+            step(&mut acc, ap, bp);
+            step(&mut acc, ap.add(1), bp.add(NR));
+            ap = ap.add(2);
+            bp = bp.add(2 * NR);
+        }
+        if kc % 2 == 1 {
+            step(&mut acc, ap, bp);
         }
         for (r, acc_r) in acc.iter().enumerate() {
-            for (h, v) in acc_r.iter().enumerate() {
-                _mm256_storeu_ps(out[r].as_mut_ptr().add(8 * h), *v);
-            }
+            let o = out[r].as_mut_ptr().add(16 * half);
+            _mm256_storeu_ps(o, acc_r[0]);
+            _mm256_storeu_ps(o.add(8), acc_r[1]);
         }
     }
 
     /// [`tile_14x32`] on AVX2 + FMA, same layout, contract and arithmetic
     /// (a per-element sum over k in order, then `+ C`, `+ bias`, `+ R`,
-    /// ReLU): rows in groups of 3 (12 ymm accumulators), the sums finished
-    /// through a small buffer, so ragged tiles need no masks.
+    /// ReLU): each 16-column half of the panel in row groups of 6, 6 and 2
+    /// (12 ymm accumulators), the sums finished through a small buffer, so
+    /// ragged tiles need no masks.
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn tile_14x32_avx2(
@@ -598,16 +605,22 @@ mod kernel {
         epi: Option<(*const f32, Option<*const f32>, bool)>,
     ) {
         let mut sums = [[0f32; NR]; MR];
-        // 14 = 4 x 3 + 2; groups past `rows` are skipped
-        for r0 in (0..MR).step_by(3) {
-            if r0 >= rows {
+        for half in 0..2 {
+            if 16 * half >= cols {
                 break;
             }
-            let ar = a.add(r0 * A_STRIDE);
-            if MR - r0 >= 3 {
-                rows_avx2::<3>(kc, ar, b, &mut sums[r0..r0 + 3]);
-            } else {
-                rows_avx2::<2>(kc, ar, b, &mut sums[r0..r0 + 2]);
+            let bh = b.add(16 * half);
+            // 14 = 6 + 6 + 2; groups past `rows` are skipped
+            for r0 in [0, 6, 12] {
+                if r0 >= rows {
+                    break;
+                }
+                let ar = a.add(r0 * A_STRIDE);
+                if r0 + 6 <= MR {
+                    rows_avx2::<6>(kc, ar, bh, &mut sums[r0..r0 + 6], half);
+                } else {
+                    rows_avx2::<2>(kc, ar, bh, &mut sums[r0..r0 + 2], half);
+                }
             }
         }
         for (r, row) in sums.iter().enumerate().take(rows) {
