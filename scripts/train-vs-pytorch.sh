@@ -16,6 +16,8 @@
 #   OPS=1                           also run our trainer on candle's tensor ops
 #                                   (FUSIONLOC_NO_TRAIN_KERNELS=1, the path before
 #                                   issue 16) as a third side, "rust-ops"
+#   BEFORE=path/to/old/fusionloc    also run another build of ours (e.g. one from
+#                                   an earlier commit) as a side, "rust-before"
 # The Rust side runs scripts/train-throughput.sh with ONLY=<config>: its
 # samples/s is metrics.csv's, i.e. every batch of the one epoch (the first
 # included) over the epoch's wall time, loader included. The peer runs the
@@ -36,6 +38,7 @@ CONFIGS=${CONFIGS:-r34-atloc-b8,r34-fusionloc-bn-b8}
 THREADS=${THREADS:-2}
 OUT=${OUT:-/tmp/fusionloc-vs-pytorch}
 OPS=${OPS:-0}
+BEFORE=${BEFORE:-}
 peer="$root/benches/peers/fusionloc_train.py"
 
 [[ -x $BIN ]] || { echo "no binary at BIN=$BIN (cargo build --release)" >&2; exit 1; }
@@ -81,9 +84,12 @@ for ((r = 1; r <= ROUNDS; r++)); do
     args=("${words[@]:1}")
     if ((r % 2)); then order=(rust torch); else order=(torch rust); fi
     ((OPS)) && order+=(rust-ops)
+    [[ -n $BEFORE ]] && order+=(rust-before)
     for side in "${order[@]}"; do
       if [[ $side == rust ]]; then
         echo "$r,$name,rust,$(run_rust "$name")," >>"$results"
+      elif [[ $side == rust-before ]]; then
+        echo "$r,$name,rust-before,$(BIN="$BEFORE" run_rust "$name")," >>"$results"
       elif [[ $side == rust-ops ]]; then
         echo "$r,$name,rust-ops,$(FUSIONLOC_NO_TRAIN_KERNELS=1 run_rust "$name")," >>"$results"
       else
@@ -111,6 +117,10 @@ for line in "${lines[@]}"; do
   read -r rm rlo rhi < <(stats rust)
   read -r tm tlo thi < <(stats torch-mean)
   read -r dm dlo dhi < <(stats torch-median)
+  if [[ -n $BEFORE ]]; then
+    read -r bm blo bhi < <(stats rust-before)
+    printf '%-24s rust before (%s): %.2f [%.2f, %.2f] samples/s\n' "$name" "$BEFORE" "$bm" "$blo" "$bhi"
+  fi
   if ((OPS)); then
     read -r om olo ohi < <(stats rust-ops)
     printf '%-24s rust on tensor ops: %.2f [%.2f, %.2f] samples/s\n' "$name" "$om" "$olo" "$ohi"
