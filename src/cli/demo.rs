@@ -61,7 +61,7 @@ impl Settings {
         let (stride, epochs, robots, duration) = if a.quick {
             (50, 3, 2, 6.0)
         } else {
-            (20, 40, 4, 20.0)
+            (20, 100, 4, 20.0)
         };
         Settings {
             site: "set01",
