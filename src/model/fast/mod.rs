@@ -145,7 +145,7 @@ fn col2im(
         let iy = r % h;
         for kh in 0..k {
             let t = iy + pad;
-            if t < kh || (t - kh) % st != 0 {
+            if t < kh || !(t - kh).is_multiple_of(st) {
                 continue;
             }
             let oy = (t - kh) / st;
