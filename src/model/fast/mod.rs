@@ -252,7 +252,9 @@ fn pool_hw(h: usize, w: usize) -> (usize, usize) {
     ((h + 2 - 3) / 2 + 1, (w + 2 - 3) / 2 + 1)
 }
 
-/// torch `MaxPool2d(3, 2, padding=1)` on contiguous NHWC tensors.
+/// torch `MaxPool2d(3, 2, padding=1)` on contiguous NHWC tensors; its
+/// backward (training) sends each gradient to the first maximum of its
+/// window, as torch's CPU kernel does (`train::MaxPoolGrad`).
 struct MaxPool3x3s2Nhwc;
 
 impl CustomOp1 for MaxPool3x3s2Nhwc {
@@ -267,6 +269,13 @@ impl CustomOp1 for MaxPool3x3s2Nhwc {
         let mut out = vec![0f32; b * ho * wo * c];
         max_pool_3x3_s2(x, (b, h, w, c), &mut out);
         Ok((CpuStorage::F32(out), Shape::from((b, ho, wo, c))))
+    }
+
+    fn bwd(&self, x: &Tensor, _y: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(x.apply_op2_no_bwd(
+            &dy.contiguous()?,
+            &train::MaxPoolGrad,
+        )?))
     }
 }
 

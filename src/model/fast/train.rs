@@ -24,8 +24,8 @@
 //! tensor-op form) within float summation order (tests below).
 
 use super::gemm::{self, AlignedBuf, Epilogue, ImageRows, PackedB, StridedRows, TransposedRows};
-use super::{col2im, f32_contiguous, max_pool_3x3_s2, pool_hw};
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use super::{col2im, f32_contiguous, pool_hw};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::cell::RefCell;
 use std::sync::{Arc, Mutex};
@@ -779,31 +779,9 @@ pub fn add_relu(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     a.contiguous()?.apply_op2(&b.contiguous()?, AddRelu)
 }
 
-/// torch `MaxPool2d(3, 2, padding=1)` on NHWC `(B, H, W, C)`, differentiable.
-struct MaxPool;
-
-impl CustomOp1 for MaxPool {
-    fn name(&self) -> &'static str {
-        "maxpool3x3s2-nhwc-train"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = f32_contiguous(s, l)?;
-        let (b, h, w, c) = dims4(l)?;
-        let (ho, wo) = pool_hw(h, w);
-        let mut out = vec![0f32; b * ho * wo * c];
-        max_pool_3x3_s2(x, (b, h, w, c), &mut out);
-        Ok((CpuStorage::F32(out), Shape::from((b, ho, wo, c))))
-    }
-
-    fn bwd(&self, x: &Tensor, _y: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(x.apply_op2_no_bwd(&dy.contiguous()?, &MaxPoolGrad)?))
-    }
-}
-
-/// `(X, dY)` -> `dX` of [`MaxPool`]: each output's gradient goes to the first
+/// `(X, dY)` -> `dX` of the 3x3/2 max pool (`super::MaxPool3x3s2Nhwc`): each output's gradient goes to the first
 /// maximum of its window in (kh, kw) order, as torch's CPU kernel does.
-struct MaxPoolGrad;
+pub(super) struct MaxPoolGrad;
 
 impl CustomOp2 for MaxPoolGrad {
     fn name(&self) -> &'static str {
@@ -869,7 +847,7 @@ impl CustomOp2 for MaxPoolGrad {
 /// torch `MaxPool2d(3, 2, padding=1)` on a contiguous NHWC `(B, H, W, C)`
 /// tensor, differentiable (torch's tie rule).
 pub fn max_pool_3x3_s2_train(x: &Tensor) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(MaxPool)
+    x.contiguous()?.apply_op1(super::MaxPool3x3s2Nhwc)
 }
 
 #[cfg(test)]
