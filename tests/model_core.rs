@@ -560,7 +560,7 @@ fn snapshot_is_detached_from_training() {
 /// is within 1e-4 of its reference (unit tests in `fast::train`); through a
 /// whole model the differences compound (batch norm over 4 rows in the
 /// fusion blocks and over 16 rows in ResNet-18's last stage at 64 x 64
-/// amplifies them: 4.7e-4 measured), so the bound here is 1e-3 of each
+/// amplifies them: up to 4.7e-4 measured), so the bound here is 1e-3 of each
 /// tensor's gradient scale.
 #[test]
 fn training_kernels_give_the_gradients_of_the_tensor_op_path() {
