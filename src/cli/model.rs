@@ -248,11 +248,14 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
     let p = Predictor::load(&a.model, &dev)?.with_precision(a.precision)?;
     let cfg = p.config().clone();
     let engine = match p.net().conv_engine() {
-        Some(ConvEngine::Packed) => "packed AVX-512 GEMM, fp32",
-        Some(ConvEngine::Candle) => "im2col + candle matmul, fp32",
-        Some(ConvEngine::Amx) => "AMX tiles, bf16 (fp32 sums)",
-        None if cfg.inputs().image => "candle conv2d",
-        None => "none (no image branch)",
+        Some(ConvEngine::Packed) => format!(
+            "packed {} GEMM, fp32",
+            fusionloc::model::fast::gemm::kernel_name()
+        ),
+        Some(ConvEngine::Candle) => "im2col + candle matmul, fp32".into(),
+        Some(ConvEngine::Amx) => "AMX tiles, bf16 (fp32 sums)".into(),
+        None if cfg.inputs().image => "candle conv2d".into(),
+        None => "none (no image branch)".into(),
     };
     outln!(
         "{} ({}, {}x{}, {} points), device {:?}, {} threads, convs: {engine}",

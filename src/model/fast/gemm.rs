@@ -34,6 +34,21 @@ const A_STRIDE: usize = KC + 16;
 /// Rows per task (and per packed `A` block): 8 register tiles.
 const MC: usize = 8 * MR;
 
+/// The micro-kernel [`gemm`] runs on this CPU: `"AVX-512"`, `"AVX2 + FMA"`,
+/// or `"none"` where [`available`] is false.
+pub fn kernel_name() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return "AVX-512";
+        }
+        if available() {
+            return "AVX2 + FMA";
+        }
+    }
+    "none"
+}
+
 /// Whether this CPU runs the packed kernels: AVX-512F, or AVX2 with FMA
 /// (a second micro-kernel over the same packed layout, same summation
 /// order, so both give the same bits).
