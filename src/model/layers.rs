@@ -73,7 +73,7 @@ impl BatchNorm {
         }
         let mut target = vec![1usize; rank];
         target[axis] = self.channels;
-        if train {
+        let y = if train {
             let dims: Vec<usize> = (0..rank).filter(|d| *d != axis).collect();
             let n = x.elem_count() / self.channels;
             if n < 2 {
@@ -126,24 +126,17 @@ impl BatchNorm {
             };
             self.update_running(&mean, &var, n)?;
             let y = xc.broadcast_div(&(var + self.eps)?.sqrt()?)?;
-            let y = y
-                .broadcast_mul(&self.weight.reshape(target.as_slice())?)?
-                .broadcast_add(&self.bias.reshape(target.as_slice())?)?;
-            if relu {
-                y.relu()
-            } else {
-                Ok(y)
-            }
+            y.broadcast_mul(&self.weight.reshape(target.as_slice())?)?
+                .broadcast_add(&self.bias.reshape(target.as_slice())?)?
         } else {
             let (scale, shift) = self.eval_scale_shift()?;
-            let y = x
-                .broadcast_mul(&scale.reshape(target.as_slice())?)?
-                .broadcast_add(&shift.reshape(target.as_slice())?)?;
-            if relu {
-                y.relu()
-            } else {
-                Ok(y)
-            }
+            x.broadcast_mul(&scale.reshape(target.as_slice())?)?
+                .broadcast_add(&shift.reshape(target.as_slice())?)?
+        };
+        if relu {
+            y.relu()
+        } else {
+            Ok(y)
         }
     }
 

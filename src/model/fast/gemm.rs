@@ -1,4 +1,4 @@
-//! Packed single-precision GEMM for the eval-only convolutions (x86-64 with
+//! Packed single-precision GEMM for the CPU convolutions, eval and training (x86-64 with
 //! AVX-512F, or AVX2 + FMA, detected at run time).
 //!
 //! `C (M x N) = A (M x K) . B (K x N) + bias (N) [+ R (M x N)] [ReLU]`, all

@@ -1,4 +1,5 @@
-//! Eval-only CPU fast path for the ResNet backbone.
+//! CPU fast paths for the ResNet backbone: eval (below) and training
+//! ([`train`], the same packed GEMM without BN folding).
 //!
 //! candle's CPU conv2d builds its im2col tile by tile with strided scalar
 //! copies and runs many small GEMMs. For inference we instead keep
@@ -6,7 +7,7 @@
 //! (`w' = w * scale`, `b' = shift`), build the whole im2col matrix with
 //! contiguous channel-run copies in parallel, and do one large GEMM per conv.
 //! The result equals the reference path up to float summation order
-//! (checked in the tests). Training never uses this path.
+//! (checked in the tests). Training uses the kernels of [`train`] instead.
 
 pub mod amx;
 pub mod gemm;
@@ -175,8 +176,7 @@ fn col2im(
 /// weight `(C_out, C_in, k, k)`: im2col + one GEMM. `(B, H, W, C_in)` ->
 /// `(B, H', W', C_out)`. Used for training and un-frozen eval on the CPU:
 /// the packed kernels of [`train`] where the CPU has AVX-512F or AVX2 + FMA,
-/// else im2col
-/// and candle's matmul.
+/// else im2col and candle's matmul.
 pub fn conv2d_nhwc(x: &Tensor, weight: &Tensor, stride: usize, pad: usize) -> Result<Tensor> {
     if train::available() && train::enabled() {
         train::conv2d(x, weight, stride, pad)
@@ -282,7 +282,7 @@ impl CustomOp1 for MaxPool3x3s2Nhwc {
 /// Which implementation the fused convolutions use.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ConvEngine {
-    /// Pre-packed weights and our AVX-512 GEMM with im2col fused into the
+    /// Pre-packed weights and our packed GEMM with im2col fused into the
     /// packing and bias/residual/ReLU fused into the store (`gemm.rs`).
     /// x86-64 with AVX-512F or AVX2 + FMA only.
     Packed,
