@@ -281,7 +281,9 @@ impl Adam {
             let bias1 = 1.0 - beta1.powi(t);
             let bias2_sqrt = (1.0 - beta2.powi(t)).sqrt();
             let step_size = lr / bias1;
-            if fused_cpu(&[p.var.as_tensor(), g, &p.m, &p.v]) {
+            if crate::model::fast::train::enabled()
+                && fused_cpu(&[p.var.as_tensor(), g, &p.m, &p.v])
+            {
                 // three in-place passes, no temporaries (same arithmetic as below)
                 let theta = p.var.as_tensor();
                 p.m.inplace_op3(
