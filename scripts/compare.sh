@@ -14,13 +14,20 @@
 #   OUT=/tmp/cmp EPOCHS=60 scripts/compare.sh
 #   UNCERTAINTY=1 METHODS="atloc fusionloc-bn" scripts/compare.sh  (models with the
 #       uncertainty head; summary.md then also has the keep-fraction tables)
+#   DATA=/tmp/cmp/data DATA_SEED=0 SEED=1 OUT=/tmp/cmp/seed-1 scripts/compare.sh
+#       (another training seed on datasets shared between runs; scripts/compare-seeds.sh
+#       does this for several seeds and reports mean ± sd)
+# Methods: atloc pointloc concat fusionloc-ln fusionloc-bn, and pointloc-channel
+# (PointLoc with the per-channel gate instead of the paper's per-point attention).
 # Sites already generated (data/<site>/site.toml present) are reused; runs
 # whose results/<site>-<method>.json exists are skipped (delete to rerun).
 set -euo pipefail
 
 OUT=${OUT:-runs/compare}
 BIN=${BIN:-}
-SEED=${SEED:-0}
+SEED=${SEED:-0}               # training seed (initialisation, shuffling, crops)
+DATA_SEED=${DATA_SEED:-$SEED}  # simulator seed of generated sites
+DATA=${DATA:-$OUT/data}        # where the sites are generated (or reused)
 SITES=${SITES:-"set01 set02"}
 METHODS=${METHODS:-"atloc pointloc concat fusionloc-ln fusionloc-bn"}
 SCALE01=${SCALE01:-1}        # sequence length scale (1: the paper's lengths)
@@ -52,8 +59,8 @@ fi
 jitter=()
 [[ "$JITTER" == 0 ]] && jitter=(--no-jitter)
 [[ "$UNCERTAINTY" == 1 ]] && jitter+=(--uncertainty)
-mkdir -p "$OUT/data" "$OUT/models" "$OUT/results" "$OUT/plots"
-echo "settings: epochs=$EPOCHS batch=$BATCH lr=$LR wd=$WD backbone=$BACKBONE image=$IMAGE_SIZE points=$POINTS d=$D heads=$HEADS layers=$LAYERS jitter=$JITTER uncertainty=$UNCERTAINTY scan_attention=$SCAN_ATTENTION loss_reduction=$LOSS_REDUCTION seed=$SEED scale01=$SCALE01 stride01=$STRIDE01 scale02=$SCALE02 stride02=$STRIDE02" | tee "$OUT/settings.txt"
+mkdir -p "$DATA" "$OUT/models" "$OUT/results" "$OUT/plots"
+echo "settings: epochs=$EPOCHS batch=$BATCH lr=$LR wd=$WD backbone=$BACKBONE image=$IMAGE_SIZE points=$POINTS d=$D heads=$HEADS layers=$LAYERS jitter=$JITTER uncertainty=$UNCERTAINTY scan_attention=$SCAN_ATTENTION loss_reduction=$LOSS_REDUCTION seed=$SEED data_seed=$DATA_SEED scale01=$SCALE01 stride01=$STRIDE01 scale02=$SCALE02 stride02=$STRIDE02" | tee "$OUT/settings.txt"
 
 for site in $SITES; do
   case $site in
@@ -61,16 +68,18 @@ for site in $SITES; do
     set02) scale=$SCALE02; stride=$STRIDE02 ;;
     *) scale=${SCALE:-1}; stride=${STRIDE:-20} ;;
   esac
-  data="$OUT/data/$site"
+  data="$DATA/$site"
   if [[ ! -f "$data/site.toml" ]]; then
-    "$BIN" sim generate --site "$site" --seed "$SEED" --scale "$scale" --stride "$stride" --out "$data"
+    "$BIN" sim generate --site "$site" --seed "$DATA_SEED" --scale "$scale" --stride "$stride" --out "$data"
   fi
   baselines="$OUT/results/$site-baselines.json"
   [[ -f "$baselines" ]] || "$BIN" eval --data "$data" --baselines --json-out "$baselines" > /dev/null
   for method in $METHODS; do
+    attention=$SCAN_ATTENTION
     case $method in
       atloc)        args=(--variant atloc) ;;
       pointloc)     args=(--variant pointloc) ;;
+      pointloc-channel) args=(--variant pointloc); attention=channel ;;
       concat)       args=(--variant concat) ;;
       fusionloc-ln) args=(--variant fusionloc --norm ln) ;;
       fusionloc-bn) args=(--variant fusionloc --norm bn) ;;
@@ -86,7 +95,7 @@ for site in $SITES; do
       --d-img "$D" --d-scan "$D" --heads "$HEADS" --layers "$LAYERS" \
       --epochs "$EPOCHS" --batch "$BATCH" --lr "$LR" --weight-decay "$WD" \
       --seed "$SEED" --eval-every "$EVAL_EVERY" --device "$DEVICE" --quiet "${jitter[@]}" \
-      --scan-attention "$SCAN_ATTENTION" --loss-reduction "$LOSS_REDUCTION" \
+      --scan-attention "$attention" --loss-reduction "$LOSS_REDUCTION" \
       --out "$model"
     echo "$site $method: $(( $(date +%s) - start )) s" | tee -a "$OUT/times.txt"
     "$BIN" eval --data "$data" --model "$model" --plots "$OUT/plots/$site-$method" \
@@ -122,13 +131,13 @@ done
       echo
       echo "Keeping the most certain predictions (pooled mean / median errors; reduction of the mean vs keeping all):"
       echo
-      echo "| method | keep | mean | median | mean reduction (pos / ori) |"
-      echo "|---|---|---|---|---|"
+      echo "| method | keep | mean | median | mean reduction (pos / ori) | oracle bound (pos / ori) |"
+      echo "|---|---|---|---|---|---|"
       for method in $METHODS; do
         f="$OUT/results/$site-$method.json"
         [[ -f "$f" ]] || continue
-        jq -r '.uncertainty.keep[] | "\(.keep_percent) \(.mean_position_m) \(.mean_orientation_deg) \(.median_position_m) \(.median_orientation_deg) \(.mean_position_reduction_pct) \(.mean_orientation_reduction_pct)"' "$f" |
-          awk -v m="$method" '{ printf "| %s | %d %% | %.2f m, %.2f° | %.2f m, %.2f° | %.1f %% / %.1f %% |\n", m, $1, $2, $3, $4, $5, $6, $7 }'
+        jq -r '.uncertainty.keep[] | "\(.keep_percent) \(.mean_position_m) \(.mean_orientation_deg) \(.median_position_m) \(.median_orientation_deg) \(.mean_position_reduction_pct) \(.mean_orientation_reduction_pct) \(.oracle_mean_position_reduction_pct) \(.oracle_mean_orientation_reduction_pct)"' "$f" |
+          awk -v m="$method" '{ printf "| %s | %d %% | %.2f m, %.2f° | %.2f m, %.2f° | %.1f %% / %.1f %% | %.1f %% / %.1f %% |\n", m, $1, $2, $3, $4, $5, $6, $7, $8, $9 }'
       done
       echo
       echo "| method | AUSE pos / ori (combined) | ±2σ coverage x / y / θ (raw aleatoric) | ±2σ x / y / θ (calibrated, 2-fold) |"

@@ -35,6 +35,14 @@ pub struct KeepRow {
     /// Reduction of the mean position error against keeping all, percent.
     pub mean_position_reduction_pct: f64,
     pub mean_orientation_reduction_pct: f64,
+    /// The most any ranking could reduce the mean at this keep fraction:
+    /// keeping the samples with the smallest errors (ranked per quantity),
+    /// percent. A score's reduction can only approach this bound; when the
+    /// errors are spread evenly rather than a few large ones, it is small.
+    #[serde(default)]
+    pub oracle_mean_position_reduction_pct: f64,
+    #[serde(default)]
+    pub oracle_mean_orientation_reduction_pct: f64,
 }
 
 /// Mean error of the kept samples against the removed fraction, normalised
@@ -121,13 +129,13 @@ pub fn sparsification(errors: &[f64], scores: &[f64]) -> SparsificationCurve {
 pub fn keep_table(samples: &[SampleError], scores: &[f64]) -> Vec<KeepRow> {
     let ord = order_by(scores);
     let n = samples.len();
-    let all_p = mean(&samples.iter().map(|s| s.position_m).collect::<Vec<_>>());
-    let all_o = mean(
-        &samples
-            .iter()
-            .map(|s| s.orientation_deg)
-            .collect::<Vec<_>>(),
-    );
+    let pos: Vec<f64> = samples.iter().map(|s| s.position_m).collect();
+    let ori: Vec<f64> = samples.iter().map(|s| s.orientation_deg).collect();
+    let (all_p, all_o) = (mean(&pos), mean(&ori));
+    let (best_p, best_o) = (order_by(&pos), order_by(&ori));
+    let kept_mean = |ord: &[usize], errors: &[f64], k: usize| {
+        mean(&ord[..k].iter().map(|&i| errors[i]).collect::<Vec<_>>())
+    };
     let red = |all: f64, v: f64| {
         if all > 0.0 {
             100.0 * (1.0 - v / all)
@@ -154,6 +162,8 @@ pub fn keep_table(samples: &[SampleError], scores: &[f64]) -> Vec<KeepRow> {
                 median_orientation_deg: median(&o).unwrap_or(0.0),
                 mean_position_reduction_pct: red(all_p, mp),
                 mean_orientation_reduction_pct: red(all_o, mo),
+                oracle_mean_position_reduction_pct: red(all_p, kept_mean(&best_p, &pos, k)),
+                oracle_mean_orientation_reduction_pct: red(all_o, kept_mean(&best_o, &ori, k)),
             }
         })
         .collect()
@@ -322,12 +332,12 @@ impl UncertaintyReport {
         let mut out = String::new();
         let _ = writeln!(
             out,
-            "keep   samples  mean              median            mean reduction (pos / ori)"
+            "keep   samples  mean              median            mean reduction (pos / ori)  oracle bound (pos / ori)"
         );
         for r in &self.keep {
             let _ = writeln!(
                 out,
-                "{:>3} %  {:>7}  {:<16}  {:<16}  {:.1} % / {:.1} %",
+                "{:>3} %  {:>7}  {:<16}  {:<16}  {:<26}  {:.1} % / {:.1} %",
                 r.keep_percent,
                 r.samples,
                 format!("{:.2} m, {:.2}°", r.mean_position_m, r.mean_orientation_deg),
@@ -335,8 +345,12 @@ impl UncertaintyReport {
                     "{:.2} m, {:.2}°",
                     r.median_position_m, r.median_orientation_deg
                 ),
-                r.mean_position_reduction_pct,
-                r.mean_orientation_reduction_pct
+                format!(
+                    "{:.1} % / {:.1} %",
+                    r.mean_position_reduction_pct, r.mean_orientation_reduction_pct
+                ),
+                r.oracle_mean_position_reduction_pct,
+                r.oracle_mean_orientation_reduction_pct
             );
         }
         let _ = writeln!(out, "\nAUSE (position / orientation; 0 = oracle ranking):");
@@ -396,6 +410,49 @@ mod tests {
         assert!(bad.ause > 0.5, "{}", bad.ause);
         // Oracle curve decreases.
         assert!(perfect.oracle.windows(2).all(|w| w[1] <= w[0]));
+    }
+
+    fn sample(position_m: f64, orientation_deg: f64) -> SampleError {
+        SampleError {
+            sequence: "seq-00".into(),
+            stamp: String::new(),
+            truth: Default::default(),
+            predicted: Default::default(),
+            position_m,
+            orientation_deg,
+            uncertainty: None,
+        }
+    }
+
+    #[test]
+    fn keep_table_oracle_bounds_every_ranking() {
+        // Errors spread evenly: even the oracle removes little of the mean.
+        let even: Vec<SampleError> = (0..100)
+            .map(|i| sample(1.0 + 0.01 * i as f64, 10.0 + 0.1 * ((i * 37) % 100) as f64))
+            .collect();
+        let scores: Vec<f64> = (0..100).map(|i| ((i * 61) % 100) as f64).collect();
+        for r in keep_table(&even, &scores) {
+            assert!(r.mean_position_reduction_pct <= r.oracle_mean_position_reduction_pct + 1e-9);
+            assert!(
+                r.mean_orientation_reduction_pct <= r.oracle_mean_orientation_reduction_pct + 1e-9
+            );
+        }
+        let r80 = keep_table(&even, &scores)[2];
+        assert_eq!(r80.keep_percent, 80);
+        // Keeping 1.00..=1.79 of a 1.00..=1.99 spread: mean 1.395 of 1.495.
+        assert!(
+            (r80.oracle_mean_position_reduction_pct - 100.0 * (1.0 - 1.395 / 1.495)).abs() < 1e-9
+        );
+        // A few gross errors: ranking by the position error itself reaches the bound.
+        let heavy: Vec<SampleError> = (0..100)
+            .map(|i| sample(if i % 10 == 0 { 20.0 } else { 0.5 }, 5.0))
+            .collect();
+        let by_error: Vec<f64> = heavy.iter().map(|s| s.position_m).collect();
+        let r80 = keep_table(&heavy, &by_error)[2];
+        assert!(
+            (r80.mean_position_reduction_pct - r80.oracle_mean_position_reduction_pct).abs() < 1e-9
+        );
+        assert!(r80.oracle_mean_position_reduction_pct > 70.0);
     }
 
     #[test]
