@@ -85,6 +85,41 @@ stats() {
       jq -r '.baselines | to_entries[] | "\(.key) \(.value.average.median_position_m) \(.value.average.median_orientation_deg) \(.value.average.mean_position_m) \(.value.average.mean_orientation_deg)"' "$f" |
         awk '{ printf "| baseline: %s (no training) | %.2f m | %.1f° | %.2f m | %.1f° | | |\n", $1, $2, $3, $4, $5 }'
     fi
+    # Pairwise differences against the seed spread: Welch's t of the
+    # difference of the seed means (|t| > 2.78 is p < 0.05, two-sided, at
+    # the ~4 degrees of freedom of 3 + 3 seeds).
+    echo
+    echo "Differences between methods (row minus column method, mean over seeds) and Welch's t; |t| > 2.78 ≈ p < 0.05 for 3 + 3 seeds:"
+    echo
+    echo "| a − b | median position | median orientation | mean position | mean orientation |"
+    echo "|---|---|---|---|---|"
+    for method in $METHODS; do
+      for seed in $SEEDS; do
+        f="$OUT/seed-$seed/results/$site-$method.json"
+        [[ -f "$f" ]] && jq -r --arg m "$method" '.report.average | "\($m) \(.median_position_m) \(.median_orientation_deg) \(.mean_position_m) \(.mean_orientation_deg)"' "$f"
+      done
+    done | awk -v order="$METHODS" '
+      { n[$1]++; for (k = 2; k <= 5; k++) { s[$1, k] += $k; q[$1, k] += $k * $k } }
+      END {
+        m = split(order, ms, " ")
+        for (i = 1; i <= m; i++) for (j = i + 1; j <= m; j++) {
+          a = ms[i]; b = ms[j]
+          if (n[a] < 2 || n[b] < 2) continue
+          row = "| " a " − " b
+          for (k = 2; k <= 5; k++) {
+            ma = s[a, k] / n[a]; mb = s[b, k] / n[b]
+            va = (q[a, k] - n[a] * ma * ma) / (n[a] - 1); vb = (q[b, k] - n[b] * mb * mb) / (n[b] - 1)
+            if (va < 0) va = 0; if (vb < 0) vb = 0
+            se = sqrt(va / n[a] + vb / n[b]); d = ma - mb
+            t = se > 0 ? d / se : 0
+            unit = (k == 2 || k == 4) ? " m" : "°"
+            mark = (t > 2.78 || t < -2.78) ? " **" : ""
+            row = row sprintf(" | %+.2f%s (t %.1f)%s", d, unit, t, mark)
+          }
+          print row " |"
+        }
+      }'
+
   done
 } > "$OUT/summary.md"
 cat "$OUT/summary.md"

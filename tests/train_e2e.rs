@@ -107,6 +107,11 @@ fn tiny_model_lowers_its_eval_error() {
     let outcome = train(&r, &never).unwrap();
     assert_eq!(outcome.epochs_done, 8);
     assert!(!outcome.stopped);
+    assert!(
+        (0.0..=1.0).contains(&outcome.loader_wait_fraction),
+        "{}",
+        outcome.loader_wait_fraction
+    );
     let eval1 = outcome.final_eval.clone().expect("final evaluation");
     let dev = candle_core::Device::Cpu;
     let p = Predictor::load(&out, &dev).unwrap();

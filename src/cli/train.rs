@@ -123,12 +123,13 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     };
     let out = train_until(&run, &stop)?;
     outln!(
-        "{} after {} epochs: {} ({} train samples, {:.1} samples/s)",
+        "{} after {} epochs: {} ({} train samples, {:.1} samples/s, {:.1} % of the time waiting for the loader)",
         if out.stopped { "stopped" } else { "trained" },
         out.epochs_done,
         out.model_path.display(),
         out.train_samples,
-        out.samples_per_s
+        out.samples_per_s,
+        100.0 * out.loader_wait_fraction
     );
     outln!("metrics: {}", out.csv_path.display());
     outln!("checkpoint: {}", out.checkpoint_path.display());

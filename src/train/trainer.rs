@@ -116,6 +116,10 @@ pub struct TrainOutcome {
     pub final_eval: Option<EvalReport>,
     /// Mean training throughput of this invocation.
     pub samples_per_s: f64,
+    /// Share of this invocation's training time spent waiting for the data
+    /// loader's next batch (0 when decoding and augmentation on the worker
+    /// threads always kept ahead of the steps).
+    pub loader_wait_fraction: f64,
     pub train_samples: usize,
 }
 
@@ -534,6 +538,7 @@ pub fn train(
     let mut stopped = false;
     let mut run_samples = 0usize;
     let mut run_seconds = 0f64;
+    let mut run_wait = 0f64;
     let mut epochs_done = start_epoch - 1;
 
     let save_ck = |model: &Model,
@@ -579,10 +584,18 @@ pub fn train(
         let mut epoch_samples = 0usize;
         let mut interrupted = false;
         let mut stop_after_epoch = false;
-        for (bi, batch) in loader
+        // Time spent blocked on the loader, i.e. the steps the workers did not
+        // keep ahead of (reported per epoch and per run).
+        let mut wait = 0f64;
+        let mut batches = loader
             .epoch(epoch_seed, skip, batches_per_epoch)?
-            .enumerate()
-        {
+            .enumerate();
+        loop {
+            let tw = Instant::now();
+            let Some((bi, batch)) = batches.next() else {
+                break;
+            };
+            wait += tw.elapsed().as_secs_f64();
             let batch = batch?;
             let (images, points) = batch_inputs(&model.cfg, &batch, device)?;
             let (tp, tq) = targets(&batch.poses, &model.cfg.pose_stats, device)?;
@@ -637,6 +650,7 @@ pub fn train(
         let secs = t0.elapsed().as_secs_f64();
         run_samples += epoch_samples;
         run_seconds += secs;
+        run_wait += wait;
         acc.seconds += secs;
         pb.finish_and_clear();
         if interrupted {
@@ -696,6 +710,7 @@ pub fn train(
             beta = %format_args!("{:.3}", rec.beta),
             gamma = %format_args!("{:.3}", rec.gamma),
             samples_per_s = %format_args!("{:.1}", rec.samples_per_s),
+            loader_wait_pct = %format_args!("{:.1}", 100.0 * wait / secs.max(1e-9)),
             "epoch done"
         );
         if eval.is_some() {
@@ -765,6 +780,7 @@ pub fn train(
         csv_path: csv,
         final_eval,
         samples_per_s: run_samples as f64 / run_seconds.max(1e-9),
+        loader_wait_fraction: run_wait / run_seconds.max(1e-9),
         train_samples: train_samples.len(),
     })
 }
