@@ -34,12 +34,14 @@ measure() {  # name, args...
     echo "$name $*"
     return 0
   fi
-  local start end
+  local start end summary wait
   start=$(date +%s.%N)
-  FUSIONLOC_LOG=warn "$BIN" train --data "$data" --epochs 1 --quiet --out "$OUT/$name.safetensors" "$@" >/dev/null
+  summary=$(FUSIONLOC_LOG=warn "$BIN" train --data "$data" --epochs 1 --quiet --out "$OUT/$name.safetensors" "$@")
   end=$(date +%s.%N)
-  printf '%-28s %8.2f samples/s  (%.0f s wall incl. setup and final eval)\n' "$name" \
-    "$(tail -1 "$OUT/$name.safetensors.metrics.csv" | cut -d, -f8)" "$(echo "$end - $start" | bc)"
+  # "... samples/s, W % of the time waiting for the loader)" (train's summary line)
+  wait=$(sed -n 's/.* \([0-9.]*\) % of the time waiting for the loader.*/\1/p' <<<"$summary")
+  printf '%-28s %8.2f samples/s  loader wait %5s %%  (%.0f s wall incl. setup and final eval)\n' "$name" \
+    "$(tail -1 "$OUT/$name.safetensors.metrics.csv" | cut -d, -f8)" "${wait:-?}" "$(echo "$end - $start" | bc)"
 }
 
 small=(--backbone small --image-size 64 --points 256 --d-img 128 --d-scan 128 --heads 2 --layers 2 --batch 32 --max-batches "$BATCHES")
