@@ -11,7 +11,8 @@
 # Every compare.sh setting passes through the environment, e.g. (issue 19's runs)
 #   OUT=/tmp/r19 SEEDS="0 1 2" STRIDE01=5 STRIDE02=25 EPOCHS=25 BATCH=16 POINTS=256 \
 #     JITTER=0 EVAL_EVERY=0 scripts/compare-seeds.sh
-# Runs whose results exist are skipped, so an interrupted run resumes.
+# Runs whose results exist are skipped, so an interrupted run resumes;
+# SUMMARY_ONLY=1 trains nothing and rewrites summary.md from what exists.
 set -euo pipefail
 
 OUT=${OUT:-runs/compare-seeds}
@@ -22,13 +23,14 @@ export DATA_SEED=${DATA_SEED:-0}
 export SITES METHODS
 
 here=$(cd "$(dirname "$0")" && pwd)
-if [[ -z "${BIN:-}" ]]; then
+if [[ -z "${BIN:-}" && "${SUMMARY_ONLY:-0}" != 1 ]]; then
   cargo build --release --quiet
   BIN=target/release/fusionloc
 fi
 export BIN
 
 for seed in $SEEDS; do
+  [[ "${SUMMARY_ONLY:-0}" == 1 ]] && break
   echo "=== seed $seed"
   DATA="$OUT/data" OUT="$OUT/seed-$seed" SEED=$seed "$here/compare.sh" > "$OUT/seed-$seed.log" 2>&1 || { tail -n 20 "$OUT/seed-$seed.log" >&2; exit 1; }
 done
@@ -96,7 +98,9 @@ stats() {
     for method in $METHODS; do
       for seed in $SEEDS; do
         f="$OUT/seed-$seed/results/$site-$method.json"
-        [[ -f "$f" ]] && jq -r --arg m "$method" '.report.average | "\($m) \(.median_position_m) \(.median_orientation_deg) \(.mean_position_m) \(.mean_orientation_deg)"' "$f"
+        if [[ -f "$f" ]]; then
+          jq -r --arg m "$method" '.report.average | "\($m) \(.median_position_m) \(.median_orientation_deg) \(.mean_position_m) \(.mean_orientation_deg)"' "$f"
+        fi
       done
     done | awk -v order="$METHODS" '
       { n[$1]++; for (k = 2; k <= 5; k++) { s[$1, k] += $k; q[$1, k] += $k * $k } }
