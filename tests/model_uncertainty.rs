@@ -9,7 +9,7 @@ use fusionloc::model::{
     build_model, expected_tensors, model_to_bytes, LossReduction, ModelConfig, PoseNet, Predictor,
     UncertaintyConfig, Variant,
 };
-use fusionloc::model::{read_config, with_calibration};
+use fusionloc::model::{read_config, with_calibration, ScoreForm};
 use fusionloc::sensor::Pose2;
 use fusionloc::train::metrics::SampleError;
 use fusionloc::train::uncertainty::UncertaintyReport;
@@ -210,6 +210,7 @@ fn sample(i: usize, err: f64, score: f64) -> SampleError {
         raw_cov: cov,
         covariance: cov,
         score,
+        heading_norm: 1.0,
         percentile: None,
     });
     s
@@ -225,7 +226,8 @@ fn report_ranks_keeps_and_calibrates() {
         })
         .collect();
     let stats = fusionloc::model::PoseStats::default();
-    let r = UncertaintyReport::from_samples(&samples, &stats, "eval", "s").unwrap();
+    let r =
+        UncertaintyReport::from_samples(&samples, &stats, "eval", "s", ScoreForm::LATEST).unwrap();
     assert_eq!(r.keep[0].keep_percent, 100);
     assert_eq!(r.keep[0].samples, 100);
     assert_eq!(r.keep[2].keep_percent, 80);
@@ -254,7 +256,9 @@ fn report_ranks_keeps_and_calibrates() {
     // Without uncertainty: a clear error.
     let mut plain = samples.clone();
     plain[3].uncertainty = None;
-    assert!(UncertaintyReport::from_samples(&plain, &stats, "eval", "s").is_err());
+    assert!(
+        UncertaintyReport::from_samples(&plain, &stats, "eval", "s", ScoreForm::LATEST).is_err()
+    );
 }
 
 #[test]
@@ -274,7 +278,14 @@ fn calibration_is_stored_and_served() {
             s
         })
         .collect();
-    let r = UncertaintyReport::from_samples(&samples, &cfg.pose_stats, "eval", "site").unwrap();
+    let r = UncertaintyReport::from_samples(
+        &samples,
+        &cfg.pose_stats,
+        "eval",
+        "site",
+        ScoreForm::LATEST,
+    )
+    .unwrap();
     let cal_bytes = with_calibration(&bytes, Some(r.calibration.clone())).unwrap();
     let cfg2 = read_config(&cal_bytes).unwrap();
     // JSON keeps the values to within float formatting.
@@ -307,6 +318,38 @@ fn calibration_is_stored_and_served() {
             }
         }
         assert_psd(&ub.covariance);
+    }
+    // A calibration written before the score form existed (no `score_form`:
+    // `Sigma`) is served in that form, so its percentiles still apply; the
+    // latest form adds the heading term, and its poses get no percentile from
+    // a calibration of the other form.
+    let mut old_cal = r.calibration.clone();
+    old_cal.score_form = ScoreForm::Sigma;
+    let old_bytes = with_calibration(&bytes, Some(old_cal)).unwrap();
+    let p_old = Predictor::from_bytes(&old_bytes, &Device::Cpu).unwrap();
+    assert_eq!(p_old.score_form(), ScoreForm::Sigma);
+    assert_eq!(p.score_form(), ScoreForm::LATEST);
+    let old_preds = p_old.predict_with_uncertainty(&batch).unwrap();
+    let forced = p_old
+        .with_score_form(ScoreForm::LATEST)
+        .predict_with_uncertainty(&batch)
+        .unwrap();
+    for ((a, o), f) in preds.iter().zip(&old_preds).zip(&forced) {
+        let (ua, uo, uf) = (
+            a.uncertainty.as_ref().unwrap(),
+            o.uncertainty.as_ref().unwrap(),
+            f.uncertainty.as_ref().unwrap(),
+        );
+        assert!(ua.heading_norm > 0.0 && ua.heading_norm.is_finite());
+        assert_eq!(
+            uo.score,
+            fusionloc::model::combined_score(&uo.raw_cov, cfg.pose_stats.std)
+        );
+        let want = uo.score + fusionloc::model::heading_ambiguity(ua.heading_norm);
+        assert!((ua.score - want).abs() <= 1e-12 * want.max(1.0));
+        assert!(uo.percentile.is_some());
+        assert_eq!(uf.score, ua.score);
+        assert!(uf.percentile.is_none());
     }
     // Removing it again gives the original file's config.
     let back = with_calibration(&cal_bytes, None).unwrap();

@@ -86,6 +86,8 @@ fn calibration_of(scores: &[f64]) -> Calibration {
             total_raw: cov,
             total_calibrated: cov,
         },
+        // The scores below come from an uncalibrated predictor: the latest form.
+        score_form: fusionloc::model::ScoreForm::LATEST,
     }
 }
 

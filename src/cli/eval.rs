@@ -149,6 +149,13 @@ fn run_model(a: &EvalArgs, model: &std::path::Path, dataset: &Dataset) -> anyhow
     let predictor = Predictor::load(model, &device)
         .and_then(|p| p.with_precision(a.precision))
         .with_context(|| format!("loading model {}", model.display()))?;
+    // A new calibration is of the latest score form; without one, score as
+    // the stored calibration does (what a server answers with this file).
+    let predictor = if a.no_calibrate {
+        predictor
+    } else {
+        predictor.with_score_form(fusionloc::model::ScoreForm::LATEST)
+    };
     // After the model loaded: a bad model file fails before any baseline runs.
     let baselines = if a.baselines {
         Some(run_baselines(dataset, &a.split)?)
@@ -169,6 +176,7 @@ fn run_model(a: &EvalArgs, model: &std::path::Path, dataset: &Dataset) -> anyhow
             &cfg.pose_stats,
             &a.split,
             &dataset.meta.name,
+            predictor.score_form(),
         )?)
     } else {
         None

@@ -40,8 +40,8 @@ pub use spec::{
     trainable_vars,
 };
 pub use uncertainty::{
-    combined_score, quantile_sorted, scale_cov, Calibration, CalibrationCheck, Coverage,
-    PoseUncertainty, UncertaintyConfig, NAMED_PERCENTILES,
+    combined_score, heading_ambiguity, quantile_sorted, scale_cov, Calibration, CalibrationCheck,
+    Coverage, PoseUncertainty, ScoreForm, UncertaintyConfig, NAMED_PERCENTILES,
 };
 pub use validate::validate_model_bytes;
 

@@ -6,7 +6,7 @@ use super::fast::Precision;
 use super::io::load_model_bytes;
 use super::net::{HostLastLayer, PoseNet, UncertainOutput};
 use super::preprocess::PreparedSample;
-use super::uncertainty::{combined_score, scale_cov, PoseUncertainty};
+use super::uncertainty::{scale_cov, PoseUncertainty, ScoreForm};
 use crate::sensor::{wrap_angle, Pose2};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
@@ -21,6 +21,8 @@ pub struct Predictor {
     device: Device,
     /// The uncertainty head's T passes, run on the host on the CPU.
     mc_host: Option<[HostLastLayer; 2]>,
+    /// How scores are formed: the calibration's form, else the latest.
+    score_form: ScoreForm,
 }
 
 impl Predictor {
@@ -87,12 +89,29 @@ impl Predictor {
         } else {
             None
         };
+        let score_form = cfg
+            .calibration
+            .as_ref()
+            .map_or(ScoreForm::LATEST, |c| c.score_form);
         Ok(Self {
             cfg,
             net,
             device: device.clone(),
             mc_host,
+            score_form,
         })
+    }
+
+    /// This predictor scoring with `form` (`fusionloc eval` recalibrates
+    /// with [`ScoreForm::LATEST`]). A pose's percentile is given only while
+    /// the form is the stored calibration's.
+    pub fn with_score_form(mut self, form: ScoreForm) -> Self {
+        self.score_form = form;
+        self
+    }
+
+    pub fn score_form(&self) -> ScoreForm {
+        self.score_form
     }
 
     /// This predictor with its CPU backbone at `requested` precision, as
@@ -385,11 +404,12 @@ impl Predictor {
         for a in 0..3 {
             raw_cov[a][a] += aleatoric_std[a] * aleatoric_std[a];
         }
-        let score = combined_score(&raw_cov, st.std);
+        let heading_norm = (r.q[0] as f64).hypot(r.q[1] as f64);
+        let score = self.score_form.score(&raw_cov, st.std, heading_norm);
         let (covariance, percentile) = match &self.cfg.calibration {
             Some(c) => (
                 scale_cov(&raw_cov, c.sigma_scale),
-                Some(c.percentile_of(score)),
+                (c.score_form == self.score_form).then(|| c.percentile_of(score)),
             ),
             None => (raw_cov, None),
         };
@@ -401,6 +421,7 @@ impl Predictor {
                 raw_cov,
                 covariance,
                 score,
+                heading_norm,
                 percentile,
             }),
         })

@@ -110,6 +110,55 @@ pub struct Calibration {
     /// covariances are `D Σ D` with `D = diag(sigma_scale)`.
     pub sigma_scale: [f64; 3],
     pub check: CalibrationCheck,
+    /// The score form whose values `score_quantiles` hold; calibrations
+    /// written before the form existed are [`ScoreForm::Sigma`].
+    #[serde(default)]
+    pub score_form: ScoreForm,
+}
+
+/// How the combined score is formed. A calibration holds the percentiles
+/// of one form, so the form is stored with it and a server scores with
+/// that form.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ScoreForm {
+    /// [`combined_score`] of the covariance only (calibrations before the
+    /// heading term).
+    #[default]
+    Sigma,
+    /// [`combined_score`] plus [`heading_ambiguity`] of the raw orientation
+    /// output: the form every new calibration uses.
+    SigmaHeading,
+}
+
+impl ScoreForm {
+    /// The form `fusionloc eval` calibrates with, and uncalibrated models use.
+    pub const LATEST: ScoreForm = ScoreForm::SigmaHeading;
+
+    /// The score of an unscaled covariance and the raw orientation output's
+    /// length `heading_norm` (`|(cos, sin)|` before normalisation).
+    pub fn score(self, cov: &[[f64; 3]; 3], pose_std: [f32; 2], heading_norm: f64) -> f64 {
+        match self {
+            ScoreForm::Sigma => combined_score(cov, pose_std),
+            ScoreForm::SigmaHeading => {
+                combined_score(cov, pose_std) + heading_ambiguity(heading_norm)
+            }
+        }
+    }
+}
+
+/// `1 - |q̂|` clamped to `[0, 1]`, `q̂` the raw `(cos θ, sin θ)` output. The
+/// orientation head is not normalised; where the network is torn between
+/// two headings (a flip in a symmetric room) the L1 optimum lies between
+/// them and the vector is short, so this flags heading flips that the
+/// aleatoric σθ (fitted to typical residuals) does not. Weight 1 in the
+/// score: the term is in [0, 1], as a heading σ in radians mostly is.
+pub fn heading_ambiguity(heading_norm: f64) -> f64 {
+    if heading_norm.is_finite() {
+        (1.0 - heading_norm).clamp(0.0, 1.0)
+    } else {
+        1.0
+    }
 }
 
 impl Calibration {
@@ -202,8 +251,14 @@ pub struct PoseUncertainty {
     /// What a robot gets: `raw_cov` with the calibration's σ scales applied
     /// (equal to `raw_cov` for an uncalibrated model). Symmetric PSD.
     pub covariance: [[f64; 3]; 3],
-    /// Combined score (dimensionless, larger = less certain), see [`combined_score`].
+    /// Combined score (dimensionless, larger = less certain), see
+    /// [`ScoreForm::score`].
     pub score: f64,
+    /// Length of the raw orientation output `(cos θ, sin θ)` before
+    /// normalisation (about 1 when the heading is clear; see
+    /// [`heading_ambiguity`]).
+    #[serde(default)]
+    pub heading_norm: f64,
     /// The score's percentile among the calibration set (None: uncalibrated).
     pub percentile: Option<f64>,
 }
@@ -256,7 +311,27 @@ mod tests {
                     within_2sigma: [0.0; 3],
                 },
             },
+            score_form: ScoreForm::LATEST,
         }
+    }
+
+    #[test]
+    fn score_forms_and_old_calibrations() {
+        // A calibration written before the form existed reads as `Sigma`.
+        let mut v = serde_json::to_value(cal(vec![0.0; 101])).unwrap();
+        v.as_object_mut().unwrap().remove("score_form");
+        let old: Calibration = serde_json::from_value(v).unwrap();
+        assert_eq!(old.score_form, ScoreForm::Sigma);
+        let cov = [[0.04, 0.0, 0.0], [0.0, 0.09, 0.0], [0.0, 0.0, 0.01]];
+        let base = combined_score(&cov, [2.0, 3.0]);
+        assert!((base - (0.01f64 + 0.01).sqrt() - 0.1).abs() < 1e-12);
+        assert_eq!(ScoreForm::Sigma.score(&cov, [2.0, 3.0], 0.3), base);
+        // A clear heading (|q| >= 1) adds nothing; a short one up to 1.
+        assert_eq!(ScoreForm::SigmaHeading.score(&cov, [2.0, 3.0], 1.2), base);
+        let s = ScoreForm::SigmaHeading.score(&cov, [2.0, 3.0], 0.25);
+        assert!((s - base - 0.75).abs() < 1e-12);
+        assert_eq!(heading_ambiguity(f64::NAN), 1.0);
+        assert_eq!(heading_ambiguity(0.0), 1.0);
     }
 
     #[test]

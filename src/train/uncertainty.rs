@@ -12,7 +12,8 @@ use super::metrics::{median, SampleError};
 use super::TrainError;
 use crate::model::PoseStats;
 use crate::model::{
-    combined_score, quantile_sorted, Calibration, CalibrationCheck, Coverage, NAMED_PERCENTILES,
+    combined_score, heading_ambiguity, quantile_sorted, Calibration, CalibrationCheck, Coverage,
+    ScoreForm, NAMED_PERCENTILES,
 };
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -220,12 +221,15 @@ fn to_coverage(c: [[usize; 3]; 2], n: usize) -> Coverage {
 
 impl UncertaintyReport {
     /// The report for evaluated samples that all carry an uncertainty;
-    /// `pose_stats` are the model's (they normalise the score's parts).
+    /// `pose_stats` are the model's (they normalise the score's parts);
+    /// `score_form` is the form the samples' scores were computed with
+    /// (`Predictor::score_form`), stored with the calibration.
     pub fn from_samples(
         samples: &[SampleError],
         pose_stats: &PoseStats,
         split: &str,
         site: &str,
+        score_form: ScoreForm,
     ) -> Result<Self, TrainError> {
         if samples.len() < 2 {
             return Err(TrainError::Invalid(
@@ -253,6 +257,10 @@ impl UncertaintyReport {
             .iter()
             .map(|x| combined_score(&x.epistemic_cov, pose_stats.std))
             .collect();
+        let heading: Vec<f64> = u
+            .iter()
+            .map(|x| heading_ambiguity(x.heading_norm))
+            .collect();
         let pos: Vec<f64> = samples.iter().map(|s| s.position_m).collect();
         let ori: Vec<f64> = samples.iter().map(|s| s.orientation_deg).collect();
         let mut ause_by_score = BTreeMap::new();
@@ -260,6 +268,7 @@ impl UncertaintyReport {
             ("combined", &scores),
             ("aleatoric", &ale),
             ("epistemic", &epi),
+            ("heading", &heading),
         ] {
             ause_by_score.insert(
                 name.to_string(),
@@ -315,6 +324,7 @@ impl UncertaintyReport {
                 total_raw: coverage(&errors, &total),
                 total_calibrated: to_coverage(c, samples.len()),
             },
+            score_form,
         };
         calibration.validate()?;
         Ok(Self {
