@@ -79,7 +79,7 @@ stats() {
         awk '{ printf "%s%.2f", (NR > 1 ? " / " : ""), $1 }')
       time=$(for seed in $SEEDS; do
           grep -h "^$site $method: " "$OUT/seed-$seed/times.txt" 2>/dev/null || true
-        done | awk '{ print $(NF-1) }' | stats | awk '{ printf "%.0f s", $1 }')
+        done | awk '{ print $(NF-1) }' | stats | awk '{ if ($1 == "n/a") print "n/a"; else printf "%.0f s", $1 }')
       echo "$row | $per_seed m | $time |"
     done
     f=$(ls "$OUT"/seed-*/results/"$site"-baselines.json 2>/dev/null | head -n 1 || true)

@@ -138,12 +138,11 @@ impl ScoreForm {
     /// The score of an unscaled covariance and the raw orientation output's
     /// length `heading_norm` (`|(cos, sin)|` before normalisation).
     pub fn score(self, cov: &[[f64; 3]; 3], pose_std: [f32; 2], heading_norm: f64) -> f64 {
-        match self {
-            ScoreForm::Sigma => combined_score(cov, pose_std),
-            ScoreForm::SigmaHeading => {
-                combined_score(cov, pose_std) + heading_ambiguity(heading_norm)
-            }
-        }
+        let heading = match self {
+            ScoreForm::Sigma => 0.0,
+            ScoreForm::SigmaHeading => heading_ambiguity(heading_norm),
+        };
+        combined_score(cov, pose_std) + heading
     }
 }
 
@@ -152,7 +151,9 @@ impl ScoreForm {
 /// two headings (a flip in a symmetric room) the L1 optimum lies between
 /// them and the vector is short, so this flags heading flips that the
 /// aleatoric σθ (fitted to typical residuals) does not. Weight 1 in the
-/// score: the term is in [0, 1], as a heading σ in radians mostly is.
+/// score (the term is in [0, 1], as a heading σ in radians mostly is),
+/// picked from a probe of weights 0.5..4 on docs/RESULTS.md's eval sets,
+/// not tuned on held-out data.
 pub fn heading_ambiguity(heading_norm: f64) -> f64 {
     if heading_norm.is_finite() {
         (1.0 - heading_norm).clamp(0.0, 1.0)
