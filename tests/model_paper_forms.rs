@@ -277,6 +277,7 @@ fn the_sum_form_halves_the_served_laplace_scales() {
         samples: 4,
         dropout: 0.2,
         seed: 1,
+        loss: fusionloc::model::UncertaintyLoss::Nll,
     });
     let mean_bytes = bytes_of(&cfg);
     let sum_bytes = with_config_json(&mean_bytes, |j| j["loss_reduction"] = "sum".into());

@@ -7,7 +7,7 @@ use candle_nn::VarBuilder;
 use fusionloc::model::synthetic_sample;
 use fusionloc::model::{
     build_model, expected_tensors, model_to_bytes, LossReduction, ModelConfig, PoseNet, Predictor,
-    UncertaintyConfig, Variant,
+    UncertaintyConfig, UncertaintyLoss, Variant,
 };
 use fusionloc::model::{read_config, with_calibration, ScoreForm};
 use fusionloc::sensor::Pose2;
@@ -23,6 +23,7 @@ fn tiny(variant: Variant, uncertainty: bool) -> ModelConfig {
             samples: 8,
             dropout: 0.3,
             seed: 7,
+            loss: UncertaintyLoss::Nll,
         });
     }
     c
@@ -192,6 +193,94 @@ fn nll_trains_the_scale_branch_with(red: LossReduction, k: f64) {
             > 0.0
     );
     assert!(grads.get(data["loss.beta"].as_tensor()).is_none());
+}
+
+#[test]
+fn detached_loss_trains_the_pose_as_without_a_head() {
+    // `detached`: total = the head-free loss + the NLL on detached
+    // residuals. The pose branches' gradients are those of the head-free
+    // loss alone; the scale branch still gets the NLL's.
+    let mut cfg = tiny(Variant::Concat, true);
+    if let Some(u) = cfg.uncertainty.as_mut() {
+        u.loss = UncertaintyLoss::Detached;
+    }
+    let dev = Device::Cpu;
+    let (vm, net, loss) = build_model(&cfg, 1, &dev).unwrap();
+    let p = Predictor::snapshot(&vm, &cfg, &dev).unwrap();
+    let batch: Vec<_> = (0..4).map(|k| synthetic_sample(&cfg, k)).collect();
+    let (img, pts) = p.batch_tensors(&batch).unwrap();
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
+    let out = net
+        .forward_train_with_rng(img.as_ref(), pts.as_ref(), &mut rng)
+        .unwrap();
+    let tp = Tensor::zeros((4, 2), DType::F32, &dev).unwrap();
+    let tq = Tensor::from_vec(vec![1f32, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0], (4, 2), &dev).unwrap();
+    let with = loss.forward(&out, &tp, &tq).unwrap();
+    let mut plain = out.clone();
+    plain.log_scale = None;
+    let without = loss.forward(&plain, &tp, &tq).unwrap();
+    // The NLL part on its own, from the nll form of the same loss.
+    let nll = loss
+        .clone()
+        .with_uncertainty_loss(UncertaintyLoss::Nll)
+        .forward(&out, &tp, &tq)
+        .unwrap();
+    let scalar = |t: &Tensor| t.to_scalar::<f32>().unwrap() as f64;
+    let want = scalar(&without.total) + scalar(&nll.total);
+    assert!(
+        (scalar(&with.total) - want).abs() < 1e-5 * want.abs().max(1.0),
+        "{} vs {want}",
+        scalar(&with.total)
+    );
+    let g_with = with.total.backward().unwrap();
+    let g_without = without.total.backward().unwrap();
+    let data = vm.data().lock().unwrap();
+    let flat = |g: &candle_core::backprop::GradStore, name: &str| -> Vec<f32> {
+        g.get(data[name].as_tensor())
+            .unwrap_or_else(|| panic!("{name} has a gradient"))
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    let mut pose_tensors = 0;
+    for name in data.keys() {
+        if name.starts_with("heads.position") || name.starts_with("heads.orientation") {
+            pose_tensors += 1;
+            let (a, b) = (flat(&g_with, name), flat(&g_without, name));
+            let worst = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| (x - y).abs() / y.abs().max(1e-6))
+                .fold(0f32, f32::max);
+            assert!(worst < 1e-4, "{name}: relative gradient difference {worst}");
+        }
+    }
+    assert!(pose_tensors >= 4, "{pose_tensors}");
+    assert!(flat(&g_with, "heads.scale.0.weight")
+        .iter()
+        .any(|v| *v != 0.0));
+    assert!(g_without
+        .get(data["heads.scale.0.weight"].as_tensor())
+        .is_none());
+    // beta / gamma train again (the head-free loss uses them).
+    assert!(g_with.get(data["loss.beta"].as_tensor()).is_some());
+}
+
+#[test]
+fn uncertainty_loss_reads_old_configs_as_nll() {
+    let cfg = tiny(Variant::Concat, true);
+    let mut j = serde_json::to_value(&cfg).unwrap();
+    assert_eq!(j["uncertainty"]["loss"], "nll");
+    j["uncertainty"].as_object_mut().unwrap().remove("loss");
+    let old: ModelConfig = serde_json::from_value(j).unwrap();
+    assert_eq!(old.uncertainty.unwrap().loss, UncertaintyLoss::Nll);
+    assert_eq!(UncertaintyConfig::default().loss, UncertaintyLoss::Detached);
+    assert_eq!(
+        "detached".parse::<UncertaintyLoss>().unwrap(),
+        UncertaintyLoss::Detached
+    );
+    assert!("l2".parse::<UncertaintyLoss>().is_err());
 }
 
 fn sample(i: usize, err: f64, score: f64) -> SampleError {

@@ -2,7 +2,8 @@
 
 use clap::Args;
 use fusionloc::model::{
-    Backbone, LossReduction, ModelConfig, Norm, ScanAttention, UncertaintyConfig, Variant,
+    Backbone, LossReduction, ModelConfig, Norm, ScanAttention, UncertaintyConfig, UncertaintyLoss,
+    Variant,
 };
 
 #[derive(Debug, Args)]
@@ -55,6 +56,13 @@ pub struct ArchArgs {
     /// (with --uncertainty).
     #[arg(long, default_value_t = 0.2)]
     pub uncertainty_dropout: f32,
+    /// detached | nll: how the scale head is trained (with --uncertainty;
+    /// docs/MODEL.md "Uncertainty head"). `detached` (default of a new
+    /// model): the pose keeps the head-free loss and the NLL sees detached
+    /// residuals; `nll`: the NLL is the whole loss (models before this
+    /// option). With `train --resume`: the checkpoint's when not given.
+    #[arg(long)]
+    pub uncertainty_loss: Option<UncertaintyLoss>,
 }
 
 impl ArchArgs {
@@ -81,6 +89,7 @@ impl ArchArgs {
                 samples: self.uncertainty_samples,
                 dropout: self.uncertainty_dropout,
                 seed: 0,
+                loss: self.uncertainty_loss.unwrap_or(UncertaintyLoss::Detached),
             });
         }
         cfg

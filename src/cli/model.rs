@@ -202,8 +202,8 @@ fn summary(path: &PathBuf, json: bool) -> anyhow::Result<()> {
     );
     if let Some(u) = &cfg.uncertainty {
         outln!(
-            "uncertainty  aleatoric scale head {:?} -> 3, MC dropout {} x {} passes of the last layers",
-            cfg.head_hidden, u.dropout, u.samples
+            "uncertainty  aleatoric scale head {:?} -> 3 ({} loss), MC dropout {} x {} passes of the last layers",
+            cfg.head_hidden, u.loss, u.dropout, u.samples
         );
         match &cfg.calibration {
             Some(c) => outln!(

@@ -71,13 +71,21 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         // Settings added after a checkpoint may have been written: when not
         // given, continue with the checkpoint's (an old checkpoint reads as
         // the old forms), so `--resume` with the same command line still works.
-        if a.arch.scan_attention.is_none() || a.arch.loss_reduction.is_none() {
+        if a.arch.scan_attention.is_none()
+            || a.arch.loss_reduction.is_none()
+            || a.arch.uncertainty_loss.is_none()
+        {
             let saved = fusionloc::train::checkpoint::checkpoint_model_config(rp)?;
             if a.arch.scan_attention.is_none() {
                 model.scan_attention = saved.scan_attention;
             }
             if a.arch.loss_reduction.is_none() {
                 model.loss_reduction = saved.loss_reduction;
+            }
+            if a.arch.uncertainty_loss.is_none() {
+                if let (Some(u), Some(s)) = (model.uncertainty.as_mut(), &saved.uncertainty) {
+                    u.loss = s.loss;
+                }
             }
         }
     }

@@ -23,11 +23,15 @@
 //! `s_x = s_y = beta`, `s_q = gamma` it is the loss above, in either form.
 //! Its optimum is `e^s = k E|d|`, so a Laplace scale is `b = e^s / k`
 //! ([`LossReduction::per_sample_factor`]; the `Predictor` divides by it).
-//! `loss.beta` and `loss.gamma` are then unused (kept so every file has the
-//! same tensors).
+//! That is `uncertainty.loss = nll`, where `loss.beta` and `loss.gamma` are
+//! unused (kept so every file has the same tensors). With `detached` (the
+//! default of new models) the loss is the head-free one above plus that
+//! NLL on detached residuals: the pose learns exactly as without a head,
+//! the scale branch learns the same optimum.
 
 use super::config::LossReduction;
 use super::net::PoseOutput;
+use super::uncertainty::UncertaintyLoss;
 use candle_core::{Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
@@ -53,6 +57,7 @@ pub struct PoseLoss {
     beta: Tensor,
     gamma: Tensor,
     reduction: LossReduction,
+    uncertainty: UncertaintyLoss,
 }
 
 impl PoseLoss {
@@ -64,7 +69,25 @@ impl PoseLoss {
             beta: vb.get_with_hints(1, "beta", Init::Const(BETA0))?,
             gamma: vb.get_with_hints(1, "gamma", Init::Const(GAMMA0))?,
             reduction,
+            uncertainty: UncertaintyLoss::Nll,
         })
+    }
+
+    /// How an output's `log_scale` (the uncertainty head) is trained: the
+    /// config's `uncertainty.loss` (`Nll` when not set). Without a head
+    /// the loss is the same either way.
+    pub fn with_uncertainty_loss(mut self, form: UncertaintyLoss) -> Self {
+        self.uncertainty = form;
+        self
+    }
+
+    /// The loss a model config asks for (reduction and uncertainty form).
+    pub fn for_config(vb: VarBuilder, cfg: &super::ModelConfig) -> Result<Self> {
+        let form = cfg
+            .uncertainty
+            .as_ref()
+            .map_or(UncertaintyLoss::Nll, |u| u.loss);
+        Ok(Self::new(vb, cfg.loss_reduction)?.with_uncertainty_loss(form))
     }
 
     pub fn reduction(&self) -> LossReduction {
@@ -83,7 +106,7 @@ impl PoseLoss {
         let lp = dp.mean_all()?;
         let lq = dq.mean_all()?;
         let k = self.reduction.per_sample_factor();
-        if let Some(s) = &out.log_scale {
+        let nll = |s: &Tensor, dp: &Tensor, dq: &Tensor| -> Result<Tensor> {
             // (B, 2) position log-scales, (B,) orientation log-scale.
             let sp = s.narrow(1, 0, 2)?;
             let sq = s.narrow(1, 2, 1)?.squeeze(1)?;
@@ -93,9 +116,11 @@ impl PoseLoss {
             let scaled = |t: Tensor| if k == 1.0 { Ok(t) } else { t.affine(k, 0.0) };
             let pos = (scaled((dp * sp.neg()?.exp()?)?)? + &sp)?.mean(1)?;
             let ori = (scaled((rq * sq.neg()?.exp()?)?)? + &sq)?;
-            let total = (pos + ori)?.mean_all()?;
+            (pos + ori)?.mean_all()
+        };
+        if let (Some(s), UncertaintyLoss::Nll) = (&out.log_scale, self.uncertainty) {
             return Ok(LossParts {
-                total,
+                total: nll(s, &dp, &dq)?,
                 position: lp,
                 orientation: lq,
             });
@@ -109,8 +134,13 @@ impl PoseLoss {
         } else {
             (lp.affine(k, 0.0)?, lq.affine(k, 0.0)?)
         };
-        let total =
+        let mut total =
             ((((&tp * beta.neg()?.exp()?)? + &beta)? + (&tq * gamma.neg()?.exp()?)?)? + &gamma)?;
+        if let Some(s) = &out.log_scale {
+            // Detached: the residuals are constants to the NLL, so only the
+            // scale branch (and the features it reads) learns from it.
+            total = (total + nll(s, &dp.detach(), &dq.detach())?)?;
+        }
         Ok(LossParts {
             total,
             position: lp,

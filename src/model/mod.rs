@@ -41,7 +41,7 @@ pub use spec::{
 };
 pub use uncertainty::{
     combined_score, heading_ambiguity, quantile_sorted, scale_cov, Calibration, CalibrationCheck,
-    Coverage, PoseUncertainty, ScoreForm, UncertaintyConfig, NAMED_PERCENTILES,
+    Coverage, PoseUncertainty, ScoreForm, UncertaintyConfig, UncertaintyLoss, NAMED_PERCENTILES,
 };
 pub use validate::validate_model_bytes;
 

@@ -135,7 +135,7 @@ pub fn build_model(
     let varmap = init_varmap(cfg, seed, device)?;
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
     let net = PoseNet::new(vb.clone(), cfg)?;
-    let loss = PoseLoss::new(vb, cfg.loss_reduction)?;
+    let loss = PoseLoss::for_config(vb, cfg)?;
     Ok((varmap, net, loss))
 }
 

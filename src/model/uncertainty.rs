@@ -28,6 +28,50 @@ fn default_mc_dropout() -> f32 {
     0.2
 }
 
+/// How the aleatoric head is trained (docs/MODEL.md "Uncertainty head").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum UncertaintyLoss {
+    /// The per-sample Laplace NLL is the whole loss: the scales weight each
+    /// sample's residual, so the pose gradient of a sample the head finds
+    /// hard shrinks by `e^-s` (every model file written before the setting).
+    Nll,
+    /// The pose is trained by the head-free loss (the model-level beta /
+    /// gamma, unchanged), and the NLL is added with the residuals
+    /// detached: its gradient reaches the scale branch (and, through its
+    /// input, the shared features) but never the pose outputs, so the head
+    /// cannot buy a lower loss by giving up on hard samples. Same optimum
+    /// `e^s = k E|d|`, so σ is read the same way. Default of new models.
+    Detached,
+}
+
+impl std::str::FromStr for UncertaintyLoss {
+    type Err = ModelError;
+    fn from_str(s: &str) -> Result<Self, ModelError> {
+        match s.to_ascii_lowercase().as_str() {
+            "nll" => Ok(UncertaintyLoss::Nll),
+            "detached" => Ok(UncertaintyLoss::Detached),
+            _ => Err(ModelError::Config(format!(
+                "unknown uncertainty loss `{s}` (detached|nll)"
+            ))),
+        }
+    }
+}
+
+impl std::fmt::Display for UncertaintyLoss {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            UncertaintyLoss::Nll => "nll",
+            UncertaintyLoss::Detached => "detached",
+        })
+    }
+}
+
+/// `loss` of a config written before the setting existed.
+fn legacy_uncertainty_loss() -> UncertaintyLoss {
+    UncertaintyLoss::Nll
+}
+
 /// Configuration of the uncertainty head (part of [`super::ModelConfig`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct UncertaintyConfig {
@@ -41,6 +85,9 @@ pub struct UncertaintyConfig {
     /// Seed of the T fixed serving masks (deterministic answers).
     #[serde(default)]
     pub seed: u64,
+    /// How the scale head is trained; a config without the key is `nll`.
+    #[serde(default = "legacy_uncertainty_loss")]
+    pub loss: UncertaintyLoss,
 }
 
 impl Default for UncertaintyConfig {
@@ -49,6 +96,7 @@ impl Default for UncertaintyConfig {
             samples: default_samples(),
             dropout: default_mc_dropout(),
             seed: 0,
+            loss: UncertaintyLoss::Detached,
         }
     }
 }

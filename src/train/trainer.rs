@@ -382,7 +382,7 @@ fn build(cfg: &ModelConfig, seed: u64, device: &Device) -> Result<Model, TrainEr
 fn rebuild_with(cfg: &ModelConfig, device: &Device, varmap: VarMap) -> Result<Model, TrainError> {
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
     let net = PoseNet::new(vb.clone(), cfg)?;
-    let loss = PoseLoss::new(vb, cfg.loss_reduction)?;
+    let loss = PoseLoss::for_config(vb, cfg)?;
     Ok(Model {
         varmap,
         net,
