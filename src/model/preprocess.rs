@@ -72,11 +72,11 @@ pub struct PreparedSample {
     pub points: Vec<f32>,
 }
 
-/// Resizes so that the short side is `s` pixels, keeping the aspect ratio.
-pub fn resize_short_side(img: &RgbImage, s: usize) -> RgbImage {
-    let (w, h) = img.dimensions();
+/// The size an image of `w` x `h` gets when its short side is resized to
+/// `s` pixels, keeping the aspect ratio (rounded to the nearest pixel).
+fn short_side_dims(w: u32, h: u32, s: usize) -> (u32, u32) {
     let s = s as u32;
-    let (nw, nh) = if w <= h {
+    if w <= h {
         (
             s,
             ((h as u64 * s as u64 + w as u64 / 2) / w as u64).max(s as u64) as u32,
@@ -86,26 +86,128 @@ pub fn resize_short_side(img: &RgbImage, s: usize) -> RgbImage {
             ((w as u64 * s as u64 + h as u64 / 2) / h as u64).max(s as u64) as u32,
             s,
         )
-    };
+    }
+}
+
+/// Resizes so that the short side is `s` pixels, keeping the aspect ratio
+/// (`image`'s separable triangle filter). The reference for
+/// [`resize_crop`], which gives the same bytes for the crop only.
+pub fn resize_short_side(img: &RgbImage, s: usize) -> RgbImage {
+    let (w, h) = img.dimensions();
+    let (nw, nh) = short_side_dims(w, h, s);
     if (nw, nh) == (w, h) {
         return img.clone();
     }
     image::imageops::resize(img, nw, nh, image::imageops::FilterType::Triangle)
 }
 
-/// Takes an `s` x `s` crop of an image whose sides are both at least `s`.
-pub fn crop_square(img: &RgbImage, s: usize, crop: Crop) -> RgbImage {
-    let (w, h) = img.dimensions();
-    let s = s as u32;
+/// The top-left corner of an `s` x `s` crop of a `w` x `h` image.
+fn crop_origin(w: u32, h: u32, s: u32, crop: Crop) -> (u32, u32) {
     let (rx, ry) = (w.saturating_sub(s), h.saturating_sub(s));
-    let (x, y) = match crop {
+    match crop {
         Crop::Center => (rx / 2, ry / 2),
         Crop::At { fx, fy } => (
             (fx.clamp(0.0, 1.0) * rx as f32).round() as u32,
             (fy.clamp(0.0, 1.0) * ry as f32).round() as u32,
         ),
-    };
+    }
+}
+
+/// Takes an `s` x `s` crop of an image whose sides are both at least `s`.
+pub fn crop_square(img: &RgbImage, s: usize, crop: Crop) -> RgbImage {
+    let (w, h) = img.dimensions();
+    let s = s as u32;
+    let (x, y) = crop_origin(w, h, s, crop);
     image::imageops::crop_imm(img, x, y, s.min(w), s.min(h)).to_image()
+}
+
+/// The taps of `image`'s triangle filter for output pixels `out` of an axis
+/// resized from `src` to `dst` pixels: per output pixel, its first source
+/// pixel and normalised weights. Computed exactly as `image::imageops::resize`
+/// does (same f32 operations in the same order), so sums over these taps
+/// reproduce its values bit for bit.
+fn triangle_taps(src: u32, dst: u32, out: std::ops::Range<u32>) -> Vec<(usize, Vec<f32>)> {
+    let ratio = src as f32 / dst as f32;
+    let sratio = if ratio < 1.0 { 1.0 } else { ratio };
+    let support = sratio; // the triangle's support, 1.0, times sratio
+    out.map(|o| {
+        let input = (o as f32 + 0.5) * ratio;
+        let left = ((input - support).floor() as i64).clamp(0, src as i64 - 1);
+        let right = ((input + support).ceil() as i64).clamp(left + 1, src as i64);
+        let input = input - 0.5;
+        let mut ws = Vec::with_capacity((right - left) as usize);
+        let mut sum = 0.0f32;
+        for i in left..right {
+            let x = (i as f32 - input) / sratio;
+            let w = if x.abs() < 1.0 { 1.0 - x.abs() } else { 0.0 };
+            ws.push(w);
+            sum += w;
+        }
+        for w in ws.iter_mut() {
+            *w /= sum;
+        }
+        (left as usize, ws)
+    })
+    .collect()
+}
+
+/// `crop_square(&resize_short_side(img, s), s, crop)`, computing only the
+/// crop: the same bytes (tested against that reference), at a fraction of
+/// the work. `image`'s resize runs a vertical pass over every column into
+/// an RGBA f32 image, then a horizontal pass over every output column with
+/// per-pixel accessors; here the vertical pass covers only the source
+/// columns the crop reads, in 3 channels over contiguous rows, and the
+/// horizontal pass only the crop's columns. The arithmetic per value is the
+/// reference's (f32 multiply then add, taps in the same order, clamp to
+/// 0..=255, round half away from zero).
+pub fn resize_crop(img: &RgbImage, s: usize, crop: Crop) -> RgbImage {
+    let (w, h) = img.dimensions();
+    let (nw, nh) = short_side_dims(w, h, s);
+    if (nw, nh) == (w, h) || w == 0 || h == 0 {
+        return crop_square(&resize_short_side(img, s), s, crop);
+    }
+    let su = s as u32;
+    let (x0, y0) = crop_origin(nw, nh, su, crop);
+    let (cw, ch) = (su.min(nw), su.min(nh));
+    let cols = triangle_taps(w, nw, x0..x0 + cw);
+    let rows = triangle_taps(h, nh, y0..y0 + ch);
+    // Source columns the crop's horizontal taps read.
+    let c_lo = cols.iter().map(|(l, _)| *l).min().unwrap_or(0);
+    let c_hi = cols.iter().map(|(l, t)| l + t.len()).max().unwrap_or(0);
+    let span = c_hi - c_lo;
+    let src = img.as_raw();
+    let stride = w as usize * 3;
+    // Vertical pass: (ch, span, 3) f32.
+    let mut tmp = vec![0f32; ch as usize * span * 3];
+    for (oy, (top, ws)) in rows.iter().enumerate() {
+        let dst = &mut tmp[oy * span * 3..(oy + 1) * span * 3];
+        for (k, &wt) in ws.iter().enumerate() {
+            let row = &src[(top + k) * stride + c_lo * 3..(top + k) * stride + c_hi * 3];
+            for (d, &v) in dst.iter_mut().zip(row) {
+                *d += v as f32 * wt;
+            }
+        }
+    }
+    // Horizontal pass into the crop.
+    let mut out = vec![0u8; cw as usize * ch as usize * 3];
+    for oy in 0..ch as usize {
+        let line = &tmp[oy * span * 3..(oy + 1) * span * 3];
+        let dst = &mut out[oy * cw as usize * 3..(oy + 1) * cw as usize * 3];
+        for (ox, (left, ws)) in cols.iter().enumerate() {
+            let mut t = [0f32; 3];
+            for (k, &wt) in ws.iter().enumerate() {
+                let p = &line[(left - c_lo + k) * 3..(left - c_lo + k) * 3 + 3];
+                t[0] += p[0] * wt;
+                t[1] += p[1] * wt;
+                t[2] += p[2] * wt;
+            }
+            for c in 0..3 {
+                dst[ox * 3 + c] = t[c].clamp(0.0, 255.0).round() as u8;
+            }
+        }
+    }
+    RgbImage::from_raw(cw, ch, out)
+        .unwrap_or_else(|| crop_square(&resize_short_side(img, s), s, crop))
 }
 
 impl PreprocessConfig {
@@ -113,11 +215,21 @@ impl PreprocessConfig {
     pub fn normalize(&self, img: &RgbImage) -> Vec<f32> {
         let (w, h) = img.dimensions();
         let plane = (w * h) as usize;
-        let mut out = vec![0f32; 3 * plane];
-        for (i, p) in img.pixels().enumerate() {
-            for c in 0..3 {
-                out[c * plane + i] = (p.0[c] as f32 / 255.0 - self.mean[c]) / self.std[c];
+        // One value per (channel, byte): the same f32 expression as per
+        // pixel, evaluated 768 times instead of 3 per pixel.
+        let mut lut = [[0f32; 256]; 3];
+        for (c, table) in lut.iter_mut().enumerate() {
+            for (v, out) in table.iter_mut().enumerate() {
+                *out = (v as f32 / 255.0 - self.mean[c]) / self.std[c];
             }
+        }
+        let mut out = vec![0f32; 3 * plane];
+        let (r, rest) = out.split_at_mut(plane);
+        let (g, b) = rest.split_at_mut(plane);
+        for (i, p) in img.as_raw().chunks_exact(3).enumerate() {
+            r[i] = lut[0][p[0] as usize];
+            g[i] = lut[1][p[1] as usize];
+            b[i] = lut[2][p[2] as usize];
         }
         out
     }
@@ -144,8 +256,7 @@ impl PreprocessConfig {
         if width < 8 || height < 8 {
             return Err(PreprocessError::ImageTooSmall { width, height });
         }
-        let resized = resize_short_side(img, self.image_size);
-        let mut cropped = crop_square(&resized, self.image_size, crop);
+        let mut cropped = resize_crop(img, self.image_size, crop);
         augment(&mut cropped);
         Ok(self.normalize(&cropped))
     }
@@ -390,6 +501,71 @@ mod tests {
             Crop::At { fx: 1.0, fy: 0.0 },
         );
         assert_eq!(c.dimensions(), (256, 256));
+    }
+
+    /// A deterministic noisy image (an LCG), so every tap weight matters.
+    fn noisy(w: u32, h: u32, seed: u32) -> RgbImage {
+        let mut x = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
+        RgbImage::from_fn(w, h, |_, _| {
+            let mut px = [0u8; 3];
+            for v in px.iter_mut() {
+                x = x.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                *v = (x >> 24) as u8;
+            }
+            image::Rgb(px)
+        })
+    }
+
+    #[test]
+    fn resize_crop_equals_resize_then_crop_bytewise() {
+        // Up- and down-scaling, landscape and portrait, odd sizes, the
+        // camera's 420x240 at the paper's 256 and the test models' sizes,
+        // centre and corner crops, and an image already at size.
+        let shapes = [
+            (420, 240, 256),
+            (420, 240, 64),
+            (420, 240, 96),
+            (240, 420, 128),
+            (105, 60, 32),
+            (37, 91, 50),
+            (640, 480, 224),
+            (300, 300, 64),
+            (64, 200, 64),
+            (9, 9, 8),
+        ];
+        let crops = [
+            Crop::Center,
+            Crop::At { fx: 0.0, fy: 0.0 },
+            Crop::At { fx: 1.0, fy: 1.0 },
+            Crop::At { fx: 0.37, fy: 0.81 },
+        ];
+        for (k, &(w, h, s)) in shapes.iter().enumerate() {
+            let img = noisy(w, h, k as u32);
+            for &crop in &crops {
+                let want = crop_square(&resize_short_side(&img, s), s, crop);
+                let got = resize_crop(&img, s, crop);
+                assert_eq!(
+                    got.dimensions(),
+                    want.dimensions(),
+                    "{w}x{h} -> {s} {crop:?}"
+                );
+                assert!(got == want, "{w}x{h} -> {s} {crop:?}: bytes differ");
+            }
+        }
+    }
+
+    #[test]
+    fn normalize_matches_the_per_pixel_formula() {
+        let cfg = PreprocessConfig::default();
+        let img = noisy(17, 17, 3);
+        let v = cfg.normalize(&img);
+        let plane = 17 * 17;
+        for (i, p) in img.pixels().enumerate() {
+            for c in 0..3 {
+                let want = (p.0[c] as f32 / 255.0 - cfg.mean[c]) / cfg.std[c];
+                assert_eq!(v[c * plane + i].to_bits(), want.to_bits());
+            }
+        }
     }
 
     #[test]
