@@ -48,6 +48,7 @@ LAYERS=${LAYERS:-2}
 DEVICE=${DEVICE:-cpu}
 JITTER=${JITTER:-1}          # 0: no colour jitter (random crops stay on)
 UNCERTAINTY=${UNCERTAINTY:-0} # 1: train with --uncertainty (docs/MODEL.md)
+UNCERTAINTY_LOSS=${UNCERTAINTY_LOSS:-detached}  # with UNCERTAINTY=1: detached (default) | nll
 SCAN_ATTENTION=${SCAN_ATTENTION:-point}  # point (the paper) | channel (models before the option)
 LOSS_REDUCTION=${LOSS_REDUCTION:-sum}    # sum (the paper) | mean (AtLoc's L1Loss; models before the option)
 
@@ -58,9 +59,9 @@ fi
 
 jitter=()
 [[ "$JITTER" == 0 ]] && jitter=(--no-jitter)
-[[ "$UNCERTAINTY" == 1 ]] && jitter+=(--uncertainty)
+[[ "$UNCERTAINTY" == 1 ]] && jitter+=(--uncertainty --uncertainty-loss "$UNCERTAINTY_LOSS")
 mkdir -p "$DATA" "$OUT/models" "$OUT/results" "$OUT/plots"
-echo "settings: epochs=$EPOCHS batch=$BATCH lr=$LR wd=$WD backbone=$BACKBONE image=$IMAGE_SIZE points=$POINTS d=$D heads=$HEADS layers=$LAYERS jitter=$JITTER uncertainty=$UNCERTAINTY scan_attention=$SCAN_ATTENTION loss_reduction=$LOSS_REDUCTION seed=$SEED data_seed=$DATA_SEED scale01=$SCALE01 stride01=$STRIDE01 scale02=$SCALE02 stride02=$STRIDE02" | tee "$OUT/settings.txt"
+echo "settings: epochs=$EPOCHS batch=$BATCH lr=$LR wd=$WD backbone=$BACKBONE image=$IMAGE_SIZE points=$POINTS d=$D heads=$HEADS layers=$LAYERS jitter=$JITTER uncertainty=$UNCERTAINTY uncertainty_loss=$UNCERTAINTY_LOSS scan_attention=$SCAN_ATTENTION loss_reduction=$LOSS_REDUCTION seed=$SEED data_seed=$DATA_SEED scale01=$SCALE01 stride01=$STRIDE01 scale02=$SCALE02 stride02=$STRIDE02" | tee "$OUT/settings.txt"
 
 for site in $SITES; do
   case $site in

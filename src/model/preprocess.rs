@@ -179,31 +179,36 @@ pub fn resize_crop(img: &RgbImage, s: usize, crop: Crop) -> RgbImage {
     let stride = w as usize * 3;
     // Vertical pass: (ch, span, 3) f32.
     let mut tmp = vec![0f32; ch as usize * span * 3];
-    for (oy, (top, ws)) in rows.iter().enumerate() {
-        let dst = &mut tmp[oy * span * 3..(oy + 1) * span * 3];
+    for ((top, ws), dst) in rows.iter().zip(tmp.chunks_exact_mut(span * 3)) {
         for (k, &wt) in ws.iter().enumerate() {
-            let row = &src[(top + k) * stride + c_lo * 3..(top + k) * stride + c_hi * 3];
+            let start = (top + k) * stride + c_lo * 3;
+            let row = &src[start..start + span * 3];
             for (d, &v) in dst.iter_mut().zip(row) {
                 *d += v as f32 * wt;
             }
         }
     }
-    // Horizontal pass into the crop.
+    // Horizontal pass into the crop; each output column's source pixels
+    // as one slice of the vertical pass's row.
+    let cols: Vec<(std::ops::Range<usize>, Vec<f32>)> = cols
+        .into_iter()
+        .map(|(left, ws)| (((left - c_lo) * 3)..((left - c_lo + ws.len()) * 3), ws))
+        .collect();
     let mut out = vec![0u8; cw as usize * ch as usize * 3];
-    for oy in 0..ch as usize {
-        let line = &tmp[oy * span * 3..(oy + 1) * span * 3];
-        let dst = &mut out[oy * cw as usize * 3..(oy + 1) * cw as usize * 3];
-        for (ox, (left, ws)) in cols.iter().enumerate() {
-            let mut t = [0f32; 3];
-            for (k, &wt) in ws.iter().enumerate() {
-                let p = &line[(left - c_lo + k) * 3..(left - c_lo + k) * 3 + 3];
-                t[0] += p[0] * wt;
-                t[1] += p[1] * wt;
-                t[2] += p[2] * wt;
+    for (line, dst) in tmp
+        .chunks_exact(span * 3)
+        .zip(out.chunks_exact_mut(cw as usize * 3))
+    {
+        for ((range, ws), px) in cols.iter().zip(dst.chunks_exact_mut(3)) {
+            let (mut r, mut g, mut b) = (0f32, 0f32, 0f32);
+            for (p, &wt) in line[range.clone()].chunks_exact(3).zip(ws) {
+                r += p[0] * wt;
+                g += p[1] * wt;
+                b += p[2] * wt;
             }
-            for c in 0..3 {
-                dst[ox * 3 + c] = t[c].clamp(0.0, 255.0).round() as u8;
-            }
+            px[0] = r.clamp(0.0, 255.0).round() as u8;
+            px[1] = g.clamp(0.0, 255.0).round() as u8;
+            px[2] = b.clamp(0.0, 255.0).round() as u8;
         }
     }
     RgbImage::from_raw(cw, ch, out)
