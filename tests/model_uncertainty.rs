@@ -6,8 +6,8 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use fusionloc::model::synthetic_sample;
 use fusionloc::model::{
-    build_model, expected_tensors, model_to_bytes, LossReduction, ModelConfig, PoseNet, Predictor,
-    UncertaintyConfig, UncertaintyLoss, Variant,
+    build_model, expected_tensors, model_to_bytes, LossReduction, ModelConfig, PoseNet, PoseOutput,
+    Predictor, UncertaintyConfig, UncertaintyLoss, Variant,
 };
 use fusionloc::model::{read_config, with_calibration, ScoreForm};
 use fusionloc::sensor::Pose2;
@@ -140,22 +140,36 @@ fn nll_trains_the_scale_branch() {
     }
 }
 
-fn nll_trains_the_scale_branch_with(red: LossReduction, k: f64) {
-    let mut cfg = tiny(Variant::Concat, true);
-    cfg.loss_reduction = red;
+/// A fresh model of `cfg`, its loss, and one training forward pass over 4
+/// synthetic samples (seeded dropout).
+fn train_forward(cfg: &ModelConfig) -> (candle_nn::VarMap, fusionloc::model::PoseLoss, PoseOutput) {
     let dev = Device::Cpu;
-    let (vm, net, loss) = build_model(&cfg, 1, &dev).unwrap();
-    let p = Predictor::snapshot(&vm, &cfg, &dev).unwrap();
-    let batch: Vec<_> = (0..4).map(|k| synthetic_sample(&cfg, k)).collect();
+    let (vm, net, loss) = build_model(cfg, 1, &dev).unwrap();
+    let p = Predictor::snapshot(&vm, cfg, &dev).unwrap();
+    let batch: Vec<_> = (0..4).map(|k| synthetic_sample(cfg, k)).collect();
     let (img, pts) = p.batch_tensors(&batch).unwrap();
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
     let out = net
         .forward_train_with_rng(img.as_ref(), pts.as_ref(), &mut rng)
         .unwrap();
-    let s = out.log_scale.clone().unwrap();
-    assert_eq!(s.dims(), &[4, 3]);
+    (vm, loss, out)
+}
+
+/// Targets for [`train_forward`]'s batch: zero positions, headings 0 and 90°.
+fn targets() -> (Tensor, Tensor) {
+    let dev = Device::Cpu;
     let tp = Tensor::zeros((4, 2), DType::F32, &dev).unwrap();
     let tq = Tensor::from_vec(vec![1f32, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0], (4, 2), &dev).unwrap();
+    (tp, tq)
+}
+
+fn nll_trains_the_scale_branch_with(red: LossReduction, k: f64) {
+    let mut cfg = tiny(Variant::Concat, true);
+    cfg.loss_reduction = red;
+    let (vm, loss, out) = train_forward(&cfg);
+    let s = out.log_scale.clone().unwrap();
+    assert_eq!(s.dims(), &[4, 3]);
+    let (tp, tq) = targets();
     let parts = loss.forward(&out, &tp, &tq).unwrap();
     let total = parts.total.to_scalar::<f32>().unwrap();
     assert!(total.is_finite());
@@ -204,17 +218,8 @@ fn detached_loss_trains_the_pose_as_without_a_head() {
     if let Some(u) = cfg.uncertainty.as_mut() {
         u.loss = UncertaintyLoss::Detached;
     }
-    let dev = Device::Cpu;
-    let (vm, net, loss) = build_model(&cfg, 1, &dev).unwrap();
-    let p = Predictor::snapshot(&vm, &cfg, &dev).unwrap();
-    let batch: Vec<_> = (0..4).map(|k| synthetic_sample(&cfg, k)).collect();
-    let (img, pts) = p.batch_tensors(&batch).unwrap();
-    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
-    let out = net
-        .forward_train_with_rng(img.as_ref(), pts.as_ref(), &mut rng)
-        .unwrap();
-    let tp = Tensor::zeros((4, 2), DType::F32, &dev).unwrap();
-    let tq = Tensor::from_vec(vec![1f32, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0], (4, 2), &dev).unwrap();
+    let (vm, loss, out) = train_forward(&cfg);
+    let (tp, tq) = targets();
     let with = loss.forward(&out, &tp, &tq).unwrap();
     let mut plain = out.clone();
     plain.log_scale = None;
