@@ -48,7 +48,7 @@ LAYERS=${LAYERS:-2}
 DEVICE=${DEVICE:-cpu}
 JITTER=${JITTER:-1}          # 0: no colour jitter (random crops stay on)
 UNCERTAINTY=${UNCERTAINTY:-0} # 1: train with --uncertainty (docs/MODEL.md)
-UNCERTAINTY_LOSS=${UNCERTAINTY_LOSS:-detached}  # with UNCERTAINTY=1: detached (default) | nll
+UNCERTAINTY_LOSS=${UNCERTAINTY_LOSS:-nll}  # with UNCERTAINTY=1: nll (default) | detached
 SCAN_ATTENTION=${SCAN_ATTENTION:-point}  # point (the paper) | channel (models before the option)
 LOSS_REDUCTION=${LOSS_REDUCTION:-sum}    # sum (the paper) | mean (AtLoc's L1Loss; models before the option)
 

@@ -280,7 +280,7 @@ fn uncertainty_loss_reads_old_configs_as_nll() {
     j["uncertainty"].as_object_mut().unwrap().remove("loss");
     let old: ModelConfig = serde_json::from_value(j).unwrap();
     assert_eq!(old.uncertainty.unwrap().loss, UncertaintyLoss::Nll);
-    assert_eq!(UncertaintyConfig::default().loss, UncertaintyLoss::Detached);
+    assert_eq!(UncertaintyConfig::default().loss, UncertaintyLoss::Nll);
     assert_eq!(
         "detached".parse::<UncertaintyLoss>().unwrap(),
         UncertaintyLoss::Detached

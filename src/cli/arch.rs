@@ -56,11 +56,11 @@ pub struct ArchArgs {
     /// (with --uncertainty).
     #[arg(long, default_value_t = 0.2)]
     pub uncertainty_dropout: f32,
-    /// detached | nll: how the scale head is trained (with --uncertainty;
-    /// docs/MODEL.md "Uncertainty head"). `detached` (default of a new
-    /// model): the pose keeps the head-free loss and the NLL sees detached
-    /// residuals; `nll`: the NLL is the whole loss (models before this
-    /// option). With `train --resume`: the checkpoint's when not given.
+    /// nll | detached: how the scale head is trained (with --uncertainty;
+    /// docs/MODEL.md "Uncertainty head"). `nll` (default): the per-sample
+    /// NLL is the whole loss; `detached`: the pose keeps the head-free loss
+    /// and the NLL sees detached residuals. With `train --resume`: the
+    /// checkpoint's when not given.
     #[arg(long)]
     pub uncertainty_loss: Option<UncertaintyLoss>,
 }
@@ -89,7 +89,7 @@ impl ArchArgs {
                 samples: self.uncertainty_samples,
                 dropout: self.uncertainty_dropout,
                 seed: 0,
-                loss: self.uncertainty_loss.unwrap_or(UncertaintyLoss::Detached),
+                loss: self.uncertainty_loss.unwrap_or(UncertaintyLoss::Nll),
             });
         }
         cfg

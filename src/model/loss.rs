@@ -24,8 +24,8 @@
 //! Its optimum is `e^s = k E|d|`, so a Laplace scale is `b = e^s / k`
 //! ([`LossReduction::per_sample_factor`]; the `Predictor` divides by it).
 //! That is `uncertainty.loss = nll`, where `loss.beta` and `loss.gamma` are
-//! unused (kept so every file has the same tensors). With `detached` (the
-//! default of new models) the loss is the head-free one above plus that
+//! unused (kept so every file has the same tensors); the default. With
+//! `detached` the loss is the head-free one above plus that
 //! NLL on detached residuals: the pose learns exactly as without a head,
 //! the scale branch learns the same optimum.
 

@@ -34,14 +34,18 @@ fn default_mc_dropout() -> f32 {
 pub enum UncertaintyLoss {
     /// The per-sample Laplace NLL is the whole loss: the scales weight each
     /// sample's residual, so the pose gradient of a sample the head finds
-    /// hard shrinks by `e^-s` (every model file written before the setting).
+    /// hard shrinks by `e^-s`, an adaptive robust loss. The default (and
+    /// every model file written before the setting): at the comparison
+    /// settings it gave the better position accuracy and ranking in 4 of 4
+    /// runs (docs/RESULTS.md, "Uncertainty").
     Nll,
     /// The pose is trained by the head-free loss (the model-level beta /
     /// gamma, unchanged), and the NLL is added with the residuals
     /// detached: its gradient reaches the scale branch (and, through its
     /// input, the shared features) but never the pose outputs, so the head
-    /// cannot buy a lower loss by giving up on hard samples. Same optimum
-    /// `e^s = k E|d|`, so σ is read the same way. Default of new models.
+    /// cannot buy a lower loss by giving up on hard samples: the pose
+    /// trains as without a head. Same optimum `e^s = k E|d|`, so σ is read
+    /// the same way.
     Detached,
 }
 
@@ -96,7 +100,7 @@ impl Default for UncertaintyConfig {
             samples: default_samples(),
             dropout: default_mc_dropout(),
             seed: 0,
-            loss: UncertaintyLoss::Detached,
+            loss: UncertaintyLoss::Nll,
         }
     }
 }
