@@ -146,9 +146,38 @@ fn triangle_taps(src: u32, dst: u32, out: std::ops::Range<u32>) -> Vec<(usize, V
         for w in ws.iter_mut() {
             *w /= sum;
         }
-        (left as usize, ws)
+        // Taps of weight 0 at either end add `p * 0 = +0` to a sum of
+        // non-negative terms, which changes no value: drop them (the
+        // triangle leaves one on most pixels when upscaling).
+        let lead = ws.iter().take_while(|w| **w == 0.0).count();
+        let trail = ws[lead..].iter().rev().take_while(|w| **w == 0.0).count();
+        let keep = ws.len() - lead - trail;
+        if keep == 0 {
+            // All weights 0 cannot happen (the centre tap is > 0); keep the
+            // taps as computed rather than assume it.
+            return (left as usize, ws);
+        }
+        ws.truncate(lead + keep);
+        ws.drain(..lead);
+        (left as usize + lead, ws)
     })
     .collect()
+}
+
+/// `v.clamp(0.0, 255.0).round() as u8` (round half away from zero) without
+/// the `roundf` call that baseline x86-64 makes of `round`: for `v` in
+/// 0..=255 the fraction `v - trunc(v)` is exact in f32, so comparing it
+/// with 0.5 rounds exactly as `round` does (tested over every f32 step
+/// around each half-integer).
+#[inline]
+fn round_to_u8(v: f32) -> u8 {
+    let v = v.clamp(0.0, 255.0);
+    let t = v as u8;
+    if v - t as f32 >= 0.5 {
+        t + 1
+    } else {
+        t
+    }
 }
 
 /// `crop_square(&resize_short_side(img, s), s, crop)`, computing only the
@@ -201,14 +230,24 @@ pub fn resize_crop(img: &RgbImage, s: usize, crop: Crop) -> RgbImage {
     {
         for ((range, ws), px) in cols.iter().zip(dst.chunks_exact_mut(3)) {
             let (mut r, mut g, mut b) = (0f32, 0f32, 0f32);
-            for (p, &wt) in line[range.clone()].chunks_exact(3).zip(ws) {
-                r += p[0] * wt;
-                g += p[1] * wt;
-                b += p[2] * wt;
+            if let ([w0, w1], Some(p)) = (ws.as_slice(), line.get(range.clone())) {
+                // The common case when upscaling, without the tap loop.
+                r += p[0] * w0;
+                g += p[1] * w0;
+                b += p[2] * w0;
+                r += p[3] * w1;
+                g += p[4] * w1;
+                b += p[5] * w1;
+            } else {
+                for (p, &wt) in line[range.clone()].chunks_exact(3).zip(ws) {
+                    r += p[0] * wt;
+                    g += p[1] * wt;
+                    b += p[2] * wt;
+                }
             }
-            px[0] = r.clamp(0.0, 255.0).round() as u8;
-            px[1] = g.clamp(0.0, 255.0).round() as u8;
-            px[2] = b.clamp(0.0, 255.0).round() as u8;
+            px[0] = round_to_u8(r);
+            px[1] = round_to_u8(g);
+            px[2] = round_to_u8(b);
         }
     }
     RgbImage::from_raw(cw, ch, out)
@@ -556,6 +595,30 @@ mod tests {
                 );
                 assert!(got == want, "{w}x{h} -> {s} {crop:?}: bytes differ");
             }
+        }
+    }
+
+    #[test]
+    fn round_to_u8_equals_clamp_and_round() {
+        let mut probes = vec![-1.0f32, -0.0, 0.0, 255.0, 255.4, 255.5, 256.0, 1e9];
+        for i in 0..=255u32 {
+            for base in [i as f32, i as f32 + 0.5] {
+                let mut v = base;
+                let mut w = base;
+                for _ in 0..4 {
+                    v = f32::from_bits(v.to_bits() + 1);
+                    w = if w > 0.0 {
+                        f32::from_bits(w.to_bits() - 1)
+                    } else {
+                        w
+                    };
+                    probes.extend([v, w]);
+                }
+                probes.push(base);
+            }
+        }
+        for v in probes {
+            assert_eq!(round_to_u8(v), v.clamp(0.0, 255.0).round() as u8, "{v}");
         }
     }
 
