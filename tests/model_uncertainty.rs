@@ -324,6 +324,15 @@ fn report_ranks_keeps_and_calibrates() {
         UncertaintyReport::from_samples(&samples, &stats, "eval", "s", ScoreForm::LATEST).unwrap();
     assert_eq!(r.keep[0].keep_percent, 100);
     assert_eq!(r.keep[0].samples, 100);
+    // Keeping all removes nothing, exactly (not -0.0 or 1e-14).
+    for v in [
+        r.keep[0].mean_position_reduction_pct,
+        r.keep[0].mean_orientation_reduction_pct,
+        r.keep[0].oracle_mean_position_reduction_pct,
+        r.keep[0].oracle_mean_orientation_reduction_pct,
+    ] {
+        assert_eq!(v.to_bits(), 0f64.to_bits());
+    }
     assert_eq!(r.keep[2].keep_percent, 80);
     assert_eq!(r.keep[2].samples, 80);
     assert!(

@@ -154,6 +154,9 @@ pub fn keep_table(samples: &[SampleError], scores: &[f64]) -> Vec<KeepRow> {
                 .map(|&i| samples[i].orientation_deg)
                 .collect();
             let (mp, mo) = (mean(&p), mean(&o));
+            // Keeping every sample removes nothing: 0, not the rounding
+            // of the same mean summed in another order (printed "-0.0 %").
+            let red = |all: f64, v: f64| if k == n { 0.0 } else { red(all, v) };
             KeepRow {
                 keep_percent: pct,
                 samples: k,
