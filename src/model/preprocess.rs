@@ -151,13 +151,7 @@ fn triangle_taps(src: u32, dst: u32, out: std::ops::Range<u32>) -> Vec<(usize, V
         // triangle leaves one on most pixels when upscaling).
         let lead = ws.iter().take_while(|w| **w == 0.0).count();
         let trail = ws[lead..].iter().rev().take_while(|w| **w == 0.0).count();
-        let keep = ws.len() - lead - trail;
-        if keep == 0 {
-            // All weights 0 cannot happen (the centre tap is > 0); keep the
-            // taps as computed rather than assume it.
-            return (left as usize, ws);
-        }
-        ws.truncate(lead + keep);
+        ws.truncate(ws.len() - trail);
         ws.drain(..lead);
         (left as usize + lead, ws)
     })
@@ -230,20 +224,10 @@ pub fn resize_crop(img: &RgbImage, s: usize, crop: Crop) -> RgbImage {
     {
         for ((range, ws), px) in cols.iter().zip(dst.chunks_exact_mut(3)) {
             let (mut r, mut g, mut b) = (0f32, 0f32, 0f32);
-            if let ([w0, w1], Some(p)) = (ws.as_slice(), line.get(range.clone())) {
-                // The common case when upscaling, without the tap loop.
-                r += p[0] * w0;
-                g += p[1] * w0;
-                b += p[2] * w0;
-                r += p[3] * w1;
-                g += p[4] * w1;
-                b += p[5] * w1;
-            } else {
-                for (p, &wt) in line[range.clone()].chunks_exact(3).zip(ws) {
-                    r += p[0] * wt;
-                    g += p[1] * wt;
-                    b += p[2] * wt;
-                }
+            for (p, &wt) in line[range.clone()].chunks_exact(3).zip(ws) {
+                r += p[0] * wt;
+                g += p[1] * wt;
+                b += p[2] * wt;
             }
             px[0] = round_to_u8(r);
             px[1] = round_to_u8(g);

@@ -36,7 +36,7 @@ pub enum UncertaintyLoss {
     /// sample's residual, so the pose gradient of a sample the head finds
     /// hard shrinks by `e^-s`, an adaptive robust loss. The default (and
     /// every model file written before the setting): at the comparison
-    /// settings it gave the better position accuracy and ranking in 4 of 4
+    /// settings it gave the better position accuracy and ranking in 5 of 5
     /// runs (docs/RESULTS.md, "Uncertainty").
     Nll,
     /// The pose is trained by the head-free loss (the model-level beta /
