@@ -5,8 +5,10 @@
 //!   backbone conv at batch 1 (and the last stage's 3x3 at batch 8) through
 //!   the packed AVX-512 fp32 engine, the AMX bf16 engine (where the CPU has
 //!   AMX), the candle-matmul engine, and candle's own conv2d plus batch norm
-//!   (the training path). Throughput is in FLOP (2 per MAC), so criterion's
-//!   `elem/s` reads as FLOP/s.
+//!   (the training path). The packed engine runs the 3x3 stride-1 convs as
+//!   Winograd F(2x2, 3x3); `packed_direct` is the same conv as one im2col
+//!   GEMM. Throughput is in FLOP of the direct conv (2 per MAC), so
+//!   criterion's `elem/s` reads as FLOP/s (for Winograd: direct-equivalent).
 //! * `backbone/{packed,amx_bf16,candle}/{1,8}`: the whole fused ResNet-34.
 //! * `pool/max_3x3s2`, `fusion/block`, `heads/pose`: the rest of the network.
 //! * `train_conv/<shape>/{kernels,im2col}`: one training convolution,
@@ -25,7 +27,7 @@ use candle_core::Var;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Module, VarBuilder, VarMap};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use fusionloc::model::fast::{self, amx, gemm, ConvEngine, FusedConv, Nhwc};
+use fusionloc::model::fast::{self, amx, gemm, winograd, ConvEngine, FusedConv, Nhwc};
 use fusionloc::model::BatchNorm;
 use fusionloc::model::FusionBlock;
 use fusionloc::model::PoseHeads;
@@ -119,6 +121,12 @@ fn convs(c: &mut Criterion) {
                     g.bench_function(BenchmarkId::new(&id, engine_name(e)), |bn| {
                         bn.iter(|| f.forward_nhwc(&xa, None, true).expect("conv"))
                     });
+                    if e == ConvEngine::Packed && winograd::applies(l.k, l.stride, l.pad) {
+                        let d = FusedConv::with_engine_direct(&conv, &bn, e).expect("fuse");
+                        g.bench_function(BenchmarkId::new(&id, "packed_direct"), |bn| {
+                            bn.iter(|| d.forward_nhwc(&xa, None, true).expect("conv"))
+                        });
+                    }
                 }
                 ConvEngine::Candle => {
                     g.bench_function(BenchmarkId::new(&id, engine_name(e)), |bn| {

@@ -249,8 +249,13 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
     let cfg = p.config().clone();
     let engine = match p.net().conv_engine() {
         Some(ConvEngine::Packed) => format!(
-            "packed {} GEMM, fp32",
-            fusionloc::model::fast::gemm::kernel_name()
+            "packed {} GEMM{}, fp32",
+            fusionloc::model::fast::gemm::kernel_name(),
+            if fusionloc::model::fast::winograd::enabled() {
+                " (3x3 stride 1: Winograd F(2x2, 3x3))"
+            } else {
+                ""
+            }
         ),
         Some(ConvEngine::Candle) => "im2col + candle matmul, fp32".into(),
         Some(ConvEngine::Amx) => "AMX tiles, bf16 (fp32 sums)".into(),

@@ -450,30 +450,72 @@ impl OutPtr {
 /// rayon's pool. Panics unless [`available`] (callers check once at load
 /// time) and the shapes agree (checked by the conv layers).
 pub fn gemm<A: RowSource>(a: &A, b: &PackedB, epi: &Epilogue<'_>, out: &mut [f32], ldc: usize) {
+    gemm_many(
+        std::slice::from_ref(a),
+        std::slice::from_ref(b),
+        &[0],
+        epi,
+        out,
+        ldc,
+    );
+}
+
+/// Several same-shaped GEMMs in one parallel region: job `j` is
+/// `out[offs[j]..] (M x N, row stride ldc) = a[j] . b[j]` with the epilogue
+/// (a residual is indexed like `out`). One region instead of one per job
+/// saves the pool's start and idle spin per job (Winograd's 16 GEMMs per
+/// conv). Each job's results are bit-identical to [`gemm`] on it alone.
+/// Panics as [`gemm`] does, and if the jobs' outputs could overlap in the
+/// rows they write (callers give disjoint column ranges or rows).
+pub fn gemm_many<A: RowSource>(
+    a: &[A],
+    b: &[PackedB],
+    offs: &[usize],
+    epi: &Epilogue<'_>,
+    out: &mut [f32],
+    ldc: usize,
+) {
     assert!(available(), "packed GEMM needs AVX-512F or AVX2 + FMA");
+    assert!(
+        a.len() == b.len() && a.len() == offs.len(),
+        "gemm_many: job count"
+    );
+    let Some((a0, b0)) = a.first().zip(b.first()) else {
+        return;
+    };
     let tile_kernel = kernel::pick();
-    let (m, n, k) = (a.rows(), b.n(), b.k());
-    assert_eq!(a.depth(), k, "gemm: depth mismatch");
+    let (m, n, k) = (a0.rows(), b0.n(), b0.k());
     assert!(ldc >= n, "gemm: output row stride");
-    let need = if m == 0 { 0 } else { (m - 1) * ldc + n };
-    assert!(out.len() >= need, "gemm: output size");
     assert_eq!(epi.bias.len(), n, "gemm: bias size");
-    if let Some(r) = epi.residual {
-        assert!(r.len() >= need, "gemm: residual size");
+    let need = if m == 0 { 0 } else { (m - 1) * ldc + n };
+    for ((aj, bj), &off) in a.iter().zip(b).zip(offs) {
+        assert!(
+            aj.rows() == m && bj.n() == n && bj.k() == k,
+            "gemm_many: jobs differ in shape"
+        );
+        assert_eq!(aj.depth(), k, "gemm: depth mismatch");
+        assert!(out.len() >= off + need, "gemm: output size");
+        if let Some(r) = epi.residual {
+            assert!(r.len() >= off + need, "gemm: residual size");
+        }
     }
-    let panels = b.panels();
+    let panels = b0.panels();
     let m_blocks = m.div_ceil(MC);
+    let jobs = a.len();
     // Enough tasks for every thread: split the columns when there are few
     // row blocks (the last ResNet stage at batch 1 has 64 rows).
     let want = 2 * rayon::current_num_threads();
     let mut n_chunks = 1;
-    while m_blocks * n_chunks < want && n_chunks * 2 <= panels {
+    while jobs * m_blocks * n_chunks < want && n_chunks * 2 <= panels {
         n_chunks *= 2;
     }
     let per_chunk = panels.div_ceil(n_chunks);
     let optr = OutPtr(out.as_mut_ptr());
-    (0..m_blocks * n_chunks).into_par_iter().for_each(|t| {
+    let per_job = m_blocks * n_chunks;
+    (0..jobs * per_job).into_par_iter().for_each(|t| {
+        let (job, t) = (t / per_job, t % per_job);
         let (mb, nc) = (t / n_chunks, t % n_chunks);
+        let (a, b, off) = (&a[job], &b[job], offs[job]);
         let m0 = mb * MC;
         let rows = MC.min(m - m0);
         let p0 = nc * per_chunk;
@@ -505,18 +547,18 @@ pub fn gemm<A: RowSource>(a: &A, b: &PackedB, epi: &Epilogue<'_>, out: &mut [f32
                         let r0 = m0 + tile * MR;
                         let tile_rows = MR.min(m - r0);
                         let ap = &abuf[tile * MR * A_STRIDE..][..MR * A_STRIDE];
-                        let off = r0 * ldc + j * NR;
+                        let o = off + r0 * ldc + j * NR;
                         let bias = &epi.bias[j * NR..];
-                        let res = epi.residual.map(|r| &r[off..]);
+                        let res = epi.residual.map(|r| &r[o..]);
                         // SAFETY: the kernel's features were checked above; the tile
-                        // `rows r0..r0+tile_rows, cols j*NR..+cols` lies inside
-                        // `out` (and `res`), and no other task writes it.
+                        // `rows r0..r0+tile_rows, cols j*NR..+cols` of this job lies
+                        // inside `out` (and `res`), and no other task writes it.
                         unsafe {
                             tile_kernel(
                                 kc,
                                 ap.as_ptr(),
                                 bp.as_ptr(),
-                                optr.at(off),
+                                optr.at(o),
                                 ldc,
                                 tile_rows,
                                 cols,
@@ -559,30 +601,43 @@ mod kernel {
         }
     }
 
-    /// Rows `0..R` (from `a`) by one 16-column half of a panel (from `b`,
-    /// rows `NR` apart) on AVX2: `2 R` ymm accumulators (12 for `R = 6`, the
-    /// classic 6x16 register tile), each sum over k in order, stored into
-    /// `out[r][16 * half..][..16]`.
+    /// One register block of the AVX2 tile: rows `0..R` (from `a`, rows
+    /// `A_STRIDE` apart) by `8 W` columns (from `b`, rows `NR` apart), with
+    /// `R W` ymm accumulators (12 for the classic 6x16 block, 8 for the 2x32
+    /// block of the tile's last two rows: enough independent sums to hide the
+    /// FMA latency), each a sum over k in order. The sums are then finished
+    /// as [`tile_14x32`] does (`+ C`, `+ bias`, `+ R`, ReLU) and stored to
+    /// `c` (row stride `ldc`): straight from the registers when the block
+    /// lies wholly inside the `rows x cols` that may be written, through a
+    /// small buffer otherwise, so ragged tiles need no masks.
     #[target_feature(enable = "avx2,fma")]
     #[inline]
-    unsafe fn rows_avx2<const R: usize>(
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn block_avx2<const R: usize, const W: usize>(
         kc: usize,
         a: *const f32,
         b: *const f32,
-        out: &mut [[f32; NR]],
-        half: usize,
+        c: *mut f32,
+        ldc: usize,
+        rows: usize,
+        cols: usize,
+        accumulate: bool,
+        epi: Option<(*const f32, Option<*const f32>, bool)>,
     ) {
-        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        let mut acc = [[_mm256_setzero_ps(); W]; R];
         let mut ap = a;
         let mut bp = b;
         // two k per iteration: the next B row loads while this one's FMAs run
-        let step = |acc: &mut [[__m256; 2]; R], ap: *const f32, bp: *const f32| {
-            let b0 = _mm256_load_ps(bp);
-            let b1 = _mm256_load_ps(bp.add(8));
+        let step = |acc: &mut [[__m256; W]; R], ap: *const f32, bp: *const f32| {
+            let mut bv = [_mm256_setzero_ps(); W];
+            for (w, v) in bv.iter_mut().enumerate() {
+                *v = _mm256_load_ps(bp.add(8 * w));
+            }
             for (r, acc_r) in acc.iter_mut().enumerate() {
                 let av = _mm256_broadcast_ss(&*ap.add(r * A_STRIDE));
-                acc_r[0] = _mm256_fmadd_ps(av, b0, acc_r[0]);
-                acc_r[1] = _mm256_fmadd_ps(av, b1, acc_r[1]);
+                for (w, s) in acc_r.iter_mut().enumerate() {
+                    *s = _mm256_fmadd_ps(av, bv[w], *s);
+                }
             }
         };
         for _ in 0..kc / 2 {
@@ -594,18 +649,60 @@ mod kernel {
         if kc % 2 == 1 {
             step(&mut acc, ap, bp);
         }
+        if rows >= R && cols >= 8 * W {
+            let zero = _mm256_setzero_ps();
+            for (r, acc_r) in acc.iter().enumerate() {
+                let cr = c.add(r * ldc);
+                for (w, s) in acc_r.iter().enumerate() {
+                    let mut v = *s;
+                    if accumulate {
+                        v = _mm256_add_ps(v, _mm256_loadu_ps(cr.add(8 * w)));
+                    }
+                    if let Some((bias, res, relu)) = epi {
+                        v = _mm256_add_ps(v, _mm256_loadu_ps(bias.add(8 * w)));
+                        if let Some(res) = res {
+                            v = _mm256_add_ps(v, _mm256_loadu_ps(res.add(r * ldc + 8 * w)));
+                        }
+                        if relu {
+                            v = _mm256_max_ps(v, zero);
+                        }
+                    }
+                    _mm256_storeu_ps(cr.add(8 * w), v);
+                }
+            }
+            return;
+        }
+        let mut sums = [[0f32; NR]; R];
         for (r, acc_r) in acc.iter().enumerate() {
-            let o = out[r].as_mut_ptr().add(16 * half);
-            _mm256_storeu_ps(o, acc_r[0]);
-            _mm256_storeu_ps(o.add(8), acc_r[1]);
+            for (w, s) in acc_r.iter().enumerate() {
+                _mm256_storeu_ps(sums[r].as_mut_ptr().add(8 * w), *s);
+            }
+        }
+        for (r, row) in sums.iter().enumerate().take(rows) {
+            let cr = c.add(r * ldc);
+            for (j, s) in row.iter().enumerate().take(cols.min(8 * W)) {
+                let mut v = *s;
+                if accumulate {
+                    v += *cr.add(j);
+                }
+                if let Some((bias, res, relu)) = epi {
+                    v += *bias.add(j);
+                    if let Some(res) = res {
+                        v += *res.add(r * ldc + j);
+                    }
+                    // `_mm256_max_ps(v, 0)`'s result for NaN and -0.0 too
+                    if relu {
+                        v = if v > 0.0 { v } else { 0.0 };
+                    }
+                }
+                *cr.add(j) = v;
+            }
         }
     }
 
     /// [`tile_14x32`] on AVX2 + FMA, same layout, contract and arithmetic
     /// (a per-element sum over k in order, then `+ C`, `+ bias`, `+ R`,
-    /// ReLU): each 16-column half of the panel in row groups of 6, 6 and 2
-    /// (12 ymm accumulators), the sums finished through a small buffer, so
-    /// ragged tiles need no masks.
+    /// ReLU): rows 0-11 as four 6x16 blocks, rows 12-13 as one 2x32 block.
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn tile_14x32_avx2(
@@ -619,43 +716,45 @@ mod kernel {
         accumulate: bool,
         epi: Option<(*const f32, Option<*const f32>, bool)>,
     ) {
-        let mut sums = [[0f32; NR]; MR];
         for half in 0..2 {
             if 16 * half >= cols {
                 break;
             }
-            let bh = b.add(16 * half);
-            // 14 = 6 + 6 + 2; groups past `rows` are skipped
-            for r0 in [0, 6, 12] {
+            let epi_h = epi.map(|(bias, res, relu)| {
+                (bias.add(16 * half), res.map(|r| r.add(16 * half)), relu)
+            });
+            for r0 in [0, 6] {
                 if r0 >= rows {
                     break;
                 }
-                let ar = a.add(r0 * A_STRIDE);
-                if r0 + 6 <= MR {
-                    rows_avx2::<6>(kc, ar, bh, &mut sums[r0..r0 + 6], half);
-                } else {
-                    rows_avx2::<2>(kc, ar, bh, &mut sums[r0..r0 + 2], half);
-                }
+                let epi_r =
+                    epi_h.map(|(bias, res, relu)| (bias, res.map(|p| p.add(r0 * ldc)), relu));
+                block_avx2::<6, 2>(
+                    kc,
+                    a.add(r0 * A_STRIDE),
+                    b.add(16 * half),
+                    c.add(r0 * ldc + 16 * half),
+                    ldc,
+                    rows - r0,
+                    cols - 16 * half,
+                    accumulate,
+                    epi_r,
+                );
             }
         }
-        for (r, row) in sums.iter().enumerate().take(rows) {
-            let cr = c.add(r * ldc);
-            for (j, s) in row.iter().enumerate().take(cols) {
-                let mut v = *s;
-                if accumulate {
-                    v += *cr.add(j);
-                }
-                if let Some((bias, res, relu)) = epi {
-                    v += *bias.add(j);
-                    if let Some(res) = res {
-                        v += *res.add(r * ldc + j);
-                    }
-                    if relu {
-                        v = v.max(0.0);
-                    }
-                }
-                *cr.add(j) = v;
-            }
+        if rows > 12 {
+            let epi_r = epi.map(|(bias, res, relu)| (bias, res.map(|p| p.add(12 * ldc)), relu));
+            block_avx2::<2, 4>(
+                kc,
+                a.add(12 * A_STRIDE),
+                b,
+                c.add(12 * ldc),
+                ldc,
+                rows - 12,
+                cols,
+                accumulate,
+                epi_r,
+            );
         }
     }
 

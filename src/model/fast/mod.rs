@@ -15,6 +15,7 @@ mod precision;
 #[cfg(test)]
 mod test_support;
 pub mod train;
+pub mod winograd;
 
 use super::layers::BatchNorm;
 use amx::PackedBf16;
@@ -350,6 +351,13 @@ enum ConvWeights {
         /// `(C_out,)`.
         b: Vec<f32>,
     },
+    /// The packed engine's form of 3x3 stride-1 pad-1 convs
+    /// ([`winograd::applies`]): Winograd F(2x2, 3x3) on the same kernel.
+    Winograd {
+        w: winograd::WinogradWeights,
+        /// `(C_out,)`.
+        b: Vec<f32>,
+    },
 }
 
 /// NHWC activations of the packed engine: `(b, h, w, c)`, contiguous.
@@ -485,8 +493,20 @@ impl FusedConv {
         Self::with_engine(conv, bn, ConvEngine::best())
     }
 
-    /// `Packed` on a CPU without AVX-512F or AVX2 + FMA is an error.
+    /// `Packed` on a CPU without AVX-512F or AVX2 + FMA is an error. The
+    /// packed engine runs 3x3 stride-1 convs as Winograd F(2x2, 3x3) unless
+    /// [`winograd::NO_WINOGRAD_ENV`] is `1`.
     pub fn with_engine(conv: &Conv2d, bn: &BatchNorm, engine: ConvEngine) -> Result<Self> {
+        Self::build(conv, bn, engine, winograd::enabled())
+    }
+
+    /// As [`Self::with_engine`], but the packed engine runs every conv as
+    /// one im2col GEMM (no Winograd), whatever the environment.
+    pub fn with_engine_direct(conv: &Conv2d, bn: &BatchNorm, engine: ConvEngine) -> Result<Self> {
+        Self::build(conv, bn, engine, false)
+    }
+
+    fn build(conv: &Conv2d, bn: &BatchNorm, engine: ConvEngine, winograd: bool) -> Result<Self> {
         let w = conv.weight();
         let (cout, cin, k, k2) = w.dims4()?;
         if k != k2 {
@@ -501,7 +521,20 @@ impl FusedConv {
         let weights = match engine {
             ConvEngine::Packed | ConvEngine::Amx => {
                 let kn = w.t()?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-                Self::pack(engine, &kn, k * k * cin, cout, shift.to_vec1::<f32>()?)?
+                let b = shift.to_vec1::<f32>()?;
+                let cfg = conv.config();
+                if engine == ConvEngine::Packed
+                    && winograd
+                    && gemm::available()
+                    && winograd::applies(k, cfg.stride, cfg.padding)
+                {
+                    ConvWeights::Winograd {
+                        w: winograd::WinogradWeights::new(&kn, cin, cout),
+                        b,
+                    }
+                } else {
+                    Self::pack(engine, &kn, k * k * cin, cout, b)?
+                }
             }
             ConvEngine::Candle => {
                 let out_major = cout >= 512;
@@ -567,6 +600,7 @@ impl FusedConv {
         let (kn, b) = match &self.weights {
             ConvWeights::Amx { .. } => return Ok(self.clone()),
             ConvWeights::Packed { w, b } => (w.unpack(), b.clone()),
+            ConvWeights::Winograd { w, b } => (w.direct(), b.clone()),
             ConvWeights::Candle { w, out_major, b } => {
                 let w = if *out_major { w.t()? } else { w.clone() };
                 (
@@ -583,7 +617,7 @@ impl FusedConv {
 
     pub fn engine(&self) -> ConvEngine {
         match self.weights {
-            ConvWeights::Packed { .. } => ConvEngine::Packed,
+            ConvWeights::Packed { .. } | ConvWeights::Winograd { .. } => ConvEngine::Packed,
             ConvWeights::Candle { .. } => ConvEngine::Candle,
             ConvWeights::Amx { .. } => ConvEngine::Amx,
         }
@@ -624,7 +658,9 @@ impl FusedConv {
     /// with `residual (B, H', W', C_out)` added before the optional ReLU.
     pub fn forward_nhwc(&self, x: &Nhwc, residual: Option<&Nhwc>, relu: bool) -> Result<Nhwc> {
         let b = match &self.weights {
-            ConvWeights::Packed { b, .. } | ConvWeights::Amx { b, .. } => b,
+            ConvWeights::Packed { b, .. }
+            | ConvWeights::Amx { b, .. }
+            | ConvWeights::Winograd { b, .. } => b,
             ConvWeights::Candle { .. } => {
                 candle_core::bail!("forward_nhwc needs the packed or AMX conv engine")
             }
@@ -662,6 +698,13 @@ impl FusedConv {
                 gemm::gemm(&rows, w, &epi, data.as_mut_slice(), self.cout)
             }
             ConvWeights::Amx { w, .. } => amx::gemm(&rows, w, &epi, data.as_mut_slice(), self.cout),
+            ConvWeights::Winograd { w, .. } => winograd::conv3x3(
+                x.data.as_slice(),
+                (x.b, x.h, x.w),
+                w,
+                &epi,
+                data.as_mut_slice(),
+            ),
             ConvWeights::Candle { .. } => unreachable!("checked above"),
         }
         Ok(Nhwc {
@@ -869,6 +912,25 @@ mod tests {
         e
     }
 
+    /// Every engine's conv, and the packed engine's also without Winograd
+    /// (the 3x3 stride-1 shapes take Winograd by default).
+    fn fused_convs(conv: &Conv2d, bn: &BatchNorm) -> Vec<(String, FusedConv)> {
+        let mut v = Vec::new();
+        for engine in engines() {
+            v.push((
+                format!("{engine:?}"),
+                FusedConv::with_engine(conv, bn, engine).unwrap(),
+            ));
+            if engine == ConvEngine::Packed {
+                v.push((
+                    "Packed (direct)".to_string(),
+                    FusedConv::with_engine_direct(conv, bn, engine).unwrap(),
+                ));
+            }
+        }
+        v
+    }
+
     /// Issue 8: every engine agrees with candle's NCHW conv2d + batch norm
     /// (the training/reference path) within 1e-4 of the output's scale, for
     /// every convolution shape of ResNet-18 and ResNet-34 at 256x256
@@ -905,8 +967,7 @@ mod tests {
                 .to_scalar::<f32>()
                 .unwrap();
             let x_nhwc = x.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap();
-            for engine in engines() {
-                let fused = FusedConv::with_engine(&conv, &bn, engine).unwrap();
+            for (engine, fused) in fused_convs(&conv, &bn) {
                 for relu in [false, true] {
                     let got = fused
                         .forward(&x_nhwc, relu)
@@ -929,7 +990,7 @@ mod tests {
                         .unwrap();
                     assert!(
                         d <= 1e-4 * scale.max(1.0),
-                        "{engine:?} {l:?}: max deviation {d} (output scale {scale})"
+                        "{engine} {l:?}: max deviation {d} (output scale {scale})"
                     );
                 }
             }
@@ -1084,8 +1145,7 @@ mod tests {
             let want = bn
                 .forward_axis(&conv.forward(&x).unwrap(), 1, false)
                 .unwrap();
-            for engine in engines() {
-                let fused = FusedConv::with_engine(&conv, &bn, engine).unwrap();
+            for (engine, fused) in fused_convs(&conv, &bn) {
                 let got = fused
                     .forward(
                         &x.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap(),
@@ -1103,7 +1163,7 @@ mod tests {
                     .unwrap()
                     .to_scalar::<f32>()
                     .unwrap();
-                assert!(d < 1e-4, "{engine:?} k{k} s{stride}: {d}");
+                assert!(d < 1e-4, "{engine} k{k} s{stride}: {d}");
             }
         }
     }
