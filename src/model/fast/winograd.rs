@@ -172,52 +172,71 @@ pub fn conv3x3(
     }
     let geo = Geometry { h, w, th, tw };
 
-    // V: (T, 16, C_in), tile-major
-    let mut v = AlignedBuf::recycled(tiles * 16 * c);
-    v.as_mut_slice()
-        .par_chunks_mut(TILES_PER_TASK * 16 * c)
-        .enumerate()
-        .for_each(|(task, chunk)| {
-            for (i, dst) in chunk.chunks_exact_mut(16 * c).enumerate() {
-                let t = task * TILES_PER_TASK + i;
-                // SAFETY: `available()` was checked above (AVX2 + FMA).
-                unsafe { input_tile(x, c, &geo, t, dst) };
-            }
-        });
-
-    // M_ξ = V_ξ . U_ξ: (T, 16, C_out), tile-major
-    let mut m = AlignedBuf::recycled(tiles * 16 * k);
+    // Tiles go through in chunks whose V and M stay cache-sized: at batch 8
+    // the whole layer's V and M are tens of MiB, and the three passes over
+    // them then wait on memory.
+    let chunk = chunk_tiles(c, k).min(tiles);
+    let mut v = AlignedBuf::recycled(chunk * 16 * c);
+    let mut m = AlignedBuf::recycled(chunk * 16 * k);
     let zero_epi = Epilogue {
         bias: &wts.zeros,
         residual: None,
         relu: false,
     };
-    let rows: Vec<StridedRows<'_>> = (0..16)
-        .map(|xi| StridedRows {
-            x: v.as_slice(),
-            rows: tiles,
-            depth: c,
-            ld: 16 * c,
-            off: xi * c,
-        })
-        .collect();
     let offs: Vec<usize> = (0..16).map(|xi| xi * k).collect();
-    gemm::gemm_many(&rows, &wts.u, &offs, &zero_epi, m.as_mut_slice(), 16 * k);
-    drop(v);
-
     let optr = OutPtr(out.as_mut_ptr());
-    let ms = m.as_slice();
-    (0..tiles.div_ceil(TILES_PER_TASK))
-        .into_par_iter()
-        .for_each(|task| {
-            let t1 = tiles.min((task + 1) * TILES_PER_TASK);
-            for t in task * TILES_PER_TASK..t1 {
-                // SAFETY: `available()` was checked above; tile `t` writes
-                // only its own (at most 2x2) output pixels, inside `out`.
-                unsafe { output_tile(&ms[t * 16 * k..][..16 * k], k, &geo, t, epi, optr) };
-            }
-        });
+    let mut t0 = 0;
+    while t0 < tiles {
+        let n = chunk.min(tiles - t0);
+        // V: (n, 16, C_in), tile-major
+        v.as_mut_slice()[..n * 16 * c]
+            .par_chunks_mut(TILES_PER_TASK * 16 * c)
+            .enumerate()
+            .for_each(|(task, part)| {
+                for (i, dst) in part.chunks_exact_mut(16 * c).enumerate() {
+                    let t = t0 + task * TILES_PER_TASK + i;
+                    // SAFETY: `available()` was checked above (AVX2 + FMA).
+                    unsafe { input_tile(x, c, &geo, t, dst) };
+                }
+            });
+        // M_ξ = V_ξ . U_ξ: (n, 16, C_out), tile-major
+        let rows: Vec<StridedRows<'_>> = (0..16)
+            .map(|xi| StridedRows {
+                x: v.as_slice(),
+                rows: n,
+                depth: c,
+                ld: 16 * c,
+                off: xi * c,
+            })
+            .collect();
+        gemm::gemm_many(&rows, &wts.u, &offs, &zero_epi, m.as_mut_slice(), 16 * k);
+        let ms = m.as_slice();
+        (0..n.div_ceil(TILES_PER_TASK))
+            .into_par_iter()
+            .for_each(|task| {
+                let i1 = n.min((task + 1) * TILES_PER_TASK);
+                for i in task * TILES_PER_TASK..i1 {
+                    // SAFETY: `available()` was checked above; tile `t0 + i`
+                    // writes only its own (at most 2x2) output pixels, inside `out`.
+                    unsafe { output_tile(&ms[i * 16 * k..][..16 * k], k, &geo, t0 + i, epi, optr) };
+                }
+            });
+        t0 += n;
+    }
 }
+
+/// Tiles per chunk for `C_in = c`, `C_out = k`: V and M together about
+/// [`CHUNK_FLOATS`], a multiple of the GEMM's 14-row tile, at least 56.
+fn chunk_tiles(c: usize, k: usize) -> usize {
+    let t = CHUNK_FLOATS / (16 * (c + k));
+    (t / gemm::MR * gemm::MR).max(4 * gemm::MR)
+}
+
+/// V + M floats per chunk (1 MiB). Measured on the AVX2 VM (L2 512 KiB per
+/// core), the training conv 3x3 64 -> 64 at 64 px, batch 8, forward and both
+/// gradients: 130-150 ms unchunked, 57-63 ms at 1 MiB, 62-75 ms at 4 MiB,
+/// 62-66 ms at 256 KiB; the inference convs at batch 1 alike within the noise.
+const CHUNK_FLOATS: usize = 1 << 18;
 
 /// Sizes shared by the transforms.
 struct Geometry {
