@@ -5,10 +5,11 @@
 //!   backbone conv at batch 1 (and the last stage's 3x3 at batch 8) through
 //!   the packed AVX-512 fp32 engine, the AMX bf16 engine (where the CPU has
 //!   AMX), the candle-matmul engine, and candle's own conv2d plus batch norm
-//!   (the training path). The packed engine runs the 3x3 stride-1 convs as
-//!   Winograd F(2x2, 3x3); `packed_direct` is the same conv as one im2col
-//!   GEMM. Throughput is in FLOP of the direct conv (2 per MAC), so
-//!   criterion's `elem/s` reads as FLOP/s (for Winograd: direct-equivalent).
+//!   (the training path). For the 3x3 stride-1 convs `packed` is the form
+//!   this CPU gets by default and `packed_direct` / `packed_winograd` the
+//!   im2col GEMM and Winograd F(2x2, 3x3) forms. Throughput is in FLOP of the
+//!   direct conv (2 per MAC), so criterion's `elem/s` reads as FLOP/s (for
+//!   Winograd: direct-equivalent).
 //! * `backbone/{packed,amx_bf16,candle}/{1,8}`: the whole fused ResNet-34.
 //! * `pool/max_3x3s2`, `fusion/block`, `heads/pose`: the rest of the network.
 //! * `train_conv/<shape>/{kernels,im2col}`: one training convolution,
@@ -122,10 +123,12 @@ fn convs(c: &mut Criterion) {
                         bn.iter(|| f.forward_nhwc(&xa, None, true).expect("conv"))
                     });
                     if e == ConvEngine::Packed && winograd::applies(l.k, l.stride, l.pad) {
-                        let d = FusedConv::with_engine_direct(&conv, &bn, e).expect("fuse");
-                        g.bench_function(BenchmarkId::new(&id, "packed_direct"), |bn| {
-                            bn.iter(|| d.forward_nhwc(&xa, None, true).expect("conv"))
-                        });
+                        for (name, w) in [("packed_direct", false), ("packed_winograd", true)] {
+                            let d = FusedConv::with_engine_form(&conv, &bn, e, w).expect("fuse");
+                            g.bench_function(BenchmarkId::new(&id, name), |bn| {
+                                bn.iter(|| d.forward_nhwc(&xa, None, true).expect("conv"))
+                            });
+                        }
                     }
                 }
                 ConvEngine::Candle => {

@@ -252,7 +252,7 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
             "packed {} GEMM{}, fp32",
             fusionloc::model::fast::gemm::kernel_name(),
             if fusionloc::model::fast::winograd::enabled() {
-                " (3x3 stride 1: Winograd F(2x2, 3x3))"
+                " (3x3 stride 1 as Winograd F(2x2, 3x3))"
             } else {
                 ""
             }

@@ -494,19 +494,21 @@ impl FusedConv {
     }
 
     /// `Packed` on a CPU without AVX-512F or AVX2 + FMA is an error. The
-    /// packed engine runs 3x3 stride-1 convs as Winograd F(2x2, 3x3) unless
-    /// [`winograd::NO_WINOGRAD_ENV`] is `1`.
+    /// packed engine runs 3x3 stride-1 convs as Winograd F(2x2, 3x3) where
+    /// [`winograd::enabled`].
     pub fn with_engine(conv: &Conv2d, bn: &BatchNorm, engine: ConvEngine) -> Result<Self> {
-        Self::build(conv, bn, engine, winograd::enabled())
+        Self::with_engine_form(conv, bn, engine, winograd::enabled())
     }
 
-    /// As [`Self::with_engine`], but the packed engine runs every conv as
-    /// one im2col GEMM (no Winograd), whatever the environment.
-    pub fn with_engine_direct(conv: &Conv2d, bn: &BatchNorm, engine: ConvEngine) -> Result<Self> {
-        Self::build(conv, bn, engine, false)
-    }
-
-    fn build(conv: &Conv2d, bn: &BatchNorm, engine: ConvEngine, winograd: bool) -> Result<Self> {
+    /// As [`Self::with_engine`], with the packed engine's form of the 3x3
+    /// stride-1 convs chosen here (`winograd`, else one im2col GEMM like
+    /// every other conv) whatever the CPU and the environment.
+    pub fn with_engine_form(
+        conv: &Conv2d,
+        bn: &BatchNorm,
+        engine: ConvEngine,
+        winograd: bool,
+    ) -> Result<Self> {
         let w = conv.weight();
         let (cout, cin, k, k2) = w.dims4()?;
         if k != k2 {
@@ -912,8 +914,8 @@ mod tests {
         e
     }
 
-    /// Every engine's conv, and the packed engine's also without Winograd
-    /// (the 3x3 stride-1 shapes take Winograd by default).
+    /// Every engine's conv, and the packed engine's also in both forms of
+    /// the 3x3 stride-1 convs (direct and Winograd).
     fn fused_convs(conv: &Conv2d, bn: &BatchNorm) -> Vec<(String, FusedConv)> {
         let mut v = Vec::new();
         for engine in engines() {
@@ -922,10 +924,12 @@ mod tests {
                 FusedConv::with_engine(conv, bn, engine).unwrap(),
             ));
             if engine == ConvEngine::Packed {
-                v.push((
-                    "Packed (direct)".to_string(),
-                    FusedConv::with_engine_direct(conv, bn, engine).unwrap(),
-                ));
+                for (name, w) in [("direct", false), ("Winograd", true)] {
+                    v.push((
+                        format!("Packed ({name})"),
+                        FusedConv::with_engine_form(conv, bn, engine, w).unwrap(),
+                    ));
+                }
             }
         }
         v

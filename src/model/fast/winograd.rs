@@ -23,13 +23,22 @@
 use super::gemm::{self, AlignedBuf, Epilogue, PackedB, StridedRows};
 use rayon::prelude::*;
 
-/// Set to `1` to run 3x3 stride-1 convs directly (im2col GEMM) instead:
-/// read when a conv is built (for A/B measurements).
-pub const NO_WINOGRAD_ENV: &str = "FUSIONLOC_NO_WINOGRAD";
+/// `1` runs the packed engine's 3x3 stride-1 convs as Winograd, `0` as the
+/// direct im2col GEMM; unset (or anything else), [`enabled`] decides by the
+/// CPU. Read when a conv is built (and per training step).
+pub const WINOGRAD_ENV: &str = "FUSIONLOC_WINOGRAD";
 
-/// Whether convs built now use Winograd where it applies.
+/// Whether convs built now use Winograd where it applies: by default only
+/// where the packed GEMM runs its AVX2 kernel. There, Winograd made the
+/// 3x3 convs of ResNet-34's stages 2-4 about 2x faster (docs/PERFORMANCE.md);
+/// on AVX-512 an earlier, unchunked Winograd was slower than the direct
+/// GEMM at every shape, and this one has not been measured there.
 pub fn enabled() -> bool {
-    std::env::var(NO_WINOGRAD_ENV).map_or(true, |v| v != "1")
+    match std::env::var(WINOGRAD_ENV).as_deref() {
+        Ok("1") => true,
+        Ok("0") => false,
+        _ => gemm::kernel_name() == "AVX2 + FMA",
+    }
 }
 
 /// Whether a conv of this shape runs as Winograd F(2x2, 3x3).
