@@ -24,7 +24,6 @@
 //! tensor-op form) within float summation order (tests below).
 
 use super::gemm::{self, AlignedBuf, Epilogue, ImageRows, PackedB, StridedRows, TransposedRows};
-use super::winograd::{self, WinogradWeights};
 use super::{col2im, f32_contiguous, pool_hw};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -179,18 +178,6 @@ impl CustomOp2 for Conv {
         let cout = self.check_weight(lw, c)?;
         let (ho, wo) = self.out_hw(h, wd)?;
         let (k, stride, pad) = (self.k, self.stride, self.pad);
-        let mut out = vec![0f32; b * ho * wo * cout];
-        let bias = no_bias(cout);
-        let epi = Epilogue {
-            bias: &bias,
-            residual: None,
-            relu: false,
-        };
-        if winograd::applies(k, stride, pad) && winograd::enabled() {
-            let wts = WinogradWeights::new(&weight_kn(w, (cout, c, k)), c, cout);
-            winograd::conv3x3(x, (b, h, wd), &wts, &epi, &mut out);
-            return Ok((CpuStorage::F32(out), Shape::from((b, ho, wo, cout))));
-        }
         let packed = PackedB::new(&weight_kn(w, (cout, c, k)), k * k * c, cout);
         let rows = ImageRows {
             x,
@@ -201,6 +188,13 @@ impl CustomOp2 for Conv {
             k,
             stride,
             pad,
+        };
+        let mut out = vec![0f32; b * ho * wo * cout];
+        let bias = no_bias(cout);
+        let epi = Epilogue {
+            bias: &bias,
+            residual: None,
+            relu: false,
         };
         gemm::gemm(&rows, &packed, &epi, &mut out, cout);
         Ok((CpuStorage::F32(out), Shape::from((b, ho, wo, cout))))
@@ -272,14 +266,7 @@ impl CustomOp2 for ConvInputGrad {
             residual: None,
             relu: false,
         };
-        let out = if winograd::applies(k, stride, pad) && winograd::enabled() {
-            // the same 3x3 pad-1 correlation of dY with the flipped kernel,
-            // as Winograd F(2x2, 3x3)
-            let wts = WinogradWeights::new(&weight_flipped(w, (cout, cin, k)), cout, cin);
-            let mut out = vec![0f32; b * h * wd * cin];
-            winograd::conv3x3(g, (b, ho, wo), &wts, &epi, &mut out);
-            out
-        } else if stride == 1 && pad < k {
+        let out = if stride == 1 && pad < k {
             // a full correlation of dY with the flipped kernel
             let packed = PackedB::new(&weight_flipped(w, (cout, cin, k)), k * k * cout, cin);
             let rows = ImageRows {

@@ -25,7 +25,7 @@ use rayon::prelude::*;
 
 /// `1` runs the packed engine's 3x3 stride-1 convs as Winograd, `0` as the
 /// direct im2col GEMM; unset (or anything else), [`enabled`] decides by the
-/// CPU. Read when a conv is built (and per training step).
+/// CPU. Read when a conv is built (inference only: training runs direct convs).
 pub const WINOGRAD_ENV: &str = "FUSIONLOC_WINOGRAD";
 
 /// Whether convs built now use Winograd where it applies: by default only
@@ -242,9 +242,10 @@ fn chunk_tiles(c: usize, k: usize) -> usize {
 }
 
 /// V + M floats per chunk (1 MiB). Measured on the AVX2 VM (L2 512 KiB per
-/// core), the training conv 3x3 64 -> 64 at 64 px, batch 8, forward and both
-/// gradients: 130-150 ms unchunked, 57-63 ms at 1 MiB, 62-75 ms at 4 MiB,
-/// 62-66 ms at 256 KiB; the inference convs at batch 1 alike within the noise.
+/// core) in a build that also ran the training convs as Winograd: the conv
+/// 3x3 64 -> 64 at 64 px, batch 8, forward and both gradients, took 130-150
+/// ms unchunked, 57-63 ms at 1 MiB, 62-75 ms at 4 MiB, 62-66 ms at 256 KiB;
+/// the inference convs at batch 1 alike within the noise.
 const CHUNK_FLOATS: usize = 1 << 18;
 
 /// Sizes shared by the transforms.
