@@ -229,17 +229,6 @@ thread_local! {
     });
 }
 
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
-
-impl OutPtr {
-    fn at(self, off: usize) -> *mut f32 {
-        self.0.wrapping_add(off)
-    }
-}
-
 /// `out (M x N) = bf16(a) . bf16(b)` (fp32 sums) with the epilogue; row `i`
 /// of the result at `out[i * ldc..][..N]` (the residual has the same
 /// layout). Runs on rayon's pool. Panics unless [`available`] (callers check
@@ -268,7 +257,7 @@ pub fn gemm(a: &ImageRows<'_>, b: &PackedBf16, epi: &Epilogue<'_>, out: &mut [f3
         n_chunks *= 2;
     }
     let per_chunk = panels.div_ceil(n_chunks);
-    let optr = OutPtr(out.as_mut_ptr());
+    let optr = super::gemm::OutPtr(out.as_mut_ptr());
     // Where the im2col repeats input values (3x3 and 7x7 kernels), round the
     // image to bf16 once up front, so the gather only copies; 1x1 convs
     // round as they gather.

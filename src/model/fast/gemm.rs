@@ -432,15 +432,16 @@ thread_local! {
     static A_BLOCK: RefCell<AlignedBuf> = RefCell::new(AlignedBuf::zeros(0));
 }
 
-/// The output pointer shared by the tasks, which write disjoint tiles.
+/// An output pointer shared by parallel tasks that write disjoint parts
+/// (tiles of a GEMM, pixels of a Winograd output, AMX row blocks).
 #[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
+pub(super) struct OutPtr(pub(super) *mut f32);
 unsafe impl Send for OutPtr {}
 unsafe impl Sync for OutPtr {}
 
 impl OutPtr {
     /// (A method, so closures capture the whole `Sync` wrapper.)
-    fn at(self, off: usize) -> *mut f32 {
+    pub(super) fn at(self, off: usize) -> *mut f32 {
         self.0.wrapping_add(off)
     }
 }

@@ -20,7 +20,7 @@
 //! same way wherever its tile lies in a batch, so a batch stays
 //! bit-identical to single images.
 
-use super::gemm::{self, AlignedBuf, Epilogue, PackedB, StridedRows};
+use super::gemm::{self, AlignedBuf, Epilogue, OutPtr, PackedB, StridedRows};
 use rayon::prelude::*;
 
 /// `1` runs the packed engine's 3x3 stride-1 convs as Winograd, `0` as the
@@ -138,20 +138,6 @@ impl WinogradWeights {
 
     pub fn cout(&self) -> usize {
         self.cout
-    }
-}
-
-/// The output pointer shared by the output-transform tasks, which write
-/// disjoint pixels.
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
-
-impl OutPtr {
-    /// (A method, so closures capture the whole `Sync` wrapper.)
-    fn at(self, off: usize) -> *mut f32 {
-        self.0.wrapping_add(off)
     }
 }
 
@@ -444,19 +430,8 @@ unsafe fn output_tile(_: &[f32], _: usize, _: &Geometry, _: usize, _: &Epilogue<
 
 #[cfg(test)]
 mod tests {
+    use super::super::test_support::pseudo;
     use super::*;
-
-    fn pseudo(len: usize, seed: u32) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
-        (0..len)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 17;
-                s ^= s << 5;
-                (s >> 8) as f32 / (1u32 << 24) as f32 * 2.0 - 1.0
-            })
-            .collect()
-    }
 
     /// Direct 3x3 pad-1 conv in f64, NHWC, weights `(9 C_in, C_out)`.
     fn direct(
