@@ -1,6 +1,6 @@
 //! Winograd F(2x2, 3x3) for the packed fp32 engine's 3x3, stride-1, pad-1
-//! convolutions (all but the first conv of every ResNet stage: about 90 % of
-//! ResNet-34's multiply-adds).
+//! convolutions (every 3x3 conv of ResNet's BasicBlocks but the stride-2
+//! first one of stages 2-4: about 90 % of ResNet-34's multiply-adds).
 //!
 //! The output is cut into 2x2 tiles; tile `t` reads the 4x4 input patch
 //! around it. With `Bᵀ` (4x4), `G` (4x3) and `Aᵀ` (2x4) of Lavin and Gray
