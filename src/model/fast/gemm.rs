@@ -466,8 +466,10 @@ pub fn gemm<A: RowSource>(a: &A, b: &PackedB, epi: &Epilogue<'_>, out: &mut [f32
 /// (a residual is indexed like `out`). One region instead of one per job
 /// saves the pool's start and idle spin per job (Winograd's 16 GEMMs per
 /// conv). Each job's results are bit-identical to [`gemm`] on it alone.
-/// Panics as [`gemm`] does, and if the jobs' outputs could overlap in the
-/// rows they write (callers give disjoint column ranges or rows).
+/// Panics as [`gemm`] does, and unless the jobs' outputs are disjoint in one
+/// of two ways: side by side (offsets at least `N` apart, all within the
+/// first `ldc` columns) or one after another (each job's rows end before the
+/// next job's start).
 pub fn gemm_many<A: RowSource>(
     a: &[A],
     b: &[PackedB],
@@ -476,7 +478,6 @@ pub fn gemm_many<A: RowSource>(
     out: &mut [f32],
     ldc: usize,
 ) {
-    assert!(available(), "packed GEMM needs AVX-512F or AVX2 + FMA");
     assert!(
         a.len() == b.len() && a.len() == offs.len(),
         "gemm_many: job count"
@@ -484,7 +485,6 @@ pub fn gemm_many<A: RowSource>(
     let Some((a0, b0)) = a.first().zip(b.first()) else {
         return;
     };
-    let tile_kernel = kernel::pick();
     let (m, n, k) = (a0.rows(), b0.n(), b0.k());
     assert!(ldc >= n, "gemm: output row stride");
     assert_eq!(epi.bias.len(), n, "gemm: bias size");
@@ -500,6 +500,18 @@ pub fn gemm_many<A: RowSource>(
             assert!(r.len() >= off + need, "gemm: residual size");
         }
     }
+    if m > 0 {
+        let mut sorted = offs.to_vec();
+        sorted.sort_unstable();
+        let gaps_at_least = |d: usize| sorted.windows(2).all(|p| p[1] - p[0] >= d);
+        let side_by_side = gaps_at_least(n) && sorted.last().is_some_and(|&o| o + n <= ldc);
+        assert!(
+            side_by_side || gaps_at_least(need),
+            "gemm_many: job outputs overlap"
+        );
+    }
+    assert!(available(), "packed GEMM needs AVX-512F or AVX2 + FMA");
+    let tile_kernel = kernel::pick();
     let panels = b0.panels();
     let m_blocks = m.div_ceil(MC);
     let jobs = a.len();
@@ -871,6 +883,29 @@ mod kernel {
 mod tests {
     use super::super::test_support::{check_cases, RAGGED};
     use super::*;
+
+    #[test]
+    #[should_panic(expected = "job outputs overlap")]
+    fn gemm_many_refuses_overlapping_outputs() {
+        let x = vec![1f32; 4 * 3];
+        let rows = StridedRows {
+            x: &x,
+            rows: 4,
+            depth: 3,
+            ld: 3,
+            off: 0,
+        };
+        let b = PackedB::new(&[1f32; 3 * 2], 3, 2);
+        let bias = [0f32; 2];
+        let epi = Epilogue {
+            bias: &bias,
+            residual: None,
+            relu: false,
+        };
+        let mut out = vec![0f32; 16];
+        // offsets 1 apart with N = 2: the jobs would write the same floats
+        gemm_many(&[rows, rows], &[b.clone(), b], &[0, 1], &epi, &mut out, 4);
+    }
 
     #[test]
     fn packed_gemm_matches_a_triple_loop_on_ragged_shapes() {

@@ -7,7 +7,7 @@
 //! (2016), for every input channel `c` and output channel `o`:
 //!
 //! * weights, once at load time: `U = G g Gᵀ` (4x4 per `(c, o)`);
-//! * input: `V = Bᵀ d Bᵀᵀ` per tile and channel (additions only);
+//! * input: `V = Bᵀ d B` per tile and channel (additions only);
 //! * then for each of the 16 positions `ξ` of the 4x4 grid one GEMM
 //!   `M_ξ (T x C_out) = V_ξ (T x C_in) . U_ξ (C_in x C_out)` on the packed
 //!   kernel, where `T` = tiles;
@@ -15,8 +15,8 @@
 //!
 //! That is 16 multiply-adds per 2x2 outputs and `(c, o)` instead of 36:
 //! 2.25x fewer. The transforms' coefficients are 0, ±1 and ±1/2, so the
-//! result differs from the direct sum only by float rounding (≈1e-6 of the
-//! output's scale; the conv tests allow 1e-4). Every output is computed the
+//! result differs from the direct sum only by float rounding (tested within
+//! 1e-5 of the output's scale against an f64 direct sum). Every output is computed the
 //! same way wherever its tile lies in a batch, so a batch stays
 //! bit-identical to single images.
 
@@ -29,8 +29,10 @@ use rayon::prelude::*;
 pub const WINOGRAD_ENV: &str = "FUSIONLOC_WINOGRAD";
 
 /// Whether convs built now use Winograd where it applies: by default only
-/// where the packed GEMM runs its AVX2 kernel. There, Winograd made the
-/// 3x3 convs of ResNet-34's stages 2-4 about 2x faster (docs/PERFORMANCE.md);
+/// where the packed GEMM runs its AVX2 kernel. There, Winograd made
+/// ResNet-34's 3x3 stride-1 convs at 128-512 channels 1.4-2.3x faster and
+/// the whole model about 1.5x (at 64 channels it was faster in one run and
+/// slower in another: docs/PERFORMANCE.md);
 /// on AVX-512 an earlier, unchunked Winograd was slower than the direct
 /// GEMM at every shape, and this one has not been measured there.
 pub fn enabled() -> bool {
@@ -131,14 +133,6 @@ impl WinogradWeights {
         }
         kn
     }
-
-    pub fn cin(&self) -> usize {
-        self.cin
-    }
-
-    pub fn cout(&self) -> usize {
-        self.cout
-    }
 }
 
 /// `out (B, H, W, C_out) = conv3x3(x (B, H, W, C_in)) + bias [+ residual]
@@ -228,10 +222,11 @@ fn chunk_tiles(c: usize, k: usize) -> usize {
 }
 
 /// V + M floats per chunk (1 MiB). Measured on the AVX2 VM (L2 512 KiB per
-/// core) in a build that also ran the training convs as Winograd: the conv
-/// 3x3 64 -> 64 at 64 px, batch 8, forward and both gradients, took 130-150
-/// ms unchunked, 57-63 ms at 1 MiB, 62-75 ms at 4 MiB, 62-66 ms at 256 KiB;
-/// the inference convs at batch 1 alike within the noise.
+/// core), inference: the 512-channel 8 px conv at batch 8 took 8.6 ms at
+/// 1 MiB against 9.4-9.9 ms with the whole layer at once, the batch-1 convs
+/// alike within the noise; in a build that also ran the training convs as
+/// Winograd, their 3x3 64 -> 64 conv at 64 px, batch 8, took 130-150 ms
+/// unchunked, 57-63 ms at 1 MiB, 62-75 ms at 4 MiB, 62-66 ms at 256 KiB.
 const CHUNK_FLOATS: usize = 1 << 18;
 
 /// Sizes shared by the transforms.
@@ -430,43 +425,9 @@ unsafe fn output_tile(_: &[f32], _: usize, _: &Geometry, _: usize, _: &Epilogue<
 
 #[cfg(test)]
 mod tests {
-    use super::super::test_support::pseudo;
+    use super::super::gemm::ImageRows;
+    use super::super::test_support::{pseudo, reference};
     use super::*;
-
-    /// Direct 3x3 pad-1 conv in f64, NHWC, weights `(9 C_in, C_out)`.
-    fn direct(
-        x: &[f32],
-        (b, h, w, c): (usize, usize, usize, usize),
-        kn: &[f32],
-        k: usize,
-    ) -> Vec<f64> {
-        let mut out = vec![0f64; b * h * w * k];
-        for bi in 0..b {
-            for oy in 0..h {
-                for ox in 0..w {
-                    for o in 0..k {
-                        let mut s = 0f64;
-                        for kh in 0..3 {
-                            for kw in 0..3 {
-                                let (iy, ix) =
-                                    (oy as isize + kh as isize - 1, ox as isize + kw as isize - 1);
-                                if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize {
-                                    continue;
-                                }
-                                let p = ((bi * h + iy as usize) * w + ix as usize) * c;
-                                for cc in 0..c {
-                                    s += f64::from(x[p + cc])
-                                        * f64::from(kn[((kh * 3 + kw) * c + cc) * k + o]);
-                                }
-                            }
-                        }
-                        out[((bi * h + oy) * w + ox) * k + o] = s;
-                    }
-                }
-            }
-        }
-        out
-    }
 
     /// Odd and even sizes, channel counts off the 8-lane width, a batch:
     /// Winograd against the direct sum within 1e-5 of the output's scale,
@@ -491,7 +452,16 @@ mod tests {
             let bias = pseudo(k, 90 + i as u32);
             let res = pseudo(b * h * w * k, 120 + i as u32);
             let wts = WinogradWeights::new(&kn, c, k);
-            let base = direct(&x, (b, h, w, c), &kn, k);
+            let rows = ImageRows {
+                x: &x,
+                b,
+                h,
+                w,
+                c,
+                k: 3,
+                stride: 1,
+                pad: 1,
+            };
             for (residual, relu) in [(None, false), (Some(&res[..]), true)] {
                 let epi = Epilogue {
                     bias: &bias,
@@ -500,25 +470,11 @@ mod tests {
                 };
                 let mut got = vec![f32::NAN; b * h * w * k];
                 conv3x3(&x, (b, h, w), &wts, &epi, &mut got);
-                let want: Vec<f64> = base
-                    .iter()
-                    .enumerate()
-                    .map(|(j, v)| {
-                        let v =
-                            v + f64::from(bias[j % k]) + residual.map_or(0.0, |r| f64::from(r[j]));
-                        if relu {
-                            v.max(0.0)
-                        } else {
-                            v
-                        }
-                    })
-                    .collect();
-                let scale = want.iter().fold(1f64, |m, v| m.max(v.abs()));
+                // the direct conv: im2col rows times the (9 C_in, C_out) weights, summed in f64
+                let want = reference(&rows, &kn, k, &epi, <[f32]>::to_vec);
+                let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
                 for (j, (g, r)) in got.iter().zip(&want).enumerate() {
-                    assert!(
-                        (f64::from(*g) - r).abs() <= 1e-5 * scale,
-                        "case {i} at {j}: {g} vs {r}"
-                    );
+                    assert!((g - r).abs() <= 1e-5 * scale, "case {i} at {j}: {g} vs {r}");
                 }
             }
         }
