@@ -17,6 +17,9 @@
 //!   batch 8 through the packed training kernels (`fast::train`) and through
 //!   im2col + candle's matmul under candle's autograd (the path before issue
 //!   16). FLOP = 3x the forward's.
+//! * `train_conv_parts/<shape>/{fwd,fwd_dx,fwd_dw}`: the same kernels'
+//!   forward alone and with only one gradient, so each gradient's cost is
+//!   its difference to `fwd` (FLOP = the forward's).
 //! * `train_backbone/resnet34_b8`: the whole backbone's training forward and
 //!   backward at 256 x 256 (set `FUSIONLOC_NO_TRAIN_KERNELS=1` for the old
 //!   path).
@@ -254,6 +257,55 @@ fn train_convs(c: &mut Criterion) {
     g.finish();
 }
 
+/// `train_conv_parts/<shape>/{fwd,fwd_dx,fwd_dw}`: the kernels' forward
+/// alone, and the forward with only the input or only the weight gradient
+/// (the other operand a constant), so that each gradient's cost is the
+/// difference to `fwd`. Throughput: the forward's FLOP per part.
+fn train_conv_parts(c: &mut Criterion) {
+    if !fast::train::available() {
+        return;
+    }
+    let dev = Device::Cpu;
+    let mut shapes: Vec<ConvLayerShape> = Vec::new();
+    for l in conv_layers(Backbone::Resnet34, 256) {
+        if !shapes.contains(&l) {
+            shapes.push(l);
+        }
+    }
+    let mut g = c.benchmark_group("train_conv_parts");
+    g.sample_size(10)
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(secs());
+    let b = 8;
+    for l in shapes {
+        let x = Tensor::randn(0f32, 1.0, (b, l.size_in, l.size_in, l.cin), &dev).expect("x");
+        let w = Tensor::randn(0f32, 0.05, (l.cout, l.cin, l.k, l.k), &dev).expect("w");
+        let xv = Var::from_tensor(&x).expect("var");
+        let wv = Var::from_tensor(&w).expect("var");
+        g.throughput(Throughput::Elements(2 * l.macs() * b as u64));
+        let id = format!("{}_b{b}", name(&l));
+        g.bench_function(BenchmarkId::new(&id, "fwd"), |bn| {
+            bn.iter(|| fast::train::conv2d(&x, &w, l.stride, l.pad).expect("conv"))
+        });
+        let parts: [(&str, &Tensor, &Tensor); 2] = [
+            ("fwd_dx", xv.as_tensor(), &w),
+            ("fwd_dw", &x, wv.as_tensor()),
+        ];
+        for (part, xx, ww) in parts {
+            if part == "fwd_dx" && l.cin == 3 {
+                continue;
+            }
+            g.bench_function(BenchmarkId::new(&id, part), |bn| {
+                bn.iter(|| {
+                    let y = fast::train::conv2d(xx, ww, l.stride, l.pad).expect("conv");
+                    y.sum_all().expect("sum").backward().expect("backward")
+                })
+            });
+        }
+    }
+    g.finish();
+}
+
 fn train_backbone(c: &mut Criterion) {
     let dev = Device::Cpu;
     let vm = VarMap::new();
@@ -290,6 +342,7 @@ criterion_group!(
     backbone,
     others,
     train_convs,
+    train_conv_parts,
     train_backbone
 );
 criterion_main!(benches);

@@ -194,10 +194,28 @@ impl PackedB {
         Self { data, k, n }
     }
 
+    /// A `(k, n)` matrix packed panel by panel, in parallel: `fill(j, cols,
+    /// panel)` writes columns `j * NR..j * NR + cols` into `panel` (`k x NR`,
+    /// element `(kk, q)` at `kk * NR + q`; it arrives zeroed, so the padded
+    /// columns `cols..NR` may be left alone). For weights stored in another
+    /// layout (torch's conv weights in training), packed without an
+    /// intermediate transposed copy.
+    pub fn from_fn(k: usize, n: usize, fill: impl Fn(usize, usize, &mut [f32]) + Sync) -> Self {
+        let panels = n.div_ceil(NR);
+        let mut data = AlignedBuf::zeros(panels * k * NR);
+        if k > 0 {
+            data.as_mut_slice()
+                .par_chunks_mut(k * NR)
+                .enumerate()
+                .for_each(|(j, panel)| fill(j, NR.min(n - j * NR), panel));
+        }
+        Self { data, k, n }
+    }
+
     /// Packs the `(rows, depth)` matrix a [`RowSource`] describes as `B`
     /// (`k` = its rows, `n` = its depth), into `buf` when it is big enough
     /// (its old contents are overwritten). Used by training for the weight
-    /// gradient, whose `B` is an im2col matrix that is never stored whole.
+    /// gradient, whose `B` is `dY`, in a buffer kept across steps.
     pub fn from_rows<A: RowSource>(src: &A, buf: AlignedBuf) -> Self {
         let (k, n) = (src.rows(), src.depth());
         let panels = n.div_ceil(NR);
@@ -277,6 +295,25 @@ pub trait RowSource: Sync {
     fn depth(&self) -> usize;
     /// Writes columns `k0..k0 + dst.len()` of row `m` into `dst`.
     fn gather(&self, m: usize, k0: usize, dst: &mut [f32]);
+    /// Writes columns `k0..k0 + kc` of rows `m0..m0 + rows` into `dst`, row
+    /// `m0 + i` at `dst[i * stride..][..kc]` (`stride >= kc`), as [`gather`]
+    /// per row would. A source whose rows are scattered (a transpose) gathers
+    /// a block faster than row by row.
+    ///
+    /// [`gather`]: RowSource::gather
+    fn gather_block(
+        &self,
+        m0: usize,
+        rows: usize,
+        k0: usize,
+        kc: usize,
+        dst: &mut [f32],
+        stride: usize,
+    ) {
+        for i in 0..rows {
+            self.gather(m0 + i, k0, &mut dst[i * stride..][..kc]);
+        }
+    }
 }
 
 /// A plain row-major matrix: row `m` is `x[m * ld + off..][..depth]`.
@@ -301,31 +338,6 @@ impl RowSource for StridedRows<'_> {
     fn gather(&self, m: usize, k0: usize, dst: &mut [f32]) {
         let src = m * self.ld + self.off + k0;
         dst.copy_from_slice(&self.x[src..src + dst.len()]);
-    }
-}
-
-/// The transpose of a row-major `(k, n)` matrix: row `m` is column `m`
-/// (a strided gather; each cache line serves 16 consecutive rows).
-#[derive(Debug, Clone, Copy)]
-pub struct TransposedRows<'a> {
-    pub x: &'a [f32],
-    pub k: usize,
-    pub n: usize,
-}
-
-impl RowSource for TransposedRows<'_> {
-    fn rows(&self) -> usize {
-        self.n
-    }
-
-    fn depth(&self) -> usize {
-        self.k
-    }
-
-    fn gather(&self, m: usize, k0: usize, dst: &mut [f32]) {
-        for (i, d) in dst.iter_mut().enumerate() {
-            *d = self.x[(k0 + i) * self.n + m];
-        }
     }
 }
 
@@ -418,6 +430,59 @@ impl RowSource for ImageRows<'_> {
     }
 }
 
+/// The transpose of an [`ImageRows`] im2col matrix: row `r` is im2col
+/// column `r` (tap `(kh, kw)` = `r / c`, channel `r % c`), its depth runs
+/// over the output pixels `(b, oy, ox)`. The `A` of a convolution's weight
+/// gradient `dW = im2col(X)ᵀ . dY`, gathered a block at a time (each pixel
+/// gives a contiguous run of channels per tap) so that the im2col matrix is
+/// never stored whole.
+#[derive(Debug, Clone, Copy)]
+pub struct ImageColumns<'a>(pub ImageRows<'a>);
+
+impl RowSource for ImageColumns<'_> {
+    fn rows(&self) -> usize {
+        self.0.depth()
+    }
+
+    fn depth(&self) -> usize {
+        self.0.rows()
+    }
+
+    fn gather(&self, m: usize, k0: usize, dst: &mut [f32]) {
+        let kc = dst.len();
+        self.gather_block(m, 1, k0, kc, dst, kc.max(1));
+    }
+
+    fn gather_block(
+        &self,
+        m0: usize,
+        rows: usize,
+        k0: usize,
+        kc: usize,
+        dst: &mut [f32],
+        stride: usize,
+    ) {
+        let x = self.0.x;
+        for j in 0..kc {
+            self.0.runs(k0 + j, m0, rows, |off, src, len| {
+                let d = &mut dst[off * stride + j..];
+                match src {
+                    Some(s) => {
+                        for (q, v) in x[s..s + len].iter().enumerate() {
+                            d[q * stride] = *v;
+                        }
+                    }
+                    None => {
+                        for q in 0..len {
+                            d[q * stride] = 0.0;
+                        }
+                    }
+                }
+            });
+        }
+    }
+}
+
 /// What is applied to the finished sums before they are stored.
 #[derive(Debug, Clone, Copy)]
 pub struct Epilogue<'a> {
@@ -450,6 +515,47 @@ impl OutPtr {
 /// `out[i * ldc..][..N]` (the residual has the same layout); runs on
 /// rayon's pool. Panics unless [`available`] (callers check once at load
 /// time) and the shapes agree (checked by the conv layers).
+/// How [`gemm_many`] cuts its work into tasks: `m_blocks` blocks of
+/// `block_rows` rows (a multiple of [`MR`], at most [`MC`]; the blocks as
+/// even as whole tiles allow) times `n_chunks` column chunks of `per_chunk`
+/// panels. Columns are split when there are too few tasks for the threads,
+/// or too few to share out evenly (five row blocks on two threads leave one
+/// thread idle for a fifth of the time; ten do not).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Split {
+    block_rows: usize,
+    m_blocks: usize,
+    n_chunks: usize,
+    per_chunk: usize,
+}
+
+impl Split {
+    fn new(m: usize, panels: usize, jobs: usize, threads: usize) -> Self {
+        let tiles = m.div_ceil(MR).max(1);
+        let m_blocks = tiles.div_ceil(MC / MR);
+        let block_rows = tiles.div_ceil(m_blocks) * MR;
+        let m_blocks = m.div_ceil(block_rows).max(1);
+        let threads = threads.max(1);
+        let mut n_chunks = 1;
+        loop {
+            let tasks = jobs * m_blocks * n_chunks;
+            let rounds = tasks.div_ceil(threads);
+            let even = tasks as f64 / (rounds * threads) as f64;
+            let enough = tasks >= 2 * threads && (even >= 0.9 || rounds >= 8);
+            if enough || n_chunks * 2 > panels {
+                break;
+            }
+            n_chunks *= 2;
+        }
+        Self {
+            block_rows,
+            m_blocks,
+            n_chunks,
+            per_chunk: panels.div_ceil(n_chunks).max(1),
+        }
+    }
+}
+
 pub fn gemm<A: RowSource>(a: &A, b: &PackedB, epi: &Epilogue<'_>, out: &mut [f32], ldc: usize) {
     gemm_many(
         std::slice::from_ref(a),
@@ -513,24 +619,17 @@ pub fn gemm_many<A: RowSource>(
     assert!(available(), "packed GEMM needs AVX-512F or AVX2 + FMA");
     let tile_kernel = kernel::pick();
     let panels = b0.panels();
-    let m_blocks = m.div_ceil(MC);
     let jobs = a.len();
-    // Enough tasks for every thread: split the columns when there are few
-    // row blocks (the last ResNet stage at batch 1 has 64 rows).
-    let want = 2 * rayon::current_num_threads();
-    let mut n_chunks = 1;
-    while jobs * m_blocks * n_chunks < want && n_chunks * 2 <= panels {
-        n_chunks *= 2;
-    }
-    let per_chunk = panels.div_ceil(n_chunks);
+    let split = Split::new(m, panels, jobs, rayon::current_num_threads());
+    let (block_rows, n_chunks, per_chunk) = (split.block_rows, split.n_chunks, split.per_chunk);
     let optr = OutPtr(out.as_mut_ptr());
-    let per_job = m_blocks * n_chunks;
+    let per_job = split.m_blocks * n_chunks;
     (0..jobs * per_job).into_par_iter().for_each(|t| {
         let (job, t) = (t / per_job, t % per_job);
         let (mb, nc) = (t / n_chunks, t % n_chunks);
         let (a, b, off) = (&a[job], &b[job], offs[job]);
-        let m0 = mb * MC;
-        let rows = MC.min(m - m0);
+        let m0 = mb * block_rows;
+        let rows = block_rows.min(m - m0);
         let p0 = nc * per_chunk;
         let p1 = panels.min(p0 + per_chunk);
         if p0 >= p1 {
@@ -539,18 +638,14 @@ pub fn gemm_many<A: RowSource>(
         let tiles = rows.div_ceil(MR);
         A_BLOCK.with(|buf| {
             let mut buf = buf.borrow_mut();
-            buf.reserve_len(MC.div_ceil(MR) * MR * A_STRIDE);
+            buf.reserve_len(block_rows.div_ceil(MR) * MR * A_STRIDE);
             let abuf = buf.as_mut_slice();
             let mut k0 = 0;
             while k0 < k {
                 let kc = KC.min(k - k0);
-                for i in 0..tiles * MR {
-                    let dst = &mut abuf[i * A_STRIDE..][..kc];
-                    if i < rows {
-                        a.gather(m0 + i, k0, dst);
-                    } else {
-                        dst.fill(0.0);
-                    }
+                a.gather_block(m0, rows, k0, kc, abuf, A_STRIDE);
+                for i in rows..tiles * MR {
+                    abuf[i * A_STRIDE..][..kc].fill(0.0);
                 }
                 let last = k0 + kc == k;
                 for j in p0..p1 {
@@ -925,5 +1020,89 @@ mod tests {
                 );
             },
         );
+    }
+    #[test]
+    fn splits_cover_every_row_and_panel_and_share_out_evenly() {
+        for m in [1, 13, 14, 64, 111, 112, 113, 512, 576, 4608, 32768] {
+            for panels in [1, 2, 3, 16, 144] {
+                for jobs in [1, 16] {
+                    for threads in [1, 2, 3, 8] {
+                        let s = Split::new(m, panels, jobs, threads);
+                        assert_eq!(s.block_rows % MR, 0, "{s:?}");
+                        assert!(s.block_rows <= MC && s.block_rows >= MR, "{s:?}");
+                        assert!(s.m_blocks * s.block_rows >= m, "rows lost: {s:?}");
+                        assert!((s.m_blocks - 1) * s.block_rows < m, "empty block: {s:?}");
+                        assert!(s.n_chunks * s.per_chunk >= panels, "panels lost: {s:?}");
+                        assert!(s.n_chunks <= panels.max(1), "{s:?}");
+                    }
+                }
+            }
+        }
+        // the last ResNet stage at batch 8: 512 rows are 5 blocks of 112; on
+        // two threads the columns are split in two so that 10 tasks share out
+        let s = Split::new(512, 16, 1, 2);
+        assert_eq!((s.block_rows, s.m_blocks, s.n_chunks), (112, 5, 2));
+        // 576 rows (a 64-channel weight gradient): 6 even blocks of 7 tiles
+        let s = Split::new(576, 2, 1, 2);
+        assert_eq!((s.block_rows, s.m_blocks), (98, 6));
+    }
+
+    #[test]
+    fn image_columns_are_the_transpose_of_image_rows() {
+        // (b, h, w, c, k, stride, pad): padding, stride 2, taps that split a block
+        for (b, h, w, c, k, stride, pad) in [
+            (2, 5, 6, 3, 3, 1, 1),
+            (1, 7, 5, 17, 3, 2, 1),
+            (3, 4, 4, 5, 1, 2, 0),
+            (1, 9, 9, 2, 7, 2, 3),
+        ] {
+            let x = super::super::test_support::pseudo(b * h * w * c, (c * k) as u32);
+            let rows = ImageRows {
+                x: &x,
+                b,
+                h,
+                w,
+                c,
+                k,
+                stride,
+                pad,
+            };
+            let cols = ImageColumns(rows);
+            let (m, kk) = (rows.rows(), rows.depth());
+            assert_eq!((cols.rows(), cols.depth()), (kk, m));
+            let mut full = vec![0f32; m * kk];
+            for p in 0..m {
+                rows.gather(p, 0, &mut full[p * kk..][..kk]);
+            }
+            // blocks at odd offsets, a destination stride wider than the block
+            for (m0, n_rows, k0, kc) in [
+                (0, kk, 0, m),
+                (1, (kk - 1).min(5), 2, m - 3),
+                (kk - 1, 1, m - 1, 1),
+            ] {
+                let ld = kc + 3;
+                let mut dst = vec![f32::NAN; n_rows * ld];
+                cols.gather_block(m0, n_rows, k0, kc, &mut dst, ld);
+                for i in 0..n_rows {
+                    for j in 0..kc {
+                        assert_eq!(
+                            dst[i * ld + j],
+                            full[(k0 + j) * kk + m0 + i],
+                            "case {:?} block {:?}: ({i}, {j})",
+                            (b, h, w, c, k, stride, pad),
+                            (m0, n_rows, k0, kc)
+                        );
+                    }
+                }
+                let mut row = vec![f32::NAN; kc];
+                cols.gather(m0, k0, &mut row);
+                assert_eq!(
+                    row,
+                    (0..kc)
+                        .map(|j| full[(k0 + j) * kk + m0])
+                        .collect::<Vec<_>>()
+                );
+            }
+        }
     }
 }

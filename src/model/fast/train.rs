@@ -23,7 +23,7 @@
 //! ([`super::conv2d_nhwc`] and [`crate::model::layers::BatchNorm`]'s
 //! tensor-op form) within float summation order (tests below).
 
-use super::gemm::{self, AlignedBuf, Epilogue, ImageRows, PackedB, StridedRows, TransposedRows};
+use super::gemm::{self, AlignedBuf, Epilogue, ImageColumns, ImageRows, PackedB, StridedRows, NR};
 use super::{col2im, f32_contiguous, pool_hw};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -70,8 +70,8 @@ pub fn with_kernels<T>(on: bool, f: impl FnOnce() -> T) -> T {
 }
 
 thread_local! {
-    /// Grow-only scratch for the weight gradient's packed im2col (75 MiB
-    /// for ResNet's first stage at batch 8; fresh pages would fault every step).
+    /// Grow-only scratch for the weight gradient's packed `dY` (8 MiB for
+    /// ResNet's first stage at batch 8; fresh pages would fault every step).
     static COLS: RefCell<Option<AlignedBuf>> = const { RefCell::new(None) };
 }
 
@@ -79,45 +79,51 @@ fn dims4(l: &Layout) -> Result<(usize, usize, usize, usize)> {
     l.shape().dims4()
 }
 
-/// torch `(C_out, C_in, k, k)` -> row-major `(k*k*C_in, C_out)`, rows `(kh, kw, ci)`.
-fn weight_kn(w: &[f32], (cout, cin, k): (usize, usize, usize)) -> Vec<f32> {
-    let mut kn = vec![0f32; k * k * cin * cout];
-    for co in 0..cout {
+/// torch `(C_out, C_in, k, k)` packed as `B = (k*k*C_in, C_out)`, rows
+/// `(kh, kw, ci)`: the forward's weights.
+fn pack_kn(w: &[f32], (cout, cin, k): (usize, usize, usize)) -> PackedB {
+    let kk = k * k;
+    PackedB::from_fn(kk * cin, cout, |j, cols, panel| {
         for ci in 0..cin {
-            for t in 0..k * k {
-                kn[(t * cin + ci) * cout + co] = w[(co * cin + ci) * k * k + t];
+            for q in 0..cols {
+                let src = &w[((j * NR + q) * cin + ci) * kk..][..kk];
+                for (t, v) in src.iter().enumerate() {
+                    panel[(t * cin + ci) * NR + q] = *v;
+                }
             }
         }
-    }
-    kn
+    })
 }
 
-/// The stride-1 input-gradient weights: row-major `(k*k*C_out, C_in)`, rows
-/// `(kh, kw, co)`, holding `w[co, ci, k-1-kh, k-1-kw]`.
-fn weight_flipped(w: &[f32], (cout, cin, k): (usize, usize, usize)) -> Vec<f32> {
-    let mut out = vec![0f32; k * k * cout * cin];
-    for co in 0..cout {
-        for ci in 0..cin {
-            for t in 0..k * k {
-                let flip = k * k - 1 - t;
-                out[(flip * cout + co) * cin + ci] = w[(co * cin + ci) * k * k + t];
+/// The stride-1 input-gradient weights packed as `B = (k*k*C_out, C_in)`,
+/// rows `(kh, kw, co)`, holding `w[co, ci, k-1-kh, k-1-kw]`.
+fn pack_flipped(w: &[f32], (cout, cin, k): (usize, usize, usize)) -> PackedB {
+    let kk = k * k;
+    PackedB::from_fn(kk * cout, cin, |j, cols, panel| {
+        for co in 0..cout {
+            let src = &w[(co * cin + j * NR) * kk..][..cols * kk];
+            for (q, taps) in src.chunks_exact(kk).enumerate() {
+                for (t, v) in taps.iter().enumerate() {
+                    panel[((kk - 1 - t) * cout + co) * NR + q] = *v;
+                }
             }
         }
-    }
-    out
+    })
 }
 
-/// torch `(C_out, C_in, k, k)` -> row-major `(C_out, k*k*C_in)`, columns `(kh, kw, ci)`.
-fn weight_nk(w: &[f32], (cout, cin, k): (usize, usize, usize)) -> Vec<f32> {
-    let mut out = vec![0f32; cout * k * k * cin];
-    for co in 0..cout {
-        for ci in 0..cin {
-            for t in 0..k * k {
-                out[co * k * k * cin + t * cin + ci] = w[(co * cin + ci) * k * k + t];
+/// torch `(C_out, C_in, k, k)` packed as `B = (C_out, k*k*C_in)`, columns
+/// `(kh, kw, ci)`: the strided input gradient's `dY . Wᵀ`.
+fn pack_nk(w: &[f32], (cout, cin, k): (usize, usize, usize)) -> PackedB {
+    let kk = k * k;
+    PackedB::from_fn(cout, kk * cin, |j, cols, panel| {
+        for co in 0..cout {
+            for q in 0..cols {
+                let c = j * NR + q;
+                let (t, ci) = (c / cin, c % cin);
+                panel[co * NR + q] = w[(co * cin + ci) * kk + t];
             }
         }
-    }
-    out
+    })
 }
 
 fn no_bias(n: usize) -> Vec<f32> {
@@ -178,7 +184,7 @@ impl CustomOp2 for Conv {
         let cout = self.check_weight(lw, c)?;
         let (ho, wo) = self.out_hw(h, wd)?;
         let (k, stride, pad) = (self.k, self.stride, self.pad);
-        let packed = PackedB::new(&weight_kn(w, (cout, c, k)), k * k * c, cout);
+        let packed = pack_kn(w, (cout, c, k));
         let rows = ImageRows {
             x,
             b,
@@ -268,7 +274,7 @@ impl CustomOp2 for ConvInputGrad {
         };
         let out = if stride == 1 && pad < k {
             // a full correlation of dY with the flipped kernel
-            let packed = PackedB::new(&weight_flipped(w, (cout, cin, k)), k * k * cout, cin);
+            let packed = pack_flipped(w, (cout, cin, k));
             let rows = ImageRows {
                 x: g,
                 b,
@@ -285,7 +291,7 @@ impl CustomOp2 for ConvInputGrad {
             out
         } else {
             let kk = k * k * cin;
-            let packed = PackedB::new(&weight_nk(w, (cout, cin, k)), cout, kk);
+            let packed = pack_nk(w, (cout, cin, k));
             let m = b * ho * wo;
             let rows = StridedRows {
                 x: g,
@@ -335,7 +341,9 @@ impl CustomOp2 for ConvWeightGrad {
         }
         let kk = k * k * cin;
         let m = b * ho * wo;
-        let cols = ImageRows {
+        // dW (as kk x cout, rows (kh, kw, ci)) = im2col(X)^T . dY: A is
+        // gathered from X a block at a time, B is dY packed (no bigger than dY)
+        let cols = ImageColumns(ImageRows {
             x,
             b,
             h,
@@ -344,35 +352,45 @@ impl CustomOp2 for ConvWeightGrad {
             k,
             stride,
             pad,
-        };
+        });
         let scratch = COLS
             .with(|c| c.borrow_mut().take())
             .unwrap_or_else(|| AlignedBuf::zeros(0));
-        // B = im2col(X) (m x kk), A = dY^T (cout x m): dW^T = A . B
-        let packed = PackedB::from_rows(&cols, scratch);
-        let a = TransposedRows {
+        let dy = StridedRows {
             x: g,
-            k: m,
-            n: cout,
+            rows: m,
+            depth: cout,
+            ld: cout,
+            off: 0,
         };
-        let bias = no_bias(kk);
+        let packed = PackedB::from_rows(&dy, scratch);
+        let bias = no_bias(cout);
         let epi = Epilogue {
             bias: &bias,
             residual: None,
             relu: false,
         };
-        let mut dwt = vec![0f32; cout * kk];
-        gemm::gemm(&a, &packed, &epi, &mut dwt, kk);
+        let mut dwk = vec![0f32; kk * cout];
+        gemm::gemm(&cols, &packed, &epi, &mut dwk, cout);
         COLS.with(|c| *c.borrow_mut() = Some(packed.into_buf()));
-        // (co, (kh, kw, ci)) -> torch (co, ci, kh, kw)
+        // ((kh, kw, ci), co) -> torch (co, ci, kh, kw), a few output channels
+        // per task so that each read of dwk serves several of them
+        const CO: usize = 8;
         let mut dw = vec![0f32; cout * kk];
-        for co in 0..cout {
-            for t in 0..k * k {
-                for ci in 0..cin {
-                    dw[(co * cin + ci) * k * k + t] = dwt[co * kk + t * cin + ci];
+        dw.par_chunks_mut(CO * kk)
+            .enumerate()
+            .for_each(|(blk, dst)| {
+                let co0 = blk * CO;
+                let n = dst.len() / kk;
+                for t in 0..k * k {
+                    for ci in 0..cin {
+                        let src = &dwk[(t * cin + ci) * cout + co0..][..n];
+                        for (q, v) in src.iter().enumerate() {
+                            dst[(q * cin + ci) * k * k + t] = *v;
+                        }
+                    }
                 }
-            }
-        }
+            });
         Ok((CpuStorage::F32(dw), Shape::from((cout, cin, k, k))))
     }
 }
