@@ -462,23 +462,88 @@ impl RowSource for ImageColumns<'_> {
         dst: &mut [f32],
         stride: usize,
     ) {
-        let x = self.0.x;
-        for j in 0..kc {
-            self.0.runs(k0 + j, m0, rows, |off, src, len| {
-                let d = &mut dst[off * stride + j..];
-                match src {
-                    Some(s) => {
-                        for (q, v) in x[s..s + len].iter().enumerate() {
-                            d[q * stride] = *v;
+        // eight pixels at a time: each pixel's rows are contiguous runs of
+        // X (one im2col row), gathered into `tmp`, then turned into eight
+        // columns of `dst` by 8x8 register transposes
+        let mut tmp = [[0f32; MC]; 8];
+        let mut r0 = 0;
+        while r0 < rows {
+            let n = MC.min(rows - r0);
+            let mut j = 0;
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                while j + 8 <= kc {
+                    for (p, t) in tmp.iter_mut().enumerate() {
+                        self.0.gather(k0 + j + p, m0 + r0, &mut t[..n]);
+                    }
+                    let full = n - n % 8;
+                    // SAFETY: AVX2 was detected; rows `r0..r0 + full` of
+                    // columns `j..j + 8` lie inside `dst` (row `i` at
+                    // `i * stride`, `stride >= kc >= j + 8`), checked below.
+                    assert!(
+                        (r0 + full).saturating_sub(1) * stride + j + 8 <= dst.len() || full == 0
+                    );
+                    unsafe {
+                        transpose_8_rows(&tmp, full, dst[r0 * stride + j..].as_mut_ptr(), stride);
+                    }
+                    for i in full..n {
+                        for (p, t) in tmp.iter().enumerate() {
+                            dst[(r0 + i) * stride + j + p] = t[i];
                         }
                     }
-                    None => {
-                        for q in 0..len {
-                            d[q * stride] = 0.0;
-                        }
-                    }
+                    j += 8;
                 }
-            });
+            }
+            for j in j..kc {
+                self.0.gather(k0 + j, m0 + r0, &mut tmp[0][..n]);
+                for (i, v) in tmp[0][..n].iter().enumerate() {
+                    dst[(r0 + i) * stride + j] = *v;
+                }
+            }
+            r0 += n;
+        }
+    }
+}
+
+/// Writes `tmp[p][i]` to `dst[i * stride + p]` for `i < rows` (a multiple of
+/// 8), `p < 8`: eight rows of `tmp` become eight columns of `dst`.
+///
+/// # Safety
+/// AVX2 must be available and `dst[(rows - 1) * stride + 8]` in bounds.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn transpose_8_rows(tmp: &[[f32; MC]; 8], rows: usize, dst: *mut f32, stride: usize) {
+    use std::arch::x86_64::*;
+    for c0 in (0..rows).step_by(8) {
+        let r: [__m256; 8] = std::array::from_fn(|p| _mm256_loadu_ps(tmp[p].as_ptr().add(c0)));
+        let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+        let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+        let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+        let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+        let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+        let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+        let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+        let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+        let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+        let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+        let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+        let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+        let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+        let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+        let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+        let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+        let cols = [
+            _mm256_permute2f128_ps::<0x20>(u0, u4),
+            _mm256_permute2f128_ps::<0x20>(u1, u5),
+            _mm256_permute2f128_ps::<0x20>(u2, u6),
+            _mm256_permute2f128_ps::<0x20>(u3, u7),
+            _mm256_permute2f128_ps::<0x31>(u0, u4),
+            _mm256_permute2f128_ps::<0x31>(u1, u5),
+            _mm256_permute2f128_ps::<0x31>(u2, u6),
+            _mm256_permute2f128_ps::<0x31>(u3, u7),
+        ];
+        for (i, v) in cols.iter().enumerate() {
+            _mm256_storeu_ps(dst.add((c0 + i) * stride), *v);
         }
     }
 }
@@ -1049,12 +1114,14 @@ mod tests {
 
     #[test]
     fn image_columns_are_the_transpose_of_image_rows() {
-        // (b, h, w, c, k, stride, pad): padding, stride 2, taps that split a block
+        // (b, h, w, c, k, stride, pad): padding, stride 2, taps that split a
+        // block, more rows (180) than one block gathers at once (112)
         for (b, h, w, c, k, stride, pad) in [
             (2, 5, 6, 3, 3, 1, 1),
             (1, 7, 5, 17, 3, 2, 1),
             (3, 4, 4, 5, 1, 2, 0),
             (1, 9, 9, 2, 7, 2, 3),
+            (1, 6, 6, 20, 3, 1, 1),
         ] {
             let x = super::super::test_support::pseudo(b * h * w * c, (c * k) as u32);
             let rows = ImageRows {
