@@ -583,9 +583,12 @@ impl OutPtr {
 /// How [`gemm_many`] cuts its work into tasks: `m_blocks` blocks of
 /// `block_rows` rows (a multiple of [`MR`], at most [`MC`]; the blocks as
 /// even as whole tiles allow) times `n_chunks` column chunks of `per_chunk`
-/// panels. Columns are split when there are too few tasks for the threads,
-/// or too few to share out evenly (five row blocks on two threads leave one
-/// thread idle for a fifth of the time; ten do not).
+/// panels. A task gathers its rows of `A` once per `K` slice, so splitting
+/// the columns repeats that gather per chunk: columns are split only while
+/// each chunk keeps at least [`MIN_CHUNK_PANELS`] panels, and rows are cut
+/// into smaller blocks after that. Either is done when there are too few
+/// tasks for the threads, or too few to share out evenly (five row blocks
+/// on two threads leave one thread idle for a fifth of the time; ten do not).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct Split {
     block_rows: usize,
@@ -594,23 +597,31 @@ struct Split {
     per_chunk: usize,
 }
 
+/// See [`Split`].
+const MIN_CHUNK_PANELS: usize = 4;
+
 impl Split {
     fn new(m: usize, panels: usize, jobs: usize, threads: usize) -> Self {
         let tiles = m.div_ceil(MR).max(1);
-        let m_blocks = tiles.div_ceil(MC / MR);
-        let block_rows = tiles.div_ceil(m_blocks) * MR;
-        let m_blocks = m.div_ceil(block_rows).max(1);
         let threads = threads.max(1);
-        let mut n_chunks = 1;
-        loop {
-            let tasks = jobs * m_blocks * n_chunks;
+        let enough = |tasks: usize| {
             let rounds = tasks.div_ceil(threads);
             let even = tasks as f64 / (rounds * threads) as f64;
-            let enough = tasks >= 2 * threads && (even >= 0.9 || rounds >= 8);
-            if enough || n_chunks * 2 > panels {
-                break;
-            }
+            tasks >= 2 * threads && (even >= 0.9 || rounds >= 8)
+        };
+        let blocks_of = |want: usize| {
+            let block_rows = tiles.div_ceil(want) * MR;
+            (block_rows, m.div_ceil(block_rows).max(1))
+        };
+        let (mut block_rows, mut m_blocks) = blocks_of(tiles.div_ceil(MC / MR));
+        let mut n_chunks = 1;
+        while !enough(jobs * m_blocks * n_chunks) && panels / (2 * n_chunks) >= MIN_CHUNK_PANELS {
             n_chunks *= 2;
+        }
+        let mut want = m_blocks;
+        while !enough(jobs * m_blocks * n_chunks) && want < tiles {
+            want += 1;
+            (block_rows, m_blocks) = blocks_of(want);
         }
         Self {
             block_rows,
@@ -1107,9 +1118,16 @@ mod tests {
         // two threads the columns are split in two so that 10 tasks share out
         let s = Split::new(512, 16, 1, 2);
         assert_eq!((s.block_rows, s.m_blocks, s.n_chunks), (112, 5, 2));
+        // at batch 1 (64 rows, one block) four chunks of four panels
+        let s = Split::new(64, 16, 1, 2);
+        assert_eq!((s.m_blocks, s.n_chunks, s.per_chunk), (1, 4, 4));
         // 576 rows (a 64-channel weight gradient): 6 even blocks of 7 tiles
         let s = Split::new(576, 2, 1, 2);
-        assert_eq!((s.block_rows, s.m_blocks), (98, 6));
+        assert_eq!((s.block_rows, s.m_blocks, s.n_chunks), (98, 6, 1));
+        // the stem's weight gradient (147 rows, 2 panels): smaller row blocks
+        // rather than column chunks of one panel that would gather A twice
+        let s = Split::new(147, 2, 1, 2);
+        assert_eq!((s.block_rows, s.m_blocks, s.n_chunks), (42, 4, 1));
     }
 
     #[test]
