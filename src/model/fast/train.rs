@@ -4,14 +4,17 @@
 //! candle's autograd drives them and the rest of the model is unchanged.
 //!
 //! * Convolution (no bias) on the packed GEMM of [`super::gemm`], weights
-//!   repacked every call (they change every step; packing costs well under
-//!   1 % of the GEMM):
+//!   packed every call (they change every step) straight from torch's
+//!   layout into the GEMM's panels, one panel per task:
 //!   - forward: `Y = im2col(X) . W`, the im2col gathered on the fly;
 //!   - input gradient: for stride 1 a convolution of `dY` with the flipped,
 //!     transposed weights (same kernel, same gather); for stride 2 `dY . Wᵀ`
 //!     followed by col2im;
-//!   - weight gradient: `dWᵀ = dYᵀ . im2col(X)`, with `im2col(X)` packed
-//!     straight into the GEMM's `B` panels (never stored row-major).
+//!   - weight gradient: `dW = im2col(X)ᵀ . dY` (`kk x C_out`, transposed to
+//!     torch's layout after), `A` gathered from `X` a block at a time
+//!     ([`ImageColumns`]) and `B` = `dY` packed, so the im2col matrix is
+//!     never stored (it was, as `B`, before: 75 MiB for a first-stage conv
+//!     at batch 8, written and read every step).
 //! * Batch norm with batch statistics over the last axis, ReLU optionally
 //!   fused, in three passes forward and two backward; the statistics leave
 //!   through [`BnStatsCell`] for the running averages.
