@@ -213,14 +213,20 @@ fn others(c: &mut Criterion) {
     g.finish();
 }
 
-fn train_convs(c: &mut Criterion) {
-    let dev = Device::Cpu;
+/// ResNet-34's conv shapes at 256 x 256, each once, in network order.
+fn resnet34_shapes() -> Vec<ConvLayerShape> {
     let mut shapes: Vec<ConvLayerShape> = Vec::new();
     for l in conv_layers(Backbone::Resnet34, 256) {
         if !shapes.contains(&l) {
             shapes.push(l);
         }
     }
+    shapes
+}
+
+fn train_convs(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let shapes = resnet34_shapes();
     let mut g = c.benchmark_group("train_conv");
     g.sample_size(10)
         .warm_up_time(Duration::from_secs(1))
@@ -266,12 +272,7 @@ fn train_conv_parts(c: &mut Criterion) {
         return;
     }
     let dev = Device::Cpu;
-    let mut shapes: Vec<ConvLayerShape> = Vec::new();
-    for l in conv_layers(Backbone::Resnet34, 256) {
-        if !shapes.contains(&l) {
-            shapes.push(l);
-        }
-    }
+    let shapes = resnet34_shapes();
     let mut g = c.benchmark_group("train_conv_parts");
     g.sample_size(10)
         .warm_up_time(Duration::from_secs(1))
