@@ -576,10 +576,6 @@ impl OutPtr {
     }
 }
 
-/// `out (M x N) = a . b` with the epilogue, row `i` of the result at
-/// `out[i * ldc..][..N]` (the residual has the same layout); runs on
-/// rayon's pool. Panics unless [`available`] (callers check once at load
-/// time) and the shapes agree (checked by the conv layers).
 /// How [`gemm_many`] cuts its work into tasks: `m_blocks` blocks of
 /// `block_rows` rows (a multiple of [`MR`], at most [`MC`]; the blocks as
 /// even as whole tiles allow) times `n_chunks` column chunks of `per_chunk`
@@ -632,6 +628,10 @@ impl Split {
     }
 }
 
+/// `out (M x N) = a . b` with the epilogue, row `i` of the result at
+/// `out[i * ldc..][..N]` (the residual has the same layout); runs on
+/// rayon's pool. Panics unless [`available`] (callers check once at load
+/// time) and the shapes agree (checked by the conv layers).
 pub fn gemm<A: RowSource>(a: &A, b: &PackedB, epi: &Epilogue<'_>, out: &mut [f32], ldc: usize) {
     gemm_many(
         std::slice::from_ref(a),
@@ -1052,7 +1052,7 @@ mod kernel {
 
 #[cfg(test)]
 mod tests {
-    use super::super::test_support::{check_cases, RAGGED};
+    use super::super::test_support::{check_cases, pseudo, RAGGED};
     use super::*;
 
     #[test]
@@ -1097,6 +1097,7 @@ mod tests {
             },
         );
     }
+
     #[test]
     fn splits_cover_every_row_and_panel_and_share_out_evenly() {
         for m in [1, 13, 14, 64, 111, 112, 113, 512, 576, 4608, 32768] {
@@ -1141,7 +1142,7 @@ mod tests {
             (1, 9, 9, 2, 7, 2, 3),
             (1, 6, 6, 20, 3, 1, 1),
         ] {
-            let x = super::super::test_support::pseudo(b * h * w * c, (c * k) as u32);
+            let x = pseudo(b * h * w * c, (c * k) as u32);
             let rows = ImageRows {
                 x: &x,
                 b,
