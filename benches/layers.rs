@@ -20,6 +20,10 @@
 //! * `train_conv_parts/<shape>/{fwd,fwd_dx,fwd_dw}`: the same kernels'
 //!   forward alone and with only one gradient, so each gradient's cost is
 //!   its difference to `fwd` (FLOP = the forward's).
+//! * `train_bn/<rows>x<c>/{bn_relu,add_relu}`: the training batch norm
+//!   (+ ReLU) and the residual add + ReLU, forward and backward, at the
+//!   activation shapes of ResNet-34 at 256 x 256, batch 8 (rows = B H W).
+//!   Throughput: elements.
 //! * `train_backbone/resnet34_b8`: the whole backbone's training forward and
 //!   backward at 256 x 256 (set `FUSIONLOC_NO_TRAIN_KERNELS=1` for the old
 //!   path).
@@ -307,6 +311,41 @@ fn train_conv_parts(c: &mut Criterion) {
     g.finish();
 }
 
+fn train_bn(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let mut g = c.benchmark_group("train_bn");
+    g.sample_size(10)
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(secs());
+    // (H = W, C) after the stem and in each stage, batch 8
+    for (hw, ch) in [(128, 64), (64, 64), (32, 128), (16, 256), (8, 512)] {
+        let rows = 8 * hw * hw;
+        let v = |seed: f32| {
+            let t = Tensor::randn(seed, 1.0, (8, hw, hw, ch), &dev).expect("x");
+            Var::from_tensor(&t).expect("var")
+        };
+        let (x, r) = (v(0.1), v(-0.1));
+        let gamma = Var::from_tensor(&Tensor::ones(ch, DType::F32, &dev).expect("g")).expect("v");
+        let beta = Var::from_tensor(&Tensor::zeros(ch, DType::F32, &dev).expect("b")).expect("v");
+        let cell = fast::train::BnStatsCell::default();
+        g.throughput(Throughput::Elements((rows * ch) as u64));
+        let id = format!("{rows}x{ch}");
+        g.bench_function(BenchmarkId::new(&id, "bn_relu"), |bn| {
+            bn.iter(|| {
+                let y = fast::train::batch_norm(&x, &gamma, &beta, 1e-5, true, &cell).expect("bn");
+                y.sum_all().expect("sum").backward().expect("backward")
+            })
+        });
+        g.bench_function(BenchmarkId::new(&id, "add_relu"), |bn| {
+            bn.iter(|| {
+                let y = fast::train::add_relu(&x, &r).expect("add");
+                y.sum_all().expect("sum").backward().expect("backward")
+            })
+        });
+    }
+    g.finish();
+}
+
 fn train_backbone(c: &mut Criterion) {
     let dev = Device::Cpu;
     let vm = VarMap::new();
@@ -344,6 +383,7 @@ criterion_group!(
     others,
     train_convs,
     train_conv_parts,
+    train_bn,
     train_backbone
 );
 criterion_main!(benches);

@@ -16,8 +16,10 @@
 //!     never stored (it was, as `B`, before: 75 MiB for a first-stage conv
 //!     at batch 8, written and read every step).
 //! * Batch norm with batch statistics over the last axis, ReLU optionally
-//!   fused, in three passes forward and two backward; the statistics leave
-//!   through [`BnStatsCell`] for the running averages.
+//!   fused, in two passes forward (one-pass statistics around a shift, then
+//!   `y = x a + b`) and two backward, each loop compiled for AVX2 where the
+//!   CPU has it; the statistics leave through [`BnStatsCell`] for the
+//!   running averages.
 //! * Residual add + ReLU, and torch's `MaxPool2d(3, 2, padding=1)` with
 //!   torch's backward (each gradient to the first maximum of its window).
 //!
@@ -417,6 +419,35 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, stride: usize, pad: usize) -> Result<
 /// a chunk and in f64 across chunks, in chunk order.
 const BN_ROWS: usize = 256;
 
+/// Defines a function whose body is compiled twice, for AVX2 + FMA (run
+/// where the CPU has them, so that the loops the compiler vectorises use 8
+/// lanes) and for the baseline target. Both compile the same float
+/// operations in the same order (Rust does not contract `a * b + c` into an
+/// FMA), so both give the same bits.
+macro_rules! lanes_fn {
+    ($(#[$m:meta])* fn $name:ident($($a:ident: $t:ty),* $(,)?) $body:block) => {
+        $(#[$m])*
+        fn $name($($a: $t),*) {
+            #[inline(always)]
+            fn body($($a: $t),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn wide($($a: $t),*) {
+                    body($($a),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: this CPU has the features `wide` is compiled for
+                    return unsafe { wide($($a),*) };
+                }
+            }
+            body($($a),*)
+        }
+    };
+}
+
 /// Batch statistics of one forward pass, per channel.
 #[derive(Debug, Clone, Default)]
 pub struct BnStats {
@@ -430,47 +461,31 @@ pub struct BnStats {
 /// Where [`batch_norm`] leaves the statistics of its forward pass.
 pub type BnStatsCell = Arc<Mutex<Option<BnStats>>>;
 
-/// What the backward pass needs: per channel `mean`, `1/sqrt(var + eps)`,
-/// `gamma`, `beta`, and whether ReLU followed.
+/// What the backward pass needs, per channel: the forward's affine map
+/// `y = x a + b` (`a = γ σ⁻¹`, `b = β - μ a`; the backward recomputes it for
+/// the ReLU mask, so the mask is the forward's), `mean` and `invstd = σ⁻¹`.
 #[derive(Debug, Clone)]
 struct BnSaved {
+    a: Vec<f32>,
+    b: Vec<f32>,
     mean: Vec<f32>,
     invstd: Vec<f32>,
-    gamma: Vec<f32>,
-    beta: Vec<f32>,
     relu: bool,
 }
 
-impl BnSaved {
-    /// `(x̂, y)` of one value of channel `c`; the forward pass and both
-    /// backward passes use this one expression, so the ReLU mask matches.
-    #[inline(always)]
-    fn apply(&self, c: usize, x: f32) -> (f32, f32) {
-        let xh = (x - self.mean[c]) * self.invstd[c];
-        let y = xh * self.gamma[c] + self.beta[c];
-        (xh, if self.relu { y.max(0.0) } else { y })
-    }
-}
-
-/// Per-channel sums of `f(row, channel, value)` over `(rows, c)` data, in
-/// fixed chunks (f32 inside, f64 across). Returns `nsums` vectors of `c`.
+/// Per-channel sums over `(rows, c)` data in chunks of [`BN_ROWS`] rows, in
+/// parallel: `chunk(rows_of_the_chunk, sums)` adds one chunk into `N` f32
+/// vectors of `c`; the chunks' sums are added in f64, in chunk order.
 fn channel_sums<const N: usize>(
-    rows: usize,
+    data_rows: usize,
     c: usize,
-    f: impl Fn(usize, usize) -> [f32; N] + Sync,
+    chunk: impl Fn(std::ops::Range<usize>, &mut [Vec<f32>; N]) + Sync,
 ) -> [Vec<f64>; N] {
-    let chunks: Vec<[Vec<f32>; N]> = (0..rows.div_ceil(BN_ROWS))
+    let chunks: Vec<[Vec<f32>; N]> = (0..data_rows.div_ceil(BN_ROWS))
         .into_par_iter()
         .map(|t| {
             let mut acc: [Vec<f32>; N] = std::array::from_fn(|_| vec![0f32; c]);
-            for r in t * BN_ROWS..rows.min((t + 1) * BN_ROWS) {
-                for ch in 0..c {
-                    let v = f(r, ch);
-                    for (a, x) in acc.iter_mut().zip(v) {
-                        a[ch] += x;
-                    }
-                }
-            }
+            chunk(t * BN_ROWS..data_rows.min((t + 1) * BN_ROWS), &mut acc);
             acc
         })
         .collect();
@@ -483,6 +498,87 @@ fn channel_sums<const N: usize>(
         }
     }
     out
+}
+
+lanes_fn! {
+    /// Adds `Σ (x - x0)` into `s` and `Σ (x - x0)²` into `q` per channel, over
+    /// rows of `c = x0.len()` values. `x0` (one row of the data) is a shift
+    /// that keeps the one-pass variance free of cancellation.
+    fn shifted_sums(x: &[f32], x0: &[f32], s: &mut [f32], q: &mut [f32]) {
+        for row in x.chunks_exact(x0.len()) {
+            for (((v, o), s), q) in row.iter().zip(x0).zip(s.iter_mut()).zip(q.iter_mut()) {
+                let d = v - o;
+                *s += d;
+                *q += d * d;
+            }
+        }
+    }
+}
+
+lanes_fn! {
+    /// `y = x a + b` per channel, then ReLU when `relu`, over rows of `c = a.len()`.
+    fn bn_apply(x: &[f32], a: &[f32], b: &[f32], relu: bool, y: &mut [f32]) {
+        let c = a.len();
+        for (yr, xr) in y.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
+            let lanes = yr.iter_mut().zip(xr).zip(a).zip(b);
+            if relu {
+                for (((y, x), a), b) in lanes {
+                    *y = (x * a + b).max(0.0);
+                }
+            } else {
+                for (((y, x), a), b) in lanes {
+                    *y = x * a + b;
+                }
+            }
+        }
+    }
+}
+
+lanes_fn! {
+    /// Adds `Σ g` into `sg` and `Σ g (x - mean)` into `sgx` per channel over
+    /// rows, `g` = dY through the forward's ReLU mask.
+    fn bn_grad_sums(x: &[f32], dy: &[f32], s: &BnSaved, sg: &mut [f32], sgx: &mut [f32]) {
+        let c = s.a.len();
+        let (a, b, mean) = (&s.a[..c], &s.b[..c], &s.mean[..c]);
+        for (xr, gr) in x.chunks_exact(c).zip(dy.chunks_exact(c)) {
+            let lanes = xr.iter().zip(gr).zip(a).zip(b).zip(mean);
+            if s.relu {
+                for ((((((x, g), a), b), m), sg), sgx) in lanes.zip(sg.iter_mut()).zip(sgx.iter_mut()) {
+                    let g = if x * a + b <= 0.0 { 0.0 } else { *g };
+                    *sg += g;
+                    *sgx += g * (x - m);
+                }
+            } else {
+                for ((((((x, g), _), _), m), sg), sgx) in lanes.zip(sg.iter_mut()).zip(sgx.iter_mut()) {
+                    *sg += g;
+                    *sgx += g * (x - m);
+                }
+            }
+        }
+    }
+}
+
+lanes_fn! {
+    /// `dx = g k1 + (x - mean) k2 + k3` per channel over rows, `g` = dY
+    /// through the forward's ReLU mask.
+    fn bn_input_grad(x: &[f32], dy: &[f32], s: &BnSaved, k: &[Vec<f32>; 3], dx: &mut [f32]) {
+        let c = s.a.len();
+        let (a, b, mean) = (&s.a[..c], &s.b[..c], &s.mean[..c]);
+        let (k1, k2, k3) = (&k[0][..c], &k[1][..c], &k[2][..c]);
+        for ((dr, xr), gr) in dx.chunks_exact_mut(c).zip(x.chunks_exact(c)).zip(dy.chunks_exact(c)) {
+            let lanes = dr.iter_mut().zip(xr).zip(gr).zip(mean).zip(k1).zip(k2).zip(k3);
+            if s.relu {
+                for ((((((((d, x), g), m), k1), k2), k3), a), b) in lanes.zip(a).zip(b) {
+                    let g = if x * a + b <= 0.0 { 0.0 } else { *g };
+                    *d = g * k1 + (x - m) * k2 + k3;
+                }
+            } else {
+                for ((((((d, x), g), m), k1), k2), k3) in lanes {
+                    *d = g * k1 + (x - m) * k2 + k3;
+                }
+            }
+        }
+    }
 }
 
 /// Batch norm with batch statistics over the last axis (+ ReLU), `(…, C)`
@@ -531,34 +627,38 @@ impl CustomOp3 for BatchNormTrain {
         let gamma = vec_of(sg, lg, c, "weight")?;
         let beta = vec_of(sb, lb, c, "bias")?;
         let n = rows as f64;
-        let [sum] = channel_sums(rows, c, |r, ch| [x[r * c + ch]]);
-        let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
-        let [sq] = channel_sums(rows, c, |r, ch| {
-            let d = x[r * c + ch] - mean[ch];
-            [d * d]
+        // one pass: shifted sums around the first row
+        let x0 = &x[..c];
+        let [s, q] = channel_sums(rows, c, |r, [s, q]| {
+            shifted_sums(&x[r.start * c..r.end * c], x0, s, q)
         });
-        let var: Vec<f32> = sq.iter().map(|s| (s / n) as f32).collect();
-        let invstd = var
-            .iter()
-            .map(|v| (1.0 / (*v as f64 + self.eps).sqrt()) as f32)
-            .collect();
+        let mut mean = vec![0f32; c];
+        let mut var = vec![0f32; c];
+        let mut invstd = vec![0f32; c];
+        let mut a = vec![0f32; c];
+        let mut b = vec![0f32; c];
+        for ch in 0..c {
+            let d = s[ch] / n;
+            let m = x0[ch] as f64 + d;
+            let v = (q[ch] / n - d * d).max(0.0);
+            let is = 1.0 / (v + self.eps).sqrt();
+            mean[ch] = m as f32;
+            var[ch] = v as f32;
+            invstd[ch] = is as f32;
+            a[ch] = (gamma[ch] as f64 * is) as f32;
+            b[ch] = (beta[ch] as f64 - m * gamma[ch] as f64 * is) as f32;
+        }
         let saved = BnSaved {
+            a,
+            b,
             mean: mean.clone(),
             invstd,
-            gamma,
-            beta,
             relu: self.relu,
         };
         let mut out = vec![0f32; x.len()];
         out.par_chunks_mut(BN_ROWS * c)
             .zip(x.par_chunks(BN_ROWS * c))
-            .for_each(|(o, xs)| {
-                for (orow, xrow) in o.chunks_mut(c).zip(xs.chunks(c)) {
-                    for (ch, (ov, xv)) in orow.iter_mut().zip(xrow).enumerate() {
-                        *ov = saved.apply(ch, *xv).1;
-                    }
-                }
-            });
+            .for_each(|(o, xs)| bn_apply(xs, &saved.a, &saved.b, saved.relu, o));
         *lock(&self.stats) = Some(BnStats { mean, var, rows });
         *lock(&self.saved) = Some(saved);
         Ok((CpuStorage::F32(out), lx.shape().clone()))
@@ -613,16 +713,6 @@ struct BnGradSums {
     saved: BnSaved,
 }
 
-impl BnSaved {
-    /// dY of one value through the ReLU mask, and x̂.
-    #[inline(always)]
-    fn grad(&self, c: usize, x: f32, dy: f32) -> (f32, f32) {
-        let (xh, y) = self.apply(c, x);
-        let g = if self.relu && y <= 0.0 { 0.0 } else { dy };
-        (g, xh)
-    }
-}
-
 impl CustomOp2 for BnGradSums {
     fn name(&self) -> &'static str {
         "batch-norm-grad-sums"
@@ -637,15 +727,25 @@ impl CustomOp2 for BnGradSums {
     ) -> Result<(CpuStorage, Shape)> {
         let x = f32_contiguous(sx, lx)?;
         let dy = f32_contiguous(sg, lg)?;
-        let c = self.saved.mean.len();
+        let s = &self.saved;
+        let c = s.mean.len();
         if x.len() != dy.len() || x.len() % c != 0 {
             candle_core::bail!("batch norm backward: X and dY differ in size");
         }
-        let [sg, sgx] = channel_sums(x.len() / c, c, |r, ch| {
-            let (g, xh) = self.saved.grad(ch, x[r * c + ch], dy[r * c + ch]);
-            [g, g * xh]
+        let [sg, sgx] = channel_sums(x.len() / c, c, |r, [sg, sgx]| {
+            let (a, b) = (r.start * c, r.end * c);
+            bn_grad_sums(&x[a..b], &dy[a..b], s, sg, sgx)
         });
-        let out = sg.iter().chain(&sgx).map(|v| *v as f32).collect();
+        // Σ g x̂ = σ⁻¹ Σ g (x - μ)
+        let out = sg
+            .iter()
+            .map(|v| *v as f32)
+            .chain(
+                sgx.iter()
+                    .zip(&s.invstd)
+                    .map(|(v, is)| (v * *is as f64) as f32),
+            )
+            .collect();
         Ok((CpuStorage::F32(out), Shape::from((2, c))))
     }
 }
@@ -677,20 +777,19 @@ impl CustomOp2 for BnInputGrad {
             candle_core::bail!("batch norm backward: X and dY differ in size");
         }
         let n = (x.len() / c) as f32;
-        let mg: Vec<f32> = self.sum_g.iter().map(|v| v / n).collect();
-        let mgx: Vec<f32> = self.sum_gx.iter().map(|v| v / n).collect();
-        let scale: Vec<f32> = (0..c).map(|ch| s.gamma[ch] * s.invstd[ch]).collect();
+        // γσ⁻¹ (g - Σg/N - (x - μ) σ⁻¹ Σ(g x̂)/N) = g k1 + (x - μ) k2 + k3
+        let scale = |ch: usize| s.a[ch];
+        let k: [Vec<f32>; 3] = [
+            (0..c).map(scale).collect(),
+            (0..c)
+                .map(|ch| -scale(ch) * s.invstd[ch] * (self.sum_gx[ch] / n))
+                .collect(),
+            (0..c).map(|ch| -scale(ch) * (self.sum_g[ch] / n)).collect(),
+        ];
         let mut out = vec![0f32; x.len()];
         out.par_chunks_mut(BN_ROWS * c)
             .zip(x.par_chunks(BN_ROWS * c).zip(dy.par_chunks(BN_ROWS * c)))
-            .for_each(|(o, (xs, gs))| {
-                for ((orow, xrow), grow) in o.chunks_mut(c).zip(xs.chunks(c)).zip(gs.chunks(c)) {
-                    for ch in 0..c {
-                        let (g, xh) = s.grad(ch, xrow[ch], grow[ch]);
-                        orow[ch] = scale[ch] * (g - mg[ch] - xh * mgx[ch]);
-                    }
-                }
-            });
+            .for_each(|(o, (xs, gs))| bn_input_grad(xs, gs, s, &k, o));
         Ok((CpuStorage::F32(out), lx.shape().clone()))
     }
 }
@@ -1047,6 +1146,30 @@ mod tests {
                 let e = rel(g.get(v).unwrap(), g_ref.get(v).unwrap());
                 assert!(e < 1e-4, "relu {relu} {name}: {e}");
             }
+        }
+    }
+
+    /// The one-pass statistics sum around a shift (the first row): a mean
+    /// 10^4 standard deviations from zero still gives the variance to f32
+    /// precision (unshifted sums of squares would lose it all).
+    #[test]
+    fn batch_norm_variance_survives_a_large_mean() {
+        let c = 8;
+        let x = ((rand(&[3, 17, 11, c], 21) * 0.01).unwrap() + 100.0).unwrap();
+        let gamma = Tensor::ones(c, candle_core::DType::F32, &Device::Cpu).unwrap();
+        let beta = Tensor::zeros(c, candle_core::DType::F32, &Device::Cpu).unwrap();
+        let cell: BnStatsCell = Arc::default();
+        batch_norm(&x, &gamma, &beta, 1e-5, false, &cell).unwrap();
+        let stats = cell.lock().unwrap().clone().unwrap();
+        let v: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+        let n = (v.len() / c) as f64;
+        for ch in 0..c {
+            let col = v.iter().skip(ch).step_by(c).map(|x| *x as f64);
+            let mean = col.clone().sum::<f64>() / n;
+            let var = col.map(|x| (x - mean) * (x - mean)).sum::<f64>() / n;
+            let e = (stats.var[ch] as f64 - var).abs() / var;
+            assert!(e < 1e-3, "channel {ch}: var {} vs {var}", stats.var[ch]);
+            assert!((stats.mean[ch] as f64 - mean).abs() < 1e-5 * mean, "mean");
         }
     }
 
