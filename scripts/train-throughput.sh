@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
 # Training throughput (samples/s) of the configs in scripts/compare.sh and of
 # the paper-scale FusionLoc / AtLoc (ResNet-34, 256 x 256, batch 8), a few
-# batches each, on the CPU. Numbers for docs/PERFORMANCE.md.
+# batches each, on the CPU. Numbers for docs/PERFORMANCE.md. Each line
+# gives the epoch's samples/s (every batch over the epoch's wall time: the
+# first step's one-time costs and loader waits included) and the steady
+# state (batch / the median step).
 #   BIN=target/release/fusionloc scripts/train-throughput.sh
 # Environment:
 #   ONLY=name[,name...]  run only these configs (names as printed, e.g.
@@ -34,14 +37,22 @@ measure() {  # name, args...
     echo "$name $*"
     return 0
   fi
-  local start end summary wait
+  local start end summary wait median first batch steady
   start=$(date +%s.%N)
   summary=$(FUSIONLOC_LOG=warn "$BIN" train --data "$data" --epochs 1 --quiet --out "$OUT/$name.safetensors" "$@")
   end=$(date +%s.%N)
   # "... samples/s, W % of the time waiting for the loader)" (train's summary line)
   wait=$(sed -n 's/.* \([0-9.]*\) % of the time waiting for the loader.*/\1/p' <<<"$summary")
-  printf '%-28s %8.2f samples/s  loader wait %5s %%  (%.0f s wall incl. setup and final eval)\n' "$name" \
-    "$(tail -1 "$OUT/$name.safetensors.metrics.csv" | cut -d, -f8)" "${wait:-?}" "$(echo "$end - $start" | bc)"
+  # "steps: N, median M s, first F s (...)" (builds before the line existed: nan)
+  median=$(sed -n 's/^steps: [0-9]*, median \([0-9.]*\) s, first.*/\1/p' <<<"$summary")
+  first=$(sed -n 's/^steps: .*, first \([0-9.]*\) s.*/\1/p' <<<"$summary")
+  batch=$(sed -n 's/.*--batch \([0-9]*\).*/\1/p' <<<"$*")
+  steady=$(awk -v b="$batch" -v m="${median:-0}" 'BEGIN { if (m > 0) printf "%.2f", b / m; else print "nan" }')
+  # fields: name, samples/s over the epoch (first step and loader included),
+  # steady samples/s (batch / median step)
+  printf '%-28s %8.2f samples/s  steady %8s samples/s (median step %s s, first %s s)  loader wait %5s %%  (%.0f s wall incl. setup and final eval)\n' "$name" \
+    "$(tail -1 "$OUT/$name.safetensors.metrics.csv" | cut -d, -f8)" "$steady" "${median:-?}" "${first:-?}" \
+    "${wait:-?}" "$(echo "$end - $start" | bc)"
 }
 
 small=(--backbone small --image-size 64 --points 256 --d-img 128 --d-scan 128 --heads 2 --layers 2 --batch 32 --max-batches "$BATCHES")

@@ -57,7 +57,8 @@ run_rust() {  # name
   local line
   line=$(ONLY="$1" BIN="$BIN" OUT="$OUT" bash "$here/train-throughput.sh")
   echo "  rust  $line" >&2
-  awk '{print $2}' <<<"$line"
+  # "mean,steady" (fields 2 and 5 of train-throughput's line)
+  awk '{print $2 "," $5}' <<<"$line"
 }
 
 run_torch() {  # name, train args...
@@ -86,12 +87,14 @@ for ((r = 1; r <= ROUNDS; r++)); do
     ((OPS)) && order+=(rust-ops)
     [[ -n $BEFORE ]] && order+=(rust-before)
     for side in "${order[@]}"; do
-      if [[ $side == rust ]]; then
-        echo "$r,$name,rust,$(run_rust "$name")," >>"$results"
-      elif [[ $side == rust-before ]]; then
-        echo "$r,$name,rust-before,$(BIN="$BEFORE" run_rust "$name")," >>"$results"
-      elif [[ $side == rust-ops ]]; then
-        echo "$r,$name,rust-ops,$(FUSIONLOC_NO_TRAIN_KERNELS=1 run_rust "$name")," >>"$results"
+      if [[ $side == rust* ]]; then
+        case $side in
+          rust) IFS=, read -r mean steady < <(run_rust "$name") ;;
+          rust-before) IFS=, read -r mean steady < <(BIN="$BEFORE" run_rust "$name") ;;
+          rust-ops) IFS=, read -r mean steady < <(FUSIONLOC_NO_TRAIN_KERNELS=1 run_rust "$name") ;;
+        esac
+        echo "$r,$name,$side,$mean," >>"$results"
+        echo "$r,$name,$side-steady,$steady," >>"$results"
       else
         IFS=, read -r mean median < <(run_torch "$name" "${args[@]}")
         echo "$r,$name,torch-mean,$mean," >>"$results"
@@ -103,32 +106,39 @@ done
 
 # Table: per config and side the median over rounds [min, max] of samples/s.
 echo
-printf '%-24s %-26s %-26s %-26s %s\n' config "rust samples/s" "torch mean samples/s" \
-  "torch median samples/s" "rust / torch mean"
+printf '%-24s %-22s %-22s %-22s %-22s %-11s %s\n' config "rust (epoch)" "torch mean" \
+  "rust steady" "torch median" "rust/torch" "steady/median"
 for line in "${lines[@]}"; do
   name=${line%% *}
   stats() {  # side -> "median min max"
     awk -F, -v n="$name" -v s="$1" '$2 == n && $3 == s {print $4}' "$results" | sort -g |
-      awk '{v[NR] = $1} END {
-        if (NR == 0) { print "nan nan nan"; exit }
-        m = (NR % 2) ? v[(NR + 1) / 2] : (v[NR / 2] + v[NR / 2 + 1]) / 2
-        printf "%.3f %.3f %.3f\n", m, v[1], v[NR] }'
+      awk '$1 != "nan" {v[++n] = $1} END {
+        if (n == 0) { print "nan nan nan"; exit }
+        m = (n % 2) ? v[(n + 1) / 2] : (v[n / 2] + v[n / 2 + 1]) / 2
+        printf "%.3f %.3f %.3f\n", m, v[1], v[n] }'
   }
   read -r rm rlo rhi < <(stats rust)
   read -r tm tlo thi < <(stats torch-mean)
   read -r dm dlo dhi < <(stats torch-median)
+  read -r sm slo shi < <(stats rust-steady)
   if [[ -n $BEFORE ]]; then
     read -r bm blo bhi < <(stats rust-before)
-    printf '%-24s rust before (%s): %.2f [%.2f, %.2f] samples/s\n' "$name" "$BEFORE" "$bm" "$blo" "$bhi"
+    read -r bsm bslo bshi < <(stats rust-before-steady)
+    printf '%-24s rust before (%s): %.2f [%.2f, %.2f] samples/s, steady %s [%s, %s]\n' "$name" "$BEFORE" \
+      "$bm" "$blo" "$bhi" "$bsm" "$bslo" "$bshi"
   fi
   if ((OPS)); then
     read -r om olo ohi < <(stats rust-ops)
     printf '%-24s rust on tensor ops: %.2f [%.2f, %.2f] samples/s\n' "$name" "$om" "$olo" "$ohi"
   fi
-  printf '%-24s %-26s %-26s %-26s %s\n' "$name" \
+  ratio() { awk -v a="$1" -v b="$2" 'BEGIN { if (b > 0 && a == a + 0) printf "%.2fx", a / b; else print "-" }'; }
+  printf '%-24s %-22s %-22s %-22s %-22s %-11s %s\n' "$name" \
     "$(printf '%.2f [%.2f, %.2f]' "$rm" "$rlo" "$rhi")" \
     "$(printf '%.2f [%.2f, %.2f]' "$tm" "$tlo" "$thi")" \
+    "$(printf '%s [%s, %s]' "$sm" "$slo" "$shi")" \
     "$(printf '%.2f [%.2f, %.2f]' "$dm" "$dlo" "$dhi")" \
-    "$(awk -v a="$rm" -v b="$tm" 'BEGIN { if (b > 0) printf "%.2fx", a / b; else print "-" }')"
+    "$(ratio "$rm" "$tm")" "$(ratio "$sm" "$dm")"
 done
+echo "(rust: every batch of the epoch over its wall time, first step and loader included;"
+echo " rust steady: batch / median step; torch mean: all its steps, median: its median step)"
 echo "(${ROUNDS} rounds; raw numbers in $results; torch threads $THREADS)"

@@ -139,6 +139,14 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         out.samples_per_s,
         100.0 * out.loader_wait_fraction
     );
+    if let (Some(median), Some(first)) = (out.median_step_s(), out.step_seconds.first()) {
+        outln!(
+            "steps: {}, median {:.3} s, first {:.3} s (forward, backward and update; loader waits excluded)",
+            out.step_seconds.len(),
+            median,
+            first
+        );
+    }
     outln!("metrics: {}", out.csv_path.display());
     outln!("checkpoint: {}", out.checkpoint_path.display());
     if let Some(r) = &out.final_eval {

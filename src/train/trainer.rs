@@ -120,7 +120,28 @@ pub struct TrainOutcome {
     /// loader's next batch (0 when decoding and augmentation on the worker
     /// threads always kept ahead of the steps).
     pub loader_wait_fraction: f64,
+    /// Wall time of each training step of this invocation (forward,
+    /// backward and optimizer update; loader waits excluded), seconds, in
+    /// order. The first pays one-time costs (fresh memory, scratch buffers).
+    pub step_seconds: Vec<f64>,
     pub train_samples: usize,
+}
+
+impl TrainOutcome {
+    /// The median of [`Self::step_seconds`]: the steady-state step time.
+    pub fn median_step_s(&self) -> Option<f64> {
+        let mut v = self.step_seconds.clone();
+        if v.is_empty() {
+            return None;
+        }
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        Some(if n % 2 == 1 {
+            v[n / 2]
+        } else {
+            (v[n / 2 - 1] + v[n / 2]) / 2.0
+        })
+    }
 }
 
 /// Position normalisation from the train split: per-axis mean and population
@@ -539,6 +560,7 @@ pub fn train(
     let mut run_samples = 0usize;
     let mut run_seconds = 0f64;
     let mut run_wait = 0f64;
+    let mut step_seconds = Vec::new();
     let mut epochs_done = start_epoch - 1;
 
     let save_ck = |model: &Model,
@@ -596,6 +618,7 @@ pub fn train(
                 break;
             };
             wait += tw.elapsed().as_secs_f64();
+            let t_step = Instant::now();
             let batch = batch?;
             let (images, points) = batch_inputs(&model.cfg, &batch, device)?;
             let (tp, tq) = targets(&batch.poses, &model.cfg.pose_stats, device)?;
@@ -619,6 +642,9 @@ pub fn train(
                 )));
             }
             opt.backward_step(&parts.total)?;
+            let step_s = t_step.elapsed().as_secs_f64();
+            step_seconds.push(step_s);
+            tracing::debug!(step = global_step + 1, seconds = step_s, "step");
             global_step += 1;
             let n = batch.poses.len();
             acc.batches += 1;
@@ -781,6 +807,7 @@ pub fn train(
         final_eval,
         samples_per_s: run_samples as f64 / run_seconds.max(1e-9),
         loader_wait_fraction: run_wait / run_seconds.max(1e-9),
+        step_seconds,
         train_samples: train_samples.len(),
     })
 }
