@@ -842,11 +842,7 @@ impl CustomOp2 for AddRelu {
         let mut out = vec![0f32; a.len()];
         out.par_chunks_mut(1 << 14)
             .zip(a.par_chunks(1 << 14).zip(b.par_chunks(1 << 14)))
-            .for_each(|(o, (a, b))| {
-                for ((o, a), b) in o.iter_mut().zip(a).zip(b) {
-                    *o = (a + b).max(0.0);
-                }
-            });
+            .for_each(|(o, (a, b))| add_relu_lanes(a, b, o));
         Ok((CpuStorage::F32(out), la.shape().clone()))
     }
 
@@ -859,6 +855,24 @@ impl CustomOp2 for AddRelu {
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let g = y.apply_op2_no_bwd(&dy.contiguous()?, &ReluGrad)?;
         Ok((Some(g.clone()), Some(g)))
+    }
+}
+
+lanes_fn! {
+    /// `o = max(a + b, 0)`.
+    fn add_relu_lanes(a: &[f32], b: &[f32], o: &mut [f32]) {
+        for ((o, a), b) in o.iter_mut().zip(a).zip(b) {
+            *o = (a + b).max(0.0);
+        }
+    }
+}
+
+lanes_fn! {
+    /// `o = g` where `y > 0`, else 0.
+    fn relu_grad_lanes(y: &[f32], g: &[f32], o: &mut [f32]) {
+        for ((o, y), g) in o.iter_mut().zip(y).zip(g) {
+            *o = if *y > 0.0 { *g } else { 0.0 };
+        }
     }
 }
 
@@ -885,11 +899,7 @@ impl CustomOp2 for ReluGrad {
         let mut out = vec![0f32; y.len()];
         out.par_chunks_mut(1 << 14)
             .zip(y.par_chunks(1 << 14).zip(g.par_chunks(1 << 14)))
-            .for_each(|(o, (y, g))| {
-                for ((o, y), g) in o.iter_mut().zip(y).zip(g) {
-                    *o = if *y > 0.0 { *g } else { 0.0 };
-                }
-            });
+            .for_each(|(o, (y, g))| relu_grad_lanes(y, g, o));
         Ok((CpuStorage::F32(out), ly.shape().clone()))
     }
 }
@@ -927,40 +937,62 @@ impl CustomOp2 for MaxPoolGrad {
             );
         }
         let mut out = vec![0f32; x.len()];
+        let gsize = ho * wo * c;
         // one image per task: windows overlap, images do not
         out.par_chunks_mut(h * w * c)
-            .enumerate()
-            .for_each(|(bi, dst)| {
-                let xi = &x[bi * h * w * c..][..h * w * c];
-                for oy in 0..ho {
-                    for ox in 0..wo {
-                        let gi = ((bi * ho + oy) * wo + ox) * c;
-                        for ch in 0..c {
-                            let mut best = (usize::MAX, f32::NEG_INFINITY);
-                            for kh in 0..3 {
-                                let iy = (oy * 2 + kh) as isize - 1;
-                                if iy < 0 || iy >= h as isize {
-                                    continue;
-                                }
-                                for kw in 0..3 {
-                                    let ix = (ox * 2 + kw) as isize - 1;
-                                    if ix < 0 || ix >= w as isize {
-                                        continue;
-                                    }
-                                    let at = (iy as usize * w + ix as usize) * c + ch;
-                                    if xi[at] > best.1 || best.0 == usize::MAX {
-                                        best = (at, xi[at]);
-                                    }
-                                }
-                            }
-                            if best.0 != usize::MAX {
-                                dst[best.0] += g[gi + ch];
-                            }
+            .zip(x.par_chunks(h * w * c).zip(g.par_chunks(gsize)))
+            .for_each(|(dst, (xi, gi))| max_pool_grad_image(xi, gi, (h, w, c), dst));
+        Ok((CpuStorage::F32(out), lx.shape().clone()))
+    }
+}
+
+lanes_fn! {
+    /// One image's max-pool gradient: `xi` `(h, w, c)`, `gi` its `(ho, wo,
+    /// c)` output gradient, added into `dst` `(h, w, c)`. Per output pixel the
+    /// window's first maximum per channel is found over all channels at once
+    /// (a strict `>` keeps the first), then its gradient is added there.
+    fn max_pool_grad_image(xi: &[f32], gi: &[f32], hwc: (usize, usize, usize), dst: &mut [f32]) {
+        let (h, w, c) = hwc;
+        let (ho, wo) = pool_hw(h, w);
+        let mut best = vec![0f32; c];
+        let mut idx = vec![0u32; c];
+        let mut offs = [0usize; 9];
+        for oy in 0..ho {
+            for ox in 0..wo {
+                // the window's taps inside the image, in (kh, kw) order
+                let mut n = 0;
+                for kh in 0..3 {
+                    let iy = (oy * 2 + kh) as isize - 1;
+                    if iy < 0 || iy >= h as isize {
+                        continue;
+                    }
+                    for kw in 0..3 {
+                        let ix = (ox * 2 + kw) as isize - 1;
+                        if ix >= 0 && ix < w as isize {
+                            offs[n] = (iy as usize * w + ix as usize) * c;
+                            n += 1;
                         }
                     }
                 }
-            });
-        Ok((CpuStorage::F32(out), lx.shape().clone()))
+                if n == 0 {
+                    continue;
+                }
+                best.copy_from_slice(&xi[offs[0]..][..c]);
+                idx.fill(0);
+                for (p, &o) in offs[..n].iter().enumerate().skip(1) {
+                    for ((b, i), v) in best.iter_mut().zip(idx.iter_mut()).zip(&xi[o..][..c]) {
+                        if *v > *b {
+                            *b = *v;
+                            *i = p as u32;
+                        }
+                    }
+                }
+                let g = &gi[(oy * wo + ox) * c..][..c];
+                for (ch, (i, gv)) in idx.iter().zip(g).enumerate() {
+                    dst[offs[*i as usize] + ch] += gv;
+                }
+            }
+        }
     }
 }
 
