@@ -98,10 +98,7 @@ impl BatchNorm {
                     .ok_or_else(|| {
                         candle_core::Error::Msg("batch norm left no statistics".into())
                     })?;
-                let dev = x.device();
-                let mean = Tensor::from_vec(stats.mean, self.channels, dev)?;
-                let var = Tensor::from_vec(stats.var, self.channels, dev)?;
-                self.update_running(&mean, &var, n)?;
+                self.update_running_cpu(&stats.mean, &stats.var, n)?;
                 return Ok(y);
             }
             let (mean, xc, var) = if axis + 1 == rank {
@@ -150,6 +147,40 @@ impl BatchNorm {
             + (var.detach().flatten_all()? * (m * n as f64 / (n as f64 - 1.0)))?)?;
         self.running_mean.set(&new_mean)?;
         self.running_var.set(&new_var)
+    }
+
+    /// [`Self::update_running`] from CPU vectors, computed in place of
+    /// candle's element-wise ops: for `C` values those cost more in dispatch
+    /// (candle's thread pool) than in arithmetic, dozens of times a step.
+    fn update_running_cpu(&self, mean: &[f32], var: &[f32], n: usize) -> Result<()> {
+        let m = self.momentum;
+        let (keep, wm, wv) = (
+            (1.0 - m) as f32,
+            m as f32,
+            (m * n as f64 / (n as f64 - 1.0)) as f32,
+        );
+        for (running, batch, w) in [(&self.running_mean, mean, wm), (&self.running_var, var, wv)] {
+            let old: Vec<f32> = running
+                .as_detached_tensor()
+                .to_dtype(DType::F32)?
+                .to_vec1()?;
+            if old.len() != batch.len() {
+                candle_core::bail!(
+                    "batch norm: {} running values for {} channels",
+                    old.len(),
+                    batch.len()
+                );
+            }
+            let new: Vec<f32> = old
+                .iter()
+                .zip(batch)
+                .map(|(r, b)| r * keep + b * w)
+                .collect();
+            let t =
+                Tensor::from_vec(new, old.len(), running.device())?.to_dtype(running.dtype())?;
+            running.set(&t)?;
+        }
+        Ok(())
     }
 
     /// Eval-mode affine form: `y = x * scale + shift`, both `(C,)`.
