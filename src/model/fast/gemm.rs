@@ -407,6 +407,62 @@ impl ImageRows<'_> {
             kk += len;
         }
     }
+
+    /// Columns `k0..k0 + len` of an im2col row cut where the kernel's rows
+    /// change, as `(offset from k0, offset in x from the window's first
+    /// element, length)`: for a window that lies inside the image each is
+    /// one contiguous run of `x`. The same for every row, so computed once
+    /// per block (what [`Self::runs`] recomputes per row and run, with
+    /// divisions that cost about as much as copying a run of 64 channels).
+    pub fn interior_runs(&self, k0: usize, len: usize) -> Vec<(usize, usize, usize)> {
+        let (c, k) = (self.c, self.k);
+        let mut out = Vec::new();
+        let end = k0 + len;
+        let mut kk = k0;
+        while kk < end {
+            let (t, c0) = (kk / c, kk % c);
+            let (kh, kw) = (t / k, t % k);
+            let l = ((k - kw) * c - c0).min(end - kk);
+            out.push((kk - k0, (kh * self.w + kw) * c + c0, l));
+            kk += l;
+        }
+        out
+    }
+
+    /// Where row `m`'s window starts in `x`, when the whole window lies
+    /// inside the image (no padding in it).
+    #[inline]
+    fn interior_start(&self, m: usize, (ho, wo): (usize, usize)) -> Option<usize> {
+        let bi = m / (ho * wo);
+        let oy = (m / wo) % ho;
+        let ox = m % wo;
+        let iy0 = (oy * self.stride).checked_sub(self.pad)?;
+        let ix0 = (ox * self.stride).checked_sub(self.pad)?;
+        (iy0 + self.k <= self.h && ix0 + self.k <= self.w)
+            .then(|| ((bi * self.h + iy0) * self.w + ix0) * self.c)
+    }
+
+    /// [`RowSource::gather`] of columns `k0..k0 + dst.len()` of row `m`
+    /// with that range's [`Self::interior_runs`]: copies the runs where the
+    /// window lies inside the image, the general path elsewhere.
+    #[inline]
+    pub fn gather_with(
+        &self,
+        runs: &[(usize, usize, usize)],
+        hw: (usize, usize),
+        m: usize,
+        k0: usize,
+        dst: &mut [f32],
+    ) {
+        match self.interior_start(m, hw) {
+            Some(base) => {
+                for &(o, xo, l) in runs {
+                    dst[o..o + l].copy_from_slice(&self.x[base + xo..][..l]);
+                }
+            }
+            None => RowSource::gather(self, m, k0, dst),
+        }
+    }
 }
 
 impl RowSource for ImageRows<'_> {
@@ -427,6 +483,22 @@ impl RowSource for ImageRows<'_> {
                 None => out.fill(0.0),
             }
         });
+    }
+
+    fn gather_block(
+        &self,
+        m0: usize,
+        rows: usize,
+        k0: usize,
+        kc: usize,
+        dst: &mut [f32],
+        stride: usize,
+    ) {
+        let runs = self.interior_runs(k0, kc);
+        let hw = self.out_hw();
+        for i in 0..rows {
+            self.gather_with(&runs, hw, m0 + i, k0, &mut dst[i * stride..][..kc]);
+        }
     }
 }
 
@@ -466,15 +538,19 @@ impl RowSource for ImageColumns<'_> {
         // X (one im2col row), gathered into `tmp`, then turned into eight
         // columns of `dst` by 8x8 register transposes
         let mut tmp = [[0f32; MC]; 8];
+        let hw = self.0.out_hw();
         let mut r0 = 0;
         while r0 < rows {
             let n = MC.min(rows - r0);
+            // the same im2col columns (m0 + r0..) of every pixel
+            let runs = self.0.interior_runs(m0 + r0, n);
             let mut j = 0;
             #[cfg(target_arch = "x86_64")]
             if std::arch::is_x86_feature_detected!("avx2") {
                 while j + 8 <= kc {
                     for (p, t) in tmp.iter_mut().enumerate() {
-                        self.0.gather(k0 + j + p, m0 + r0, &mut t[..n]);
+                        self.0
+                            .gather_with(&runs, hw, k0 + j + p, m0 + r0, &mut t[..n]);
                     }
                     let full = n - n % 8;
                     // SAFETY: AVX2 was detected; rows `r0..r0 + full` of
@@ -495,7 +571,8 @@ impl RowSource for ImageColumns<'_> {
                 }
             }
             for j in j..kc {
-                self.0.gather(k0 + j, m0 + r0, &mut tmp[0][..n]);
+                self.0
+                    .gather_with(&runs, hw, k0 + j, m0 + r0, &mut tmp[0][..n]);
                 for (i, v) in tmp[0][..n].iter().enumerate() {
                     dst[(r0 + i) * stride + j] = *v;
                 }
@@ -1132,7 +1209,7 @@ mod tests {
     }
 
     #[test]
-    fn image_columns_are_the_transpose_of_image_rows() {
+    fn image_columns_are_the_transpose_of_image_rows_and_blocks_match_rows() {
         // (b, h, w, c, k, stride, pad): padding, stride 2, taps that split a
         // block, more rows (180) than one block gathers at once (112)
         for (b, h, w, c, k, stride, pad) in [
@@ -1159,6 +1236,24 @@ mod tests {
             let mut full = vec![0f32; m * kk];
             for p in 0..m {
                 rows.gather(p, 0, &mut full[p * kk..][..kk]);
+            }
+            // ImageRows' own block gather (inside windows through their
+            // precomputed runs) gives the same rows
+            for (m0, n_rows, k0, kc) in
+                [(0, m, 0, kk), (1, m - 1, 2, kk - 3), (m - 1, 1, kk - 1, 1)]
+            {
+                let ld = kc + 2;
+                let mut dst = vec![f32::NAN; n_rows * ld];
+                rows.gather_block(m0, n_rows, k0, kc, &mut dst, ld);
+                for i in 0..n_rows {
+                    assert_eq!(
+                        &dst[i * ld..][..kc],
+                        &full[(m0 + i) * kk + k0..][..kc],
+                        "rows {:?}, block {:?}, row {i}",
+                        (b, h, w, c, k, stride, pad),
+                        (m0, n_rows, k0, kc)
+                    );
+                }
             }
             // blocks at odd offsets, a destination stride wider than the block
             for (m0, n_rows, k0, kc) in [

@@ -378,20 +378,27 @@ impl CustomOp2 for ConvWeightGrad {
         let mut dwk = vec![0f32; kk * cout];
         gemm::gemm(&cols, &packed, &epi, &mut dwk, cout);
         COLS.with(|c| *c.borrow_mut() = Some(packed.into_buf()));
-        // ((kh, kw, ci), co) -> torch (co, ci, kh, kw), a few output channels
-        // per task so that each read of dwk serves several of them
-        const CO: usize = 8;
+        // ((kh, kw, ci), co) -> torch (co, ci, kh, kw), 16 output channels
+        // per task (one cache line of each dwk row). Per input channel the
+        // k² taps' rows are read into `tap`, then each output channel's k²
+        // weights are written as one contiguous run.
+        const CO: usize = 16;
+        let k2 = k * k;
         let mut dw = vec![0f32; cout * kk];
         dw.par_chunks_mut(CO * kk)
             .enumerate()
             .for_each(|(blk, dst)| {
                 let co0 = blk * CO;
                 let n = dst.len() / kk;
-                for t in 0..k * k {
-                    for ci in 0..cin {
-                        let src = &dwk[(t * cin + ci) * cout + co0..][..n];
-                        for (q, v) in src.iter().enumerate() {
-                            dst[(q * cin + ci) * k * k + t] = *v;
+                let mut tap = vec![0f32; k2 * CO];
+                for ci in 0..cin {
+                    for (t, row) in tap.chunks_exact_mut(CO).enumerate() {
+                        row[..n].copy_from_slice(&dwk[(t * cin + ci) * cout + co0..][..n]);
+                    }
+                    for q in 0..n {
+                        let out = &mut dst[(q * cin + ci) * k2..][..k2];
+                        for (t, o) in out.iter_mut().enumerate() {
+                            *o = tap[t * CO + q];
                         }
                     }
                 }
