@@ -16,7 +16,7 @@
 //!     never stored (it was, as `B`, before: 75 MiB for a first-stage conv
 //!     at batch 8, written and read every step).
 //! * Batch norm with batch statistics over the last axis, ReLU optionally
-//!   fused, in two passes forward (one-pass statistics around a shift, then
+//!   fused, in three passes forward (the mean, the variance around it, then
 //!   `y = x a + b`) and two backward, each loop compiled for AVX2 where the
 //!   CPU has it; the statistics leave through [`BnStatsCell`] for the
 //!   running averages.
@@ -509,8 +509,11 @@ fn channel_sums<const N: usize>(
 
 lanes_fn! {
     /// Adds `Σ (x - x0)` into `s` and `Σ (x - x0)²` into `q` per channel, over
-    /// rows of `c = x0.len()` values. `x0` (one row of the data) is a shift
-    /// that keeps the one-pass variance free of cancellation.
+    /// rows of `c = x0.len()` values, around the shift `x0`: the first row
+    /// for the mean, then that mean, so the variance `q/n - (s/n)²` is the
+    /// corrected two-pass one (a one-pass variance around the first row lost
+    /// enough precision, where that row was far from the mean, to move the
+    /// scan branch's gradients by 1e-3 in `tests/model_core.rs`).
     fn shifted_sums(x: &[f32], x0: &[f32], s: &mut [f32], q: &mut [f32]) {
         for row in x.chunks_exact(x0.len()) {
             for (((v, o), s), q) in row.iter().zip(x0).zip(s.iter_mut()).zip(q.iter_mut()) {
@@ -634,10 +637,17 @@ impl CustomOp3 for BatchNormTrain {
         let gamma = vec_of(sg, lg, c, "weight")?;
         let beta = vec_of(sb, lb, c, "bias")?;
         let n = rows as f64;
-        // one pass: shifted sums around the first row
-        let x0 = &x[..c];
+        // two passes: the mean from sums around the first row, then the
+        // sums around that mean (the corrected two-pass variance)
+        let first = &x[..c];
+        let [s0, _] = channel_sums(rows, c, |r, [s, q]| {
+            shifted_sums(&x[r.start * c..r.end * c], first, s, q)
+        });
+        let x0: Vec<f32> = (0..c)
+            .map(|ch| (first[ch] as f64 + s0[ch] / n) as f32)
+            .collect();
         let [s, q] = channel_sums(rows, c, |r, [s, q]| {
-            shifted_sums(&x[r.start * c..r.end * c], x0, s, q)
+            shifted_sums(&x[r.start * c..r.end * c], &x0, s, q)
         });
         let mut mean = vec![0f32; c];
         let mut var = vec![0f32; c];
@@ -1188,9 +1198,9 @@ mod tests {
         }
     }
 
-    /// The one-pass statistics sum around a shift (the first row): a mean
-    /// 10^4 standard deviations from zero still gives the variance to f32
-    /// precision (unshifted sums of squares would lose it all).
+    /// The statistics sum around a shift (the first row, then the mean): a
+    /// mean 10^4 standard deviations from zero still gives the variance to
+    /// f32 precision (unshifted sums of squares would lose it all).
     #[test]
     fn batch_norm_variance_survives_a_large_mean() {
         let c = 8;
