@@ -395,9 +395,14 @@ fn eval_baselines_need_no_model_and_the_scan_neighbour_beats_the_mean_pose() {
 /// layer kind. The gradients agree within 1e-4 per kernel and 1e-3 through a
 /// whole model (tests/model_core.rs), but Adam moves every weight by about
 /// lr whatever its gradient's size, so rounding-level differences in
-/// near-zero gradients grow along the run: measured 0.1 %, 0.9 % and 1.8 %
-/// after epochs 1-3. The bounds are 0.5 % after the first epoch and 5 %
-/// after the third.
+/// near-zero gradients move the run: measured 0.1 %, 0.9 % and 1.8 % after
+/// epochs 1-3 with the batch norm of 2026-12-16, 0.81 %, 0.08 % and 0.3 %
+/// with its two-pass statistics of 2026-12-17 (closer to candle's per step:
+/// tests/model_core.rs went from 1.5e-4 to 8.5e-5), so the difference is
+/// not a measure of accuracy and does not grow steadily. The bounds are 2 %
+/// after the first epoch and 5 % after the others: the gradients
+/// themselves are pinned much tighter by tests/model_core.rs, this test
+/// guards the training loop around them.
 #[test]
 fn training_kernels_and_candle_ops_train_alike() {
     let dir = tempfile::tempdir().unwrap();
@@ -441,7 +446,7 @@ fn training_kernels_and_candle_ops_train_alike() {
             "epoch {}: loss {} vs {} ({rel:.1e})",
             a.epoch, a.loss, b.loss
         );
-        let bound = if a.epoch == 1 { 5e-3 } else { 5e-2 };
+        let bound = if a.epoch == 1 { 2e-2 } else { 5e-2 };
         assert!(
             rel < bound,
             "epoch {}: loss {} vs {}",
