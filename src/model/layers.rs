@@ -62,6 +62,17 @@ impl BatchNorm {
         self.forward_axis_act(x, axis, train, true)
     }
 
+    /// Whether train mode over `axis` of `x` runs as one op of the CPU
+    /// training kernels (channel-last f32 on the CPU, kernels on), where
+    /// [`BatchNorm::forward_axis_relu`] costs no more than
+    /// [`BatchNorm::forward_axis`]; elsewhere its ReLU is candle's.
+    pub fn fuses_relu(&self, x: &Tensor, axis: usize) -> bool {
+        axis + 1 == x.rank()
+            && x.device().is_cpu()
+            && x.dtype() == DType::F32
+            && train_kernels::enabled()
+    }
+
     fn forward_axis_act(&self, x: &Tensor, axis: usize, train: bool, relu: bool) -> Result<Tensor> {
         let rank = x.rank();
         if axis >= rank || x.dim(axis)? != self.channels {
@@ -82,11 +93,7 @@ impl BatchNorm {
                      (use a batch of at least 2)"
                 );
             }
-            if axis + 1 == rank
-                && x.device().is_cpu()
-                && x.dtype() == DType::F32
-                && train_kernels::enabled()
-            {
+            if self.fuses_relu(x, axis) {
                 // Channel-last on the CPU: the fused kernels of fast::train.
                 let cell = BnStatsCell::default();
                 let y =

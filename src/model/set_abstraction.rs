@@ -640,7 +640,14 @@ impl SharedMlp {
         let rows = x.elem_count() / cin.max(1);
         let mut y = x.reshape((rows, cin))?;
         for (w, bn) in &self.layers {
-            y = relu(&bn.forward_axis(&y.matmul(&w.t()?)?, 1, train)?)?;
+            let z = y.matmul(&w.t()?)?;
+            // in training on the CPU kernels ReLU is fused into batch norm
+            // (no pass of its own, the mask recomputed in backward)
+            y = if train && bn.fuses_relu(&z, 1) {
+                bn.forward_axis_relu(&z, 1, true)?
+            } else {
+                relu(&bn.forward_axis(&z, 1, train)?)?
+            };
         }
         if let (Some(last), Some((w, _))) = (dims.last_mut(), self.layers.last()) {
             *last = w.dim(0)?;
