@@ -130,17 +130,7 @@ pub struct TrainOutcome {
 impl TrainOutcome {
     /// The median of [`Self::step_seconds`]: the steady-state step time.
     pub fn median_step_s(&self) -> Option<f64> {
-        let mut v = self.step_seconds.clone();
-        if v.is_empty() {
-            return None;
-        }
-        v.sort_by(f64::total_cmp);
-        let n = v.len();
-        Some(if n % 2 == 1 {
-            v[n / 2]
-        } else {
-            (v[n / 2 - 1] + v[n / 2]) / 2.0
-        })
+        super::metrics::median(&self.step_seconds)
     }
 }
 
