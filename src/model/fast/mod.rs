@@ -217,8 +217,7 @@ pub fn conv2d_nhwc_im2col(
 /// torch `MaxPool2d(3, 2, padding=1)` over a contiguous NHWC `(b, h, w, c)`
 /// slice (padding ignored, as -inf) into `out`, `(b, ho, wo, c)`.
 fn max_pool_3x3_s2(x: &[f32], (b, h, w, c): (usize, usize, usize, usize), out: &mut [f32]) {
-    let ho = (h + 2 - 3) / 2 + 1;
-    let wo = (w + 2 - 3) / 2 + 1;
+    let (ho, wo) = pool_hw(h, w);
     debug_assert_eq!(out.len(), b * ho * wo * c);
     // one output row per task (a task per pixel was measured 3.4 ms for the
     // 64-channel 128x128 map: scheduling, not work)
@@ -227,26 +226,39 @@ fn max_pool_3x3_s2(x: &[f32], (b, h, w, c): (usize, usize, usize, usize), out: &
         .for_each(|(row, dst_row)| {
             let bi = row / ho;
             let oy = row % ho;
+            let mut taps = [0usize; 9];
             for (ox, dst) in dst_row.chunks_mut(c).enumerate() {
                 dst.fill(f32::NEG_INFINITY);
-                for kh in 0..3 {
-                    let iy = (oy * 2 + kh) as isize - 1;
-                    if iy < 0 || iy >= h as isize {
-                        continue;
-                    }
-                    for kw in 0..3 {
-                        let ix = (ox * 2 + kw) as isize - 1;
-                        if ix < 0 || ix >= w as isize {
-                            continue;
-                        }
-                        let src = ((bi * h + iy as usize) * w + ix as usize) * c;
-                        for (d, v) in dst.iter_mut().zip(&x[src..src + c]) {
-                            *d = d.max(*v);
-                        }
+                let n = pool_window(oy, ox, h, w, &mut taps);
+                for &p in &taps[..n] {
+                    let src = (bi * h * w + p) * c;
+                    for (d, v) in dst.iter_mut().zip(&x[src..src + c]) {
+                        *d = d.max(*v);
                     }
                 }
             }
         });
+}
+
+/// The pixels (`iy * w + ix`) of output `(oy, ox)`'s 3x3 stride-2 window
+/// (padding 1) that lie inside the `h x w` image, in `(kh, kw)` order,
+/// written to the front of `taps`; returns how many.
+fn pool_window(oy: usize, ox: usize, h: usize, w: usize, taps: &mut [usize; 9]) -> usize {
+    let mut n = 0;
+    for kh in 0..3 {
+        let iy = (oy * 2 + kh) as isize - 1;
+        if iy < 0 || iy >= h as isize {
+            continue;
+        }
+        for kw in 0..3 {
+            let ix = (ox * 2 + kw) as isize - 1;
+            if ix >= 0 && ix < w as isize {
+                taps[n] = iy as usize * w + ix as usize;
+                n += 1;
+            }
+        }
+    }
+    n
 }
 
 fn pool_hw(h: usize, w: usize) -> (usize, usize) {

@@ -29,7 +29,7 @@
 //! tensor-op form) within float summation order (tests below).
 
 use super::gemm::{self, AlignedBuf, Epilogue, ImageColumns, ImageRows, PackedB, StridedRows, NR};
-use super::{col2im, f32_contiguous, pool_hw};
+use super::{col2im, f32_contiguous, pool_hw, pool_window};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::cell::RefCell;
@@ -569,22 +569,22 @@ lanes_fn! {
 }
 
 lanes_fn! {
-    /// `dx = g k1 + (x - mean) k2 + k3` per channel over rows, `g` = dY
-    /// through the forward's ReLU mask.
-    fn bn_input_grad(x: &[f32], dy: &[f32], s: &BnSaved, k: &[Vec<f32>; 3], dx: &mut [f32]) {
+    /// `dx = g a + (x - mean) k2 + k3` per channel over rows (`a = γσ⁻¹`),
+    /// `g` = dY through the forward's ReLU mask.
+    fn bn_input_grad(x: &[f32], dy: &[f32], s: &BnSaved, k: &[Vec<f32>; 2], dx: &mut [f32]) {
         let c = s.a.len();
         let (a, b, mean) = (&s.a[..c], &s.b[..c], &s.mean[..c]);
-        let (k1, k2, k3) = (&k[0][..c], &k[1][..c], &k[2][..c]);
+        let (k2, k3) = (&k[0][..c], &k[1][..c]);
         for ((dr, xr), gr) in dx.chunks_exact_mut(c).zip(x.chunks_exact(c)).zip(dy.chunks_exact(c)) {
-            let lanes = dr.iter_mut().zip(xr).zip(gr).zip(mean).zip(k1).zip(k2).zip(k3);
+            let lanes = dr.iter_mut().zip(xr).zip(gr).zip(mean).zip(a).zip(k2).zip(k3);
             if s.relu {
-                for ((((((((d, x), g), m), k1), k2), k3), a), b) in lanes.zip(a).zip(b) {
+                for (((((((d, x), g), m), a), k2), k3), b) in lanes.zip(b) {
                     let g = if x * a + b <= 0.0 { 0.0 } else { *g };
-                    *d = g * k1 + (x - m) * k2 + k3;
+                    *d = g * a + (x - m) * k2 + k3;
                 }
             } else {
-                for ((((((d, x), g), m), k1), k2), k3) in lanes {
-                    *d = g * k1 + (x - m) * k2 + k3;
+                for ((((((d, x), g), m), a), k2), k3) in lanes {
+                    *d = g * a + (x - m) * k2 + k3;
                 }
             }
         }
@@ -794,14 +794,12 @@ impl CustomOp2 for BnInputGrad {
             candle_core::bail!("batch norm backward: X and dY differ in size");
         }
         let n = (x.len() / c) as f32;
-        // γσ⁻¹ (g - Σg/N - (x - μ) σ⁻¹ Σ(g x̂)/N) = g k1 + (x - μ) k2 + k3
-        let scale = |ch: usize| s.a[ch];
-        let k: [Vec<f32>; 3] = [
-            (0..c).map(scale).collect(),
+        // γσ⁻¹ (g - Σg/N - (x - μ) σ⁻¹ Σ(g x̂)/N) = g a + (x - μ) k2 + k3
+        let k: [Vec<f32>; 2] = [
             (0..c)
-                .map(|ch| -scale(ch) * s.invstd[ch] * (self.sum_gx[ch] / n))
+                .map(|ch| -s.a[ch] * s.invstd[ch] * (self.sum_gx[ch] / n))
                 .collect(),
-            (0..c).map(|ch| -scale(ch) * (self.sum_g[ch] / n)).collect(),
+            (0..c).map(|ch| -s.a[ch] * (self.sum_g[ch] / n)).collect(),
         ];
         let mut out = vec![0f32; x.len()];
         out.par_chunks_mut(BN_ROWS * c)
@@ -977,22 +975,12 @@ lanes_fn! {
         for oy in 0..ho {
             for ox in 0..wo {
                 // the window's taps inside the image, in (kh, kw) order
-                let mut n = 0;
-                for kh in 0..3 {
-                    let iy = (oy * 2 + kh) as isize - 1;
-                    if iy < 0 || iy >= h as isize {
-                        continue;
-                    }
-                    for kw in 0..3 {
-                        let ix = (ox * 2 + kw) as isize - 1;
-                        if ix >= 0 && ix < w as isize {
-                            offs[n] = (iy as usize * w + ix as usize) * c;
-                            n += 1;
-                        }
-                    }
-                }
+                let n = pool_window(oy, ox, h, w, &mut offs);
                 if n == 0 {
                     continue;
+                }
+                for o in &mut offs[..n] {
+                    *o *= c;
                 }
                 best.copy_from_slice(&xi[offs[0]..][..c]);
                 idx.fill(0);
