@@ -212,6 +212,39 @@ impl PackedB {
         Self { data, k, n }
     }
 
+    /// `count` matrices of the same `(k, n)` packed together, in parallel
+    /// over the panel index: `fill(j, cols, panels)` gets panel `j` of every
+    /// matrix (`panels[i]` is matrix `i`'s, laid out and zeroed as in
+    /// [`PackedB::from_fn`]). For weights whose matrices are computed
+    /// together from one source value (Winograd's 16 transformed matrices in
+    /// training, from torch's 3x3 kernels).
+    pub fn many_from_fn(
+        count: usize,
+        k: usize,
+        n: usize,
+        fill: impl Fn(usize, usize, &mut [&mut [f32]]) + Sync,
+    ) -> Vec<Self> {
+        let panels = n.div_ceil(NR);
+        let mut bufs: Vec<AlignedBuf> = (0..count)
+            .map(|_| AlignedBuf::zeros(panels * k * NR))
+            .collect();
+        if k > 0 && panels > 0 {
+            // per panel index, that panel of every matrix
+            let mut per_panel: Vec<Vec<&mut [f32]>> =
+                (0..panels).map(|_| Vec::with_capacity(count)).collect();
+            for buf in bufs.iter_mut() {
+                for (j, p) in buf.as_mut_slice().chunks_exact_mut(k * NR).enumerate() {
+                    per_panel[j].push(p);
+                }
+            }
+            per_panel
+                .into_par_iter()
+                .enumerate()
+                .for_each(|(j, mut ps)| fill(j, NR.min(n - j * NR), &mut ps));
+        }
+        bufs.into_iter().map(|data| Self { data, k, n }).collect()
+    }
+
     /// Packs the `(rows, depth)` matrix a [`RowSource`] describes as `B`
     /// (`k` = its rows, `n` = its depth), into `buf` when it is big enough
     /// (its old contents are overwritten). Used by training for the weight

@@ -6,10 +6,12 @@
 //! * Convolution (no bias) on the packed GEMM of [`super::gemm`], weights
 //!   packed every call (they change every step) straight from torch's
 //!   layout into the GEMM's panels, one panel per task:
-//!   - forward: `Y = im2col(X) . W`, the im2col gathered on the fly;
+//!   - forward: `Y = im2col(X) . W`, the im2col gathered on the fly; 3x3
+//!     stride-1 convs as Winograd F(2x2, 3x3) where inference uses it
+//!     ([`super::winograd`], its weights transformed and packed every call);
 //!   - input gradient: for stride 1 a convolution of `dY` with the flipped,
-//!     transposed weights (same kernel, same gather); for stride 2 `dY . Wᵀ`
-//!     followed by col2im;
+//!     transposed weights (same kernel, same gather; Winograd for 3x3 as in
+//!     the forward); for stride 2 `dY . Wᵀ` followed by col2im;
 //!   - weight gradient: `dW = im2col(X)ᵀ . dY` (`kk x C_out`, transposed to
 //!     torch's layout after), `A` gathered from `X` a block at a time
 //!     ([`ImageColumns`]) and `B` = `dY` packed, so the im2col matrix is
@@ -29,6 +31,7 @@
 //! tensor-op form) within float summation order (tests below).
 
 use super::gemm::{self, AlignedBuf, Epilogue, ImageColumns, ImageRows, PackedB, StridedRows, NR};
+use super::winograd::{self, WinogradWeights};
 use super::{col2im, f32_contiguous, pool_hw, pool_window};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -158,6 +161,14 @@ impl Conv {
         ))
     }
 
+    /// Whether this conv's forward and stride-1 input gradient run as
+    /// Winograd F(2x2, 3x3): the inference engine's rule, a 3x3 stride-1
+    /// pad-1 conv where [`winograd::enabled`] (`FUSIONLOC_WINOGRAD`, read
+    /// per call). The weight gradient is always the direct GEMM.
+    fn winograd(&self) -> bool {
+        winograd::applies(self.k, self.stride, self.pad) && winograd::enabled()
+    }
+
     fn check_weight(&self, lw: &Layout, cin: usize) -> Result<usize> {
         let (cout, wcin, k, k2) = dims4(lw)?;
         if k != self.k || k2 != self.k || wcin != cin {
@@ -189,17 +200,6 @@ impl CustomOp2 for Conv {
         let cout = self.check_weight(lw, c)?;
         let (ho, wo) = self.out_hw(h, wd)?;
         let (k, stride, pad) = (self.k, self.stride, self.pad);
-        let packed = pack_kn(w, (cout, c, k));
-        let rows = ImageRows {
-            x,
-            b,
-            h,
-            w: wd,
-            c,
-            k,
-            stride,
-            pad,
-        };
         let mut out = vec![0f32; b * ho * wo * cout];
         let bias = no_bias(cout);
         let epi = Epilogue {
@@ -207,7 +207,23 @@ impl CustomOp2 for Conv {
             residual: None,
             relu: false,
         };
-        gemm::gemm(&rows, &packed, &epi, &mut out, cout);
+        if self.winograd() {
+            let wts = WinogradWeights::from_torch(w, cout, c, false);
+            winograd::conv3x3(x, (b, h, wd), &wts, &epi, &mut out);
+        } else {
+            let packed = pack_kn(w, (cout, c, k));
+            let rows = ImageRows {
+                x,
+                b,
+                h,
+                w: wd,
+                c,
+                k,
+                stride,
+                pad,
+            };
+            gemm::gemm(&rows, &packed, &epi, &mut out, cout);
+        }
         Ok((CpuStorage::F32(out), Shape::from((b, ho, wo, cout))))
     }
 
@@ -277,7 +293,14 @@ impl CustomOp2 for ConvInputGrad {
             residual: None,
             relu: false,
         };
-        let out = if stride == 1 && pad < k {
+        let out = if self.conv.winograd() {
+            // the same 3x3 pad-1 correlation of dY with the flipped kernel
+            // (below), as Winograd F(2x2, 3x3)
+            let wts = WinogradWeights::from_torch(w, cout, cin, true);
+            let mut out = vec![0f32; b * h * wd * cin];
+            winograd::conv3x3(g, (b, ho, wo), &wts, &epi, &mut out);
+            out
+        } else if stride == 1 && pad < k {
             // a full correlation of dY with the flipped kernel
             let packed = pack_flipped(w, (cout, cin, k));
             let rows = ImageRows {
@@ -1055,7 +1078,19 @@ mod tests {
         super::super::conv2d_nhwc_im2col(x, w, stride, pad).unwrap()
     }
 
+    /// [`check_conv_form`] with the 3x3 stride-1 convs direct and as Winograd.
     fn check_conv(shape: ConvLayerShape, size: usize, batch: usize, seed: u64) {
+        for on in [false, true] {
+            winograd::with_enabled(on, || check_conv_form(shape, size, batch, seed));
+        }
+    }
+
+    fn check_conv_form(shape: ConvLayerShape, size: usize, batch: usize, seed: u64) {
+        let form = if winograd::enabled() && winograd::applies(shape.k, shape.stride, shape.pad) {
+            "winograd"
+        } else {
+            "direct"
+        };
         let ConvLayerShape {
             cin,
             cout,
@@ -1070,7 +1105,7 @@ mod tests {
         let y_ref = reference_conv(&x, &w, stride, pad);
         assert_eq!(y.dims(), y_ref.dims(), "{shape:?}");
         let e = rel(&y, &y_ref);
-        assert!(e < 1e-5, "{shape:?} forward: {e}");
+        assert!(e < 1e-5, "{shape:?} {form} forward: {e}");
         // a loss that weights every output differently
         let r = rand(y.dims(), seed + 2);
         let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
@@ -1083,7 +1118,7 @@ mod tests {
         for (name, v) in [("dx", &x), ("dw", &w)] {
             let (a, b) = (g.get(v).unwrap(), g_ref.get(v).unwrap());
             let e = rel(a, b);
-            assert!(e < 1e-4, "{shape:?} {name}: {e}");
+            assert!(e < 1e-4, "{shape:?} {form} {name}: {e}");
         }
     }
 

@@ -20,12 +20,13 @@
 //! same way wherever its tile lies in a batch, so a batch stays
 //! bit-identical to single images.
 
-use super::gemm::{self, AlignedBuf, Epilogue, OutPtr, PackedB, StridedRows};
+use super::gemm::{self, AlignedBuf, Epilogue, OutPtr, PackedB, StridedRows, NR};
 use rayon::prelude::*;
 
 /// `1` runs the packed engine's 3x3 stride-1 convs as Winograd, `0` as the
 /// direct im2col GEMM; unset (or anything else), [`enabled`] decides by the
-/// CPU. Read when a conv is built (inference only: training runs direct convs).
+/// CPU. Read when an inference conv is built, and per call by the training
+/// convs (`fast::train`: forward and input gradient).
 pub const WINOGRAD_ENV: &str = "FUSIONLOC_WINOGRAD";
 
 /// Whether convs built now use Winograd where it applies: by default only
@@ -35,12 +36,34 @@ pub const WINOGRAD_ENV: &str = "FUSIONLOC_WINOGRAD";
 /// slower in another: docs/PERFORMANCE.md);
 /// on AVX-512 an earlier, unchunked Winograd was slower than the direct
 /// GEMM at every shape, and this one has not been measured there.
+/// [`with_enabled`] on this thread overrides it.
 pub fn enabled() -> bool {
+    if let Some(on) = OVERRIDE.with(|o| o.get()) {
+        return on;
+    }
     match std::env::var(WINOGRAD_ENV).as_deref() {
         Ok("1") => true,
         Ok("0") => false,
         _ => gemm::kernel_name() == "AVX2 + FMA",
     }
+}
+
+thread_local! {
+    static OVERRIDE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
+}
+
+/// Runs `f` with [`enabled`] answering `on` on this thread (tests and
+/// benchmarks: both forms in one process, whatever the CPU or the
+/// environment). Convs decide on the thread that builds or calls them.
+pub fn with_enabled<T>(on: bool, f: impl FnOnce() -> T) -> T {
+    struct Restore(Option<bool>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            OVERRIDE.with(|o| o.set(self.0));
+        }
+    }
+    let _restore = Restore(OVERRIDE.with(|o| o.replace(Some(on))));
+    f()
 }
 
 /// Whether a conv of this shape runs as Winograd F(2x2, 3x3).
@@ -68,29 +91,14 @@ impl WinogradWeights {
     /// From the folded weights `kn`, row-major `(9 C_in, C_out)` with rows
     /// ordered `(kh, kw, c)` (the layout [`PackedB::new`] takes for the
     /// direct conv). `U` is computed in f64 and rounded once.
-    #[allow(clippy::needless_range_loop)]
     pub fn new(kn: &[f32], cin: usize, cout: usize) -> Self {
         assert_eq!(kn.len(), 9 * cin * cout, "winograd: weight size");
         let mut u = vec![vec![0f32; cin * cout]; 16];
         for c in 0..cin {
             for o in 0..cout {
-                let g = |kh: usize, kw: usize| f64::from(kn[((kh * 3 + kw) * cin + c) * cout + o]);
-                // t = G g (4x3)
-                let mut t = [[0f64; 3]; 4];
-                for kw in 0..3 {
-                    let (g0, g1, g2) = (g(0, kw), g(1, kw), g(2, kw));
-                    t[0][kw] = g0;
-                    t[1][kw] = 0.5 * (g0 + g1 + g2);
-                    t[2][kw] = 0.5 * (g0 - g1 + g2);
-                    t[3][kw] = g2;
-                }
-                // U = t Gᵀ (4x4)
-                for (i, ti) in t.iter().enumerate() {
-                    let (a, b, e) = (ti[0], ti[1], ti[2]);
-                    let row = [a, 0.5 * (a + b + e), 0.5 * (a - b + e), e];
-                    for (j, v) in row.iter().enumerate() {
-                        u[4 * i + j][c * cout + o] = *v as f32;
-                    }
+                let g = |kh: usize, kw: usize| kn[((kh * 3 + kw) * cin + c) * cout + o];
+                for (xi, v) in transform_kernel(g).into_iter().enumerate() {
+                    u[xi][c * cout + o] = v;
                 }
             }
         }
@@ -99,6 +107,51 @@ impl WinogradWeights {
             cin,
             cout,
             zeros: vec![0.0; cout],
+        }
+    }
+
+    /// From torch's `(C_out, C_in, 3, 3)` weights, packed in parallel with
+    /// no intermediate copy (training: the weights change every step; the
+    /// same `U` as [`Self::new`] gives for the same kernels).
+    ///
+    /// * `flipped = false`: the conv itself, `C_in -> C_out`;
+    /// * `flipped = true`: its stride-1 input gradient, a conv of `dY` over
+    ///   `C_out` channels into `C_in` with the kernel flipped in both axes
+    ///   (`g[o -> c](kh, kw) = w[o, c, 2 - kh, 2 - kw]`), so the result's
+    ///   `cin` is torch's `C_out`.
+    ///
+    /// Panics unless `w.len() == 9 * cout * cin`.
+    pub fn from_torch(w: &[f32], cout: usize, cin: usize, flipped: bool) -> Self {
+        assert_eq!(w.len(), 9 * cin * cout, "winograd: weight size");
+        // the Winograd conv's own input and output channel counts
+        let (rows, cols) = if flipped { (cout, cin) } else { (cin, cout) };
+        let u = PackedB::many_from_fn(16, rows, cols, |j, n, panels| {
+            for r in 0..rows {
+                for q in 0..n {
+                    let col = j * NR + q;
+                    let taps = if flipped {
+                        &w[(r * cin + col) * 9..][..9]
+                    } else {
+                        &w[(col * cin + r) * 9..][..9]
+                    };
+                    let g = |kh: usize, kw: usize| {
+                        if flipped {
+                            taps[8 - (kh * 3 + kw)]
+                        } else {
+                            taps[kh * 3 + kw]
+                        }
+                    };
+                    for (p, v) in panels.iter_mut().zip(transform_kernel(g)) {
+                        p[r * NR + q] = v;
+                    }
+                }
+            }
+        });
+        Self {
+            u,
+            cin: rows,
+            cout: cols,
+            zeros: vec![0.0; cols],
         }
     }
 
@@ -133,6 +186,36 @@ impl WinogradWeights {
         }
         kn
     }
+}
+
+/// `U = G g Gᵀ` of one 3x3 kernel `g(kh, kw)` (4x4, row-major: `ξ = 4 i +
+/// j`), in f64, rounded once.
+#[inline]
+#[allow(clippy::needless_range_loop)]
+fn transform_kernel(g: impl Fn(usize, usize) -> f32) -> [f32; 16] {
+    // t = G g (4x3)
+    let mut t = [[0f64; 3]; 4];
+    for kw in 0..3 {
+        let (g0, g1, g2) = (
+            f64::from(g(0, kw)),
+            f64::from(g(1, kw)),
+            f64::from(g(2, kw)),
+        );
+        t[0][kw] = g0;
+        t[1][kw] = 0.5 * (g0 + g1 + g2);
+        t[2][kw] = 0.5 * (g0 - g1 + g2);
+        t[3][kw] = g2;
+    }
+    // U = t Gᵀ (4x4)
+    let mut u = [0f32; 16];
+    for (i, ti) in t.iter().enumerate() {
+        let (a, b, e) = (ti[0], ti[1], ti[2]);
+        let row = [a, 0.5 * (a + b + e), 0.5 * (a - b + e), e];
+        for (j, v) in row.iter().enumerate() {
+            u[4 * i + j] = *v as f32;
+        }
+    }
+    u
 }
 
 /// `out (B, H, W, C_out) = conv3x3(x (B, H, W, C_in)) + bias [+ residual]
@@ -487,6 +570,44 @@ mod tests {
         let back = WinogradWeights::new(&kn, c, k).direct();
         for (a, b) in back.iter().zip(&kn) {
             assert!((a - b).abs() <= 1e-6, "{a} vs {b}");
+        }
+    }
+
+    /// Training's packing straight from torch's layout gives the same `U`
+    /// bits as [`WinogradWeights::new`] on the re-laid-out kernels, for the
+    /// conv and (flipped) for its input gradient; channel counts span
+    /// partial panels.
+    #[test]
+    fn winograd_weights_from_torch_layout_match_the_folded_layout() {
+        for (cout, cin) in [(5, 3), (33, 40), (64, 70)] {
+            let w = pseudo(cout * cin * 9, (cout + cin) as u32);
+            // (9 C_in, C_out), rows (kh, kw, c): the conv itself
+            let mut kn = vec![0f32; 9 * cin * cout];
+            // (9 C_out, C_in), rows (kh, kw, o): the flipped kernel
+            let mut flip = vec![0f32; 9 * cin * cout];
+            for o in 0..cout {
+                for c in 0..cin {
+                    for t in 0..9 {
+                        let v = w[(o * cin + c) * 9 + t];
+                        kn[(t * cin + c) * cout + o] = v;
+                        flip[((8 - t) * cout + o) * cin + c] = v;
+                    }
+                }
+            }
+            for (flipped, want) in [
+                (false, WinogradWeights::new(&kn, cin, cout)),
+                (true, WinogradWeights::new(&flip, cout, cin)),
+            ] {
+                let got = WinogradWeights::from_torch(&w, cout, cin, flipped);
+                assert_eq!((got.cin, got.cout), (want.cin, want.cout));
+                for (xi, (a, b)) in got.u.iter().zip(&want.u).enumerate() {
+                    assert_eq!(
+                        a.unpack(),
+                        b.unpack(),
+                        "{cout}x{cin} flipped {flipped} ξ {xi}"
+                    );
+                }
+            }
         }
     }
 
