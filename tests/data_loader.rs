@@ -114,6 +114,48 @@ fn shuffling_and_augmentation_are_reproducible_per_epoch() {
     drop(it);
 }
 
+/// The decode cache changes nothing but the work: the same batches with it
+/// on, off and too small for one sample; it fills during the first epoch,
+/// stays within its budget, and later epochs read from it (the files are
+/// deleted after the first epoch and the batches are still the same).
+#[test]
+fn the_decode_cache_gives_the_same_batches_and_keeps_to_its_budget() {
+    let (d, ds) = dataset();
+    let p = pre();
+    let samples: Vec<_> = ds
+        .split("train")
+        .unwrap()
+        .into_iter()
+        .chain(ds.split("eval").unwrap())
+        .collect();
+    let mut cfg = LoaderConfig::train(3, 5);
+    cfg.workers = 2;
+    cfg.cache_bytes = 0;
+    let off = Loader::new(samples.clone(), &both(&p), cfg.clone()).unwrap();
+    cfg.cache_bytes = 1000;
+    let tiny = Loader::new(samples.clone(), &both(&p), cfg.clone()).unwrap();
+    cfg.cache_bytes = 64 << 20;
+    let on = Loader::new(samples.clone(), &both(&p), cfg.clone()).unwrap();
+    assert_eq!(on.cached_bytes(), 0);
+    let (want0, want1) = (collect(&off, 0), collect(&off, 1));
+    assert_eq!(collect(&tiny, 0), want0, "a budget below one sample");
+    assert_eq!(tiny.cached_bytes(), 0);
+    assert_eq!(collect(&on, 0), want0, "first epoch, filling the cache");
+    // 12 samples of 105x60 RGB and a scan each
+    let filled = on.cached_bytes();
+    assert!(filled >= 12 * 105 * 60 * 3, "{filled} bytes cached");
+    assert!(filled <= 64 << 20);
+    // later epochs come from memory: the files are gone
+    for smp in &samples {
+        std::fs::remove_file(&smp.image).unwrap();
+        std::fs::remove_file(&smp.scan).unwrap();
+    }
+    assert_eq!(collect(&on, 1), want1, "second epoch, from the cache");
+    assert_eq!(on.cached_bytes(), filled);
+    assert!(off.epoch(1).any(|b| b.is_err()), "no cache: the files are read again");
+    drop(d);
+}
+
 #[test]
 fn eval_is_centre_crop_without_jitter_in_dataset_order() {
     let (_d, ds) = dataset();

@@ -54,6 +54,7 @@ fn run(out: &Path, variant: Variant, epochs: usize, resume: Option<PathBuf>) -> 
             workers: 2,
             max_batches: None,
             jitter: true,
+            ..TrainConfig::default()
         },
         pretrained_backbone: None,
         resume,

@@ -50,6 +50,11 @@ pub struct TrainArgs {
     /// Loader worker threads.
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
+    /// MiB of decoded training images and scans kept in memory for later
+    /// epochs (each file then decoded once per run while they fit; 0: decode
+    /// every epoch).
+    #[arg(long, default_value_t = fusionloc::train::DEFAULT_CACHE_MB)]
+    pub cache_mb: usize,
     /// Stop every epoch after N batches (for throughput measurements).
     #[arg(long)]
     pub max_batches: Option<usize>,
@@ -122,6 +127,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             workers: a.workers,
             max_batches: a.max_batches,
             jitter: !a.no_jitter,
+            cache_mb: a.cache_mb,
         },
         pretrained_backbone: a.pretrained_backbone,
         resume: a.resume,

@@ -26,7 +26,8 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeMap;
-use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, OnceLock};
 use std::thread::JoinHandle;
 
 /// Colour jitter strengths (torchvision `ColorJitter` arguments).
@@ -63,7 +64,16 @@ pub struct LoaderConfig {
     pub prefetch: usize,
     /// Drop the last incomplete batch.
     pub drop_last: bool,
+    /// Bytes of decoded samples (8-bit images, parsed scans) kept in memory
+    /// for later epochs, so each file is read and decoded once per run
+    /// while they fit; samples beyond the budget are decoded every epoch.
+    /// 0 keeps none. Batches are the same either way.
+    pub cache_bytes: usize,
 }
+
+/// [`LoaderConfig::train`]'s decode cache: 2 GiB, about 7,000 of the
+/// simulator's 420x240 frames with their scans.
+pub const DEFAULT_CACHE_BYTES: usize = 2 << 30;
 
 impl LoaderConfig {
     /// Training: shuffled, random crop + the paper's jitter, full batches only.
@@ -76,6 +86,7 @@ impl LoaderConfig {
             workers: default_workers(),
             prefetch: 4,
             drop_last: true,
+            cache_bytes: DEFAULT_CACHE_BYTES,
         }
     }
 
@@ -89,6 +100,7 @@ impl LoaderConfig {
             workers: default_workers(),
             prefetch: 4,
             drop_last: false,
+            cache_bytes: 0,
         }
     }
 }
@@ -136,6 +148,8 @@ pub struct Loader {
     samples: Arc<Vec<Sample>>,
     inputs: Arc<InputSpec>,
     cfg: LoaderConfig,
+    /// Shared by every epoch's workers (and by clones of this loader).
+    cache: Arc<RawCache>,
 }
 
 impl Loader {
@@ -156,6 +170,7 @@ impl Loader {
             ));
         }
         Ok(Self {
+            cache: Arc::new(RawCache::new(samples.len(), cfg.cache_bytes)),
             samples: Arc::new(samples),
             inputs: Arc::new(inputs.clone()),
             cfg,
@@ -192,7 +207,19 @@ impl Loader {
 
     /// Prepares one sample as the epoch would.
     pub fn prepare(&self, index: usize, epoch: u64) -> Result<PreparedSample, DataError> {
-        prepare_sample(&self.samples, &self.inputs, &self.cfg, index, epoch)
+        prepare_sample(
+            &self.samples,
+            &self.inputs,
+            &self.cfg,
+            &self.cache,
+            index,
+            epoch,
+        )
+    }
+
+    /// Bytes of decoded samples held by the cache now.
+    pub fn cached_bytes(&self) -> usize {
+        self.cache.used.load(Ordering::Relaxed)
     }
 
     /// Starts the workers for `epoch` and returns the batches in order.
@@ -216,9 +243,10 @@ impl Loader {
             let samples = self.samples.clone();
             let inputs = self.inputs.clone();
             let cfg = self.cfg.clone();
+            let cache = self.cache.clone();
             handles.push(std::thread::spawn(move || {
                 while let Ok((bi, idx)) = rx.recv() {
-                    let b = build_batch(&samples, &inputs, &cfg, &idx, epoch);
+                    let b = build_batch(&samples, &inputs, &cfg, &cache, &idx, epoch);
                     if tx.send((bi, b)).is_err() {
                         break;
                     }
@@ -312,6 +340,7 @@ fn build_batch(
     samples: &[Sample],
     inputs: &InputSpec,
     cfg: &LoaderConfig,
+    cache: &RawCache,
     idx: &[usize],
     epoch: u64,
 ) -> Result<Batch, DataError> {
@@ -336,7 +365,7 @@ fn build_batch(
         num_points: pre.num_points,
     };
     for &i in idx {
-        let prepared = prepare_sample(samples, inputs, cfg, i, epoch)?;
+        let prepared = prepare_sample(samples, inputs, cfg, cache, i, epoch)?;
         let smp = &samples[i];
         b.images.extend_from_slice(&prepared.image);
         b.points.extend_from_slice(&prepared.points);
@@ -351,14 +380,16 @@ fn prepare_sample(
     samples: &[Sample],
     inputs: &InputSpec,
     cfg: &LoaderConfig,
+    cache: &RawCache,
     index: usize,
     epoch: u64,
 ) -> Result<PreparedSample, DataError> {
     let smp = samples
         .get(index)
         .ok_or_else(|| DataError::Loader(format!("sample index {index} out of range")))?;
+    let raw = cache.get_or_read(index, || read_raw_sample(smp, inputs.image, inputs.scan))?;
     match cfg.jitter {
-        None => read_sample(smp, inputs, Crop::Center, |_| {}),
+        None => prepare_raw(smp, &raw, inputs, Crop::Center, |_| {}),
         Some(j) => {
             let mut rng =
                 ChaCha8Rng::seed_from_u64(mix_seed(cfg.seed ^ 0xa076_1d64, epoch, index as u64));
@@ -366,8 +397,62 @@ fn prepare_sample(
                 fx: rng.random::<f32>(),
                 fy: rng.random::<f32>(),
             };
-            read_sample(smp, inputs, crop, |img| color_jitter(img, &j, &mut rng))
+            prepare_raw(smp, &raw, inputs, crop, |img| {
+                color_jitter(img, &j, &mut rng)
+            })
         }
+    }
+}
+
+/// Decoded samples by index, filled as epochs read them, up to a byte
+/// budget (first come, first kept; nothing is evicted).
+#[derive(Debug)]
+struct RawCache {
+    slots: Vec<OnceLock<Arc<RawSample>>>,
+    budget: usize,
+    used: AtomicUsize,
+}
+
+impl RawCache {
+    fn new(samples: usize, budget: usize) -> Self {
+        Self {
+            slots: if budget > 0 {
+                (0..samples).map(|_| OnceLock::new()).collect()
+            } else {
+                Vec::new()
+            },
+            budget,
+            used: AtomicUsize::new(0),
+        }
+    }
+
+    /// Sample `index`, from the cache or from `read` (kept when it fits the
+    /// budget). Errors are not cached: a file that fails is read again
+    /// (and fails again) the next time.
+    fn get_or_read(
+        &self,
+        index: usize,
+        read: impl FnOnce() -> Result<RawSample, DataError>,
+    ) -> Result<Arc<RawSample>, DataError> {
+        let Some(slot) = self.slots.get(index) else {
+            return read().map(Arc::new);
+        };
+        if let Some(raw) = slot.get() {
+            return Ok(raw.clone());
+        }
+        let raw = Arc::new(read()?);
+        let size = raw.heap_bytes();
+        let reserved = self
+            .used
+            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |u| {
+                (u + size <= self.budget).then_some(u + size)
+            })
+            .is_ok();
+        if reserved && slot.set(raw.clone()).is_err() {
+            // another worker stored it first
+            self.used.fetch_sub(size, Ordering::Relaxed);
+        }
+        Ok(raw)
     }
 }
 
@@ -378,6 +463,18 @@ pub struct RawSample {
     pub image: Option<RgbImage>,
     /// The laser scan (when asked for), robot frame.
     pub scan: Option<LaserScan>,
+}
+
+impl RawSample {
+    /// Bytes held: the image's pixels and the scan's ranges.
+    pub fn heap_bytes(&self) -> usize {
+        let image = self.image.as_ref().map_or(0, |i| i.as_raw().len());
+        let scan = self
+            .scan
+            .as_ref()
+            .map_or(0, |s| std::mem::size_of_val(s.ranges.as_slice()));
+        std::mem::size_of::<Self>() + image + scan
+    }
 }
 
 /// Reads and decodes one dataset sample's image (when `image`) and scan
@@ -420,11 +517,23 @@ pub fn read_sample(
     crop: Crop,
     augment: impl FnOnce(&mut RgbImage),
 ) -> Result<PreparedSample, DataError> {
+    let raw = read_raw_sample(smp, inputs.image, inputs.scan)?;
+    prepare_raw(smp, &raw, inputs, crop, augment)
+}
+
+/// [`read_sample`]'s preparation of a sample already read (`smp` names its
+/// files in errors).
+fn prepare_raw(
+    smp: &Sample,
+    raw: &RawSample,
+    inputs: &InputSpec,
+    crop: Crop,
+    augment: impl FnOnce(&mut RgbImage),
+) -> Result<PreparedSample, DataError> {
     let err = |p: &std::path::Path, m: String| DataError::Sample {
         path: p.to_path_buf(),
         message: m,
     };
-    let raw = read_raw_sample(smp, inputs.image, inputs.scan)?;
     let points = inputs
         .scan_points(raw.scan.as_ref())
         .map_err(|e| err(&smp.scan, e.to_string()))?;

@@ -19,7 +19,7 @@ pub use self::format::{
 };
 pub use self::loader::{
     color_jitter, hsv_to_rgb, read_raw_sample, read_sample, rgb_to_hsv, Batch, ColorJitter,
-    EpochIter, Loader, LoaderConfig, RawSample,
+    EpochIter, Loader, LoaderConfig, RawSample, DEFAULT_CACHE_BYTES,
 };
 
 use std::path::PathBuf;

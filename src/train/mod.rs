@@ -19,7 +19,7 @@ pub mod uncertainty;
 
 pub use trainer::{
     evaluate_samples, evaluate_split, pose_stats, prepare_sample, train, train_until, TrainConfig,
-    TrainOutcome, TrainRun,
+    TrainOutcome, TrainRun, DEFAULT_CACHE_MB,
 };
 
 /// Errors of the training and evaluation library.

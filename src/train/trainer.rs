@@ -43,7 +43,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 /// The optimisation settings of a run (stored in checkpoints; `--resume`
-/// requires the same values except `epochs`, `eval_every` and `max_batches`).
+/// requires the same values except `epochs`, `eval_every`, `max_batches`,
+/// `workers` and `cache_mb`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
     /// Last epoch to train (1-based, inclusive).
@@ -62,10 +63,21 @@ pub struct TrainConfig {
     /// The paper's colour jitter on training images (random crops are always on).
     #[serde(default = "yes")]
     pub jitter: bool,
+    /// MiB of decoded training samples the loader keeps for later epochs
+    /// ([`crate::data::LoaderConfig::cache_bytes`]; 0: decode every epoch).
+    #[serde(default = "default_cache_mb")]
+    pub cache_mb: usize,
 }
 
 fn yes() -> bool {
     true
+}
+
+/// [`crate::data::DEFAULT_CACHE_BYTES`] in MiB.
+pub const DEFAULT_CACHE_MB: usize = crate::data::DEFAULT_CACHE_BYTES >> 20;
+
+fn default_cache_mb() -> usize {
+    DEFAULT_CACHE_MB
 }
 
 impl Default for TrainConfig {
@@ -81,6 +93,7 @@ impl Default for TrainConfig {
             workers: 2,
             max_batches: None,
             jitter: true,
+            cache_mb: DEFAULT_CACHE_MB,
         }
     }
 }
@@ -368,6 +381,7 @@ fn same_training(saved: &TrainConfig, now: &TrainConfig) -> Result<(), String> {
         eval_every: 0,
         max_batches: None,
         workers: 0,
+        cache_mb: 0,
         ..t.clone()
     };
     if norm(saved) != norm(now) {
@@ -826,6 +840,7 @@ impl TrainLoader {
     fn new(samples: &[Sample], cfg: &ModelConfig, tc: &TrainConfig) -> Result<Self, TrainError> {
         let mut lc = LoaderConfig::train(tc.batch, tc.seed);
         lc.workers = tc.workers.max(1);
+        lc.cache_bytes = tc.cache_mb.saturating_mul(1 << 20);
         if !tc.jitter {
             // Zero strengths: random crops without colour changes.
             lc.jitter = Some(ColorJitter {
