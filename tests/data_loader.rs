@@ -22,6 +22,15 @@ fn dataset() -> (tempfile::TempDir, Dataset) {
     (d, ds)
 }
 
+/// The train and eval splits together (12 samples).
+fn all_samples(ds: &Dataset) -> Vec<fusionloc::data::Sample> {
+    ds.split("train")
+        .unwrap()
+        .into_iter()
+        .chain(ds.split("eval").unwrap())
+        .collect()
+}
+
 fn pre() -> PreprocessConfig {
     PreprocessConfig {
         image_size: 32,
@@ -77,12 +86,7 @@ fn train_batches_have_the_right_shapes_and_stay_in_range() {
 fn shuffling_and_augmentation_are_reproducible_per_epoch() {
     let (_d, ds) = dataset();
     let p = pre();
-    let samples: Vec<_> = ds
-        .split("train")
-        .unwrap()
-        .into_iter()
-        .chain(ds.split("eval").unwrap())
-        .collect();
+    let samples = all_samples(&ds);
     let mut cfg = LoaderConfig::train(3, 5);
     cfg.workers = 1;
     let one = Loader::new(samples.clone(), &both(&p), cfg.clone()).unwrap();
@@ -122,12 +126,7 @@ fn shuffling_and_augmentation_are_reproducible_per_epoch() {
 fn the_decode_cache_gives_the_same_batches_and_keeps_to_its_budget() {
     let (d, ds) = dataset();
     let p = pre();
-    let samples: Vec<_> = ds
-        .split("train")
-        .unwrap()
-        .into_iter()
-        .chain(ds.split("eval").unwrap())
-        .collect();
+    let samples = all_samples(&ds);
     let mut cfg = LoaderConfig::train(3, 5);
     cfg.workers = 2;
     cfg.cache_bytes = 0;
@@ -152,7 +151,10 @@ fn the_decode_cache_gives_the_same_batches_and_keeps_to_its_budget() {
     }
     assert_eq!(collect(&on, 1), want1, "second epoch, from the cache");
     assert_eq!(on.cached_bytes(), filled);
-    assert!(off.epoch(1).any(|b| b.is_err()), "no cache: the files are read again");
+    assert!(
+        off.epoch(1).any(|b| b.is_err()),
+        "no cache: the files are read again"
+    );
     drop(d);
 }
 

@@ -25,6 +25,24 @@ use gemm::{AlignedBuf, Epilogue, ImageRows, PackedB, RowSource};
 pub use precision::{bf16_unavailable, ParsePrecisionError, Precision, NO_AMX_ENV};
 use rayon::prelude::*;
 
+/// A per-thread override of an on/off switch (`None`: the switch's own
+/// rule decides).
+type SwitchOverride = std::thread::LocalKey<std::cell::Cell<Option<bool>>>;
+
+/// Runs `f` with `key` set to `Some(on)` on this thread, restoring its
+/// previous value afterwards (also on panic): the `with_*` A/B switches of
+/// [`train`] and [`winograd`].
+fn with_override<T>(key: &'static SwitchOverride, on: bool, f: impl FnOnce() -> T) -> T {
+    struct Restore(&'static SwitchOverride, Option<bool>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            self.0.with(|o| o.set(self.1));
+        }
+    }
+    let _restore = Restore(key, key.with(|o| o.replace(Some(on))));
+    f()
+}
+
 /// im2col of a contiguous NHWC `(B, H, W, C)` f32 tensor: rows
 /// `(b, oy, ox)`, columns `(kh, kw, c)`; zero padding. Differentiable
 /// (backward = col2im, a scatter-add).

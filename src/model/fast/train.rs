@@ -67,14 +67,7 @@ thread_local! {
 /// Runs `f` with the kernels on or off for the models built and run on this
 /// thread (A/B comparisons in one process: tests, benchmarks).
 pub fn with_kernels<T>(on: bool, f: impl FnOnce() -> T) -> T {
-    struct Restore(Option<bool>);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            OVERRIDE.with(|o| o.set(self.0));
-        }
-    }
-    let _restore = Restore(OVERRIDE.with(|o| o.replace(Some(on))));
-    f()
+    super::with_override(&OVERRIDE, on, f)
 }
 
 thread_local! {

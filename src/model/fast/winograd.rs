@@ -56,14 +56,7 @@ thread_local! {
 /// benchmarks: both forms in one process, whatever the CPU or the
 /// environment). Convs decide on the thread that builds or calls them.
 pub fn with_enabled<T>(on: bool, f: impl FnOnce() -> T) -> T {
-    struct Restore(Option<bool>);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            OVERRIDE.with(|o| o.set(self.0));
-        }
-    }
-    let _restore = Restore(OVERRIDE.with(|o| o.replace(Some(on))));
-    f()
+    super::with_override(&OVERRIDE, on, f)
 }
 
 /// Whether a conv of this shape runs as Winograd F(2x2, 3x3).
