@@ -24,6 +24,9 @@
 //!   (+ ReLU) and the residual add + ReLU, forward and backward, at the
 //!   activation shapes of ResNet-34 at 256 x 256, batch 8 (rows = B H W).
 //!   Throughput: elements.
+//! * `winograd_weights/<C>x<C>/{load_time,from_torch}`: a 3x3 conv's
+//!   Winograd matrices from torch-layout weights, through the serial
+//!   load-time transform and the parallel one training uses.
 //! * `train_backbone/resnet34_b8`: the whole backbone's training forward and
 //!   backward at 256 x 256 (set `FUSIONLOC_NO_TRAIN_KERNELS=1` for the old
 //!   path).
@@ -376,6 +379,39 @@ fn train_backbone(c: &mut Criterion) {
     g.finish();
 }
 
+/// `winograd_weights/<C_in>x<C_out>/{load_time,from_torch}`: building a
+/// 3x3 conv's 16 Winograd matrices from torch-layout weights, as training
+/// does twice a step per conv: through the load-time transform (the weights
+/// re-laid out as `(9 C_in, C_out)`, then `WinogradWeights::new`: serial),
+/// and `WinogradWeights::from_torch` (parallel over the output panels).
+fn winograd_weights(c: &mut Criterion) {
+    let mut g = c.benchmark_group("winograd_weights");
+    g.sample_size(10)
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(secs());
+    for ch in [64, 128, 256, 512] {
+        let w: Vec<f32> = (0..ch * ch * 9).map(|i| (i % 97) as f32 * 0.01).collect();
+        let id = format!("{ch}x{ch}");
+        g.bench_function(BenchmarkId::new(&id, "load_time"), |bn| {
+            bn.iter(|| {
+                let mut kn = vec![0f32; 9 * ch * ch];
+                for o in 0..ch {
+                    for ci in 0..ch {
+                        for t in 0..9 {
+                            kn[(t * ch + ci) * ch + o] = w[(o * ch + ci) * 9 + t];
+                        }
+                    }
+                }
+                winograd::WinogradWeights::new(&kn, ch, ch)
+            })
+        });
+        g.bench_function(BenchmarkId::new(&id, "from_torch"), |bn| {
+            bn.iter(|| winograd::WinogradWeights::from_torch(&w, ch, ch, false))
+        });
+    }
+    g.finish();
+}
+
 criterion_group!(
     benches,
     convs,
@@ -384,6 +420,7 @@ criterion_group!(
     train_convs,
     train_conv_parts,
     train_bn,
-    train_backbone
+    train_backbone,
+    winograd_weights
 );
 criterion_main!(benches);
