@@ -3,7 +3,8 @@
 //! 420x240 JPEG, resize the short side and crop (the paper's 256 and the
 //! test models' 64), normalise to CHW floats. `resize_then_crop` is the
 //! reference path (`image`'s resize of the whole frame, then the crop) that
-//! `resize_crop` reproduces byte for byte.
+//! `resize_crop` reproduces byte for byte; `prepare_image` is `resize_crop`
+//! and `normalize` fused into one pass (the same floats).
 //!
 //! `cargo bench --bench preprocess` (reuses the release build's artifacts).
 
@@ -45,6 +46,10 @@ fn bench(c: &mut Criterion) {
         let crop = resize_crop(&img, s, Crop::Center);
         g.bench_with_input(BenchmarkId::new("normalize", s), &s, |b, _| {
             b.iter(|| black_box(cfg.normalize(&crop)))
+        });
+        // Resize, crop and normalise in one pass (what the service runs).
+        g.bench_with_input(BenchmarkId::new("prepare_image", s), &s, |b, _| {
+            b.iter(|| black_box(cfg.prepare_image(&img)))
         });
         g.bench_with_input(BenchmarkId::new("decode_and_prepare", s), &s, |b, _| {
             b.iter(|| {

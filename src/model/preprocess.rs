@@ -15,6 +15,8 @@ use crate::sensor::{LaserScan, ScanError};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
+mod resize;
+
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
@@ -158,83 +160,40 @@ fn triangle_taps(src: u32, dst: u32, out: std::ops::Range<u32>) -> Vec<(usize, V
     .collect()
 }
 
-/// `v.clamp(0.0, 255.0).round() as u8` (round half away from zero) without
-/// the `roundf` call that baseline x86-64 makes of `round`: for `v` in
-/// 0..=255 the fraction `v - trunc(v)` is exact in f32, so comparing it
-/// with 0.5 rounds exactly as `round` does (tested over every f32 step
-/// around each half-integer).
-#[inline]
-fn round_to_u8(v: f32) -> u8 {
-    let v = v.clamp(0.0, 255.0);
-    let t = v as u8;
-    if v - t as f32 >= 0.5 {
-        t + 1
-    } else {
-        t
+/// The kernel plan of `resize_crop(img, s, crop)`; `None` when the frame
+/// needs no resize (its short side is `s` already) or is empty: a plain crop.
+fn resize_plan(w: u32, h: u32, s: usize, crop: Crop) -> Option<resize::Plan> {
+    let (nw, nh) = short_side_dims(w, h, s);
+    if (nw, nh) == (w, h) || w == 0 || h == 0 {
+        return None;
     }
+    let su = s as u32;
+    let (x0, y0) = crop_origin(nw, nh, su, crop);
+    let (cw, ch) = (su.min(nw), su.min(nh));
+    Some(resize::Plan::new(
+        triangle_taps(w, nw, x0..x0 + cw),
+        triangle_taps(h, nh, y0..y0 + ch),
+    ))
 }
 
 /// `crop_square(&resize_short_side(img, s), s, crop)`, computing only the
 /// crop: the same bytes (tested against that reference), at a fraction of
 /// the work. `image`'s resize runs a vertical pass over every column into
 /// an RGBA f32 image, then a horizontal pass over every output column with
-/// per-pixel accessors; here the vertical pass covers only the source
-/// columns the crop reads, in 3 channels over contiguous rows, and the
-/// horizontal pass only the crop's columns. The arithmetic per value is the
-/// reference's (f32 multiply then add, taps in the same order, clamp to
-/// 0..=255, round half away from zero).
+/// per-pixel accessors; here each output row's vertical pass covers only the
+/// source columns the crop reads, and the horizontal pass only the crop's
+/// columns, 8 at a time with AVX2 (`resize.rs`). The arithmetic per value
+/// is the reference's (f32 multiply then add, taps in the same order, clamp
+/// to 0..=255, round half away from zero).
 pub fn resize_crop(img: &RgbImage, s: usize, crop: Crop) -> RgbImage {
     let (w, h) = img.dimensions();
-    let (nw, nh) = short_side_dims(w, h, s);
-    if (nw, nh) == (w, h) || w == 0 || h == 0 {
+    let Some(plan) = resize_plan(w, h, s, crop) else {
         return crop_square(&resize_short_side(img, s), s, crop);
-    }
-    let su = s as u32;
-    let (x0, y0) = crop_origin(nw, nh, su, crop);
-    let (cw, ch) = (su.min(nw), su.min(nh));
-    let cols = triangle_taps(w, nw, x0..x0 + cw);
-    let rows = triangle_taps(h, nh, y0..y0 + ch);
-    // Source columns the crop's horizontal taps read.
-    let c_lo = cols.iter().map(|(l, _)| *l).min().unwrap_or(0);
-    let c_hi = cols.iter().map(|(l, t)| l + t.len()).max().unwrap_or(0);
-    let span = c_hi - c_lo;
-    let src = img.as_raw();
-    let stride = w as usize * 3;
-    // Vertical pass: (ch, span, 3) f32.
-    let mut tmp = vec![0f32; ch as usize * span * 3];
-    for ((top, ws), dst) in rows.iter().zip(tmp.chunks_exact_mut(span * 3)) {
-        for (k, &wt) in ws.iter().enumerate() {
-            let start = (top + k) * stride + c_lo * 3;
-            let row = &src[start..start + span * 3];
-            for (d, &v) in dst.iter_mut().zip(row) {
-                *d += v as f32 * wt;
-            }
-        }
-    }
-    // Horizontal pass into the crop; each output column's source pixels
-    // as one slice of the vertical pass's row.
-    let cols: Vec<(std::ops::Range<usize>, Vec<f32>)> = cols
-        .into_iter()
-        .map(|(left, ws)| (((left - c_lo) * 3)..((left - c_lo + ws.len()) * 3), ws))
-        .collect();
-    let mut out = vec![0u8; cw as usize * ch as usize * 3];
-    for (line, dst) in tmp
-        .chunks_exact(span * 3)
-        .zip(out.chunks_exact_mut(cw as usize * 3))
-    {
-        for ((range, ws), px) in cols.iter().zip(dst.chunks_exact_mut(3)) {
-            let (mut r, mut g, mut b) = (0f32, 0f32, 0f32);
-            for (p, &wt) in line[range.clone()].chunks_exact(3).zip(ws) {
-                r += p[0] * wt;
-                g += p[1] * wt;
-                b += p[2] * wt;
-            }
-            px[0] = round_to_u8(r);
-            px[1] = round_to_u8(g);
-            px[2] = round_to_u8(b);
-        }
-    }
-    RgbImage::from_raw(cw, ch, out)
+    };
+    let (cw, ch) = plan.dims();
+    let mut out = vec![0u8; cw * ch * 3];
+    plan.run(img.as_raw(), w as usize * 3, resize::Output::Rgb8(&mut out));
+    RgbImage::from_raw(cw as u32, ch as u32, out)
         .unwrap_or_else(|| crop_square(&resize_short_side(img, s), s, crop))
 }
 
@@ -263,12 +222,32 @@ impl PreprocessConfig {
     }
 
     /// Resize, crop and normalise. Training passes a random `Crop::At`.
+    /// One pass: each row of the crop goes from the resize's 8-bit values
+    /// straight to normalised CHW floats (the same floats as
+    /// `normalize(&resize_crop(img, s, crop))`, tested), without the 8-bit
+    /// image in between.
     pub fn prepare_image_with(
         &self,
         img: &RgbImage,
         crop: Crop,
     ) -> Result<Vec<f32>, PreprocessError> {
-        self.prepare_image_augmented(img, crop, |_| {})
+        let (width, height) = img.dimensions();
+        if width < 8 || height < 8 {
+            return Err(PreprocessError::ImageTooSmall { width, height });
+        }
+        let Some(plan) = resize_plan(width, height, self.image_size, crop) else {
+            return Ok(self.normalize(&resize_crop(img, self.image_size, crop)));
+        };
+        let (cw, ch) = plan.dims();
+        let mut out = vec![0f32; 3 * cw * ch];
+        let (mean, std) = (self.mean, self.std);
+        let target = resize::Output::Chw {
+            out: &mut out,
+            mean,
+            std,
+        };
+        plan.run(img.as_raw(), width as usize * 3, target);
+        Ok(out)
     }
 
     /// Resize, crop, `augment` the 8-bit `S x S` crop in place (training's
@@ -578,12 +557,61 @@ mod tests {
                     "{w}x{h} -> {s} {crop:?}"
                 );
                 assert!(got == want, "{w}x{h} -> {s} {crop:?}: bytes differ");
+                // The portable kernel (a CPU without AVX2) gives them too.
+                if let Some(plan) = resize_plan(w, h, s, crop) {
+                    let mut bytes = vec![0u8; want.as_raw().len()];
+                    plan.run_portable(
+                        img.as_raw(),
+                        w as usize * 3,
+                        resize::Output::Rgb8(&mut bytes),
+                    );
+                    assert!(
+                        &bytes == want.as_raw(),
+                        "{w}x{h} -> {s} {crop:?}: portable bytes differ"
+                    );
+                    let cfg = PreprocessConfig::default();
+                    let mut floats = vec![0f32; bytes.len()];
+                    let (mean, std) = (cfg.mean, cfg.std);
+                    plan.run_portable(
+                        img.as_raw(),
+                        w as usize * 3,
+                        resize::Output::Chw {
+                            out: &mut floats,
+                            mean,
+                            std,
+                        },
+                    );
+                    let two_step = cfg.normalize(&want);
+                    assert!(
+                        floats
+                            .iter()
+                            .zip(&two_step)
+                            .all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{w}x{h} -> {s} {crop:?}: portable normalisation differs"
+                    );
+                }
+                // And the fused inference path the same floats as
+                // normalising the 8-bit crop.
+                let cfg = PreprocessConfig {
+                    image_size: s,
+                    ..Default::default()
+                };
+                let fused = cfg.prepare_image_with(&img, crop).unwrap();
+                let two_step = cfg.normalize(&want);
+                assert_eq!(fused.len(), two_step.len());
+                assert!(
+                    fused
+                        .iter()
+                        .zip(&two_step)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{w}x{h} -> {s} {crop:?}: fused normalisation differs"
+                );
             }
         }
     }
 
     #[test]
-    fn round_to_u8_equals_clamp_and_round() {
+    fn round_to_byte_equals_clamp_and_round() {
         let mut probes = vec![-1.0f32, -0.0, 0.0, 255.0, 255.4, 255.5, 256.0, 1e9];
         for i in 0..=255u32 {
             for base in [i as f32, i as f32 + 0.5] {
@@ -602,7 +630,7 @@ mod tests {
             }
         }
         for v in probes {
-            assert_eq!(round_to_u8(v), v.clamp(0.0, 255.0).round() as u8, "{v}");
+            assert_eq!(resize::round_to_byte(v), v.clamp(0.0, 255.0).round(), "{v}");
         }
     }
 
