@@ -251,8 +251,8 @@ impl PreprocessConfig {
     }
 
     /// Resize, crop, `augment` the 8-bit `S x S` crop in place (training's
-    /// colour jitter), normalise: the one image path, with the identity as
-    /// `augment` everywhere but in training.
+    /// colour jitter), normalise: with the identity as `augment` the same
+    /// floats as [`Self::prepare_image_with`], in two passes.
     pub fn prepare_image_augmented(
         &self,
         img: &RgbImage,
@@ -407,7 +407,15 @@ impl InputSpec {
         image: Option<&RgbImage>,
         crop: Crop,
     ) -> Result<Vec<f32>, PrepareError> {
-        self.image_pixels_augmented(image, crop, |_| {})
+        if !self.image {
+            return Ok(Vec::new());
+        }
+        let image = image.ok_or(PrepareError::Missing(Input::Image))?;
+        // The one-pass form: the same floats as the augmented path with
+        // the identity.
+        self.preprocess
+            .prepare_image_with(image, crop)
+            .map_err(PrepareError::Image)
     }
 
     /// [`Self::image_pixels`] with `augment` applied to the 8-bit crop
