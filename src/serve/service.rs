@@ -5,7 +5,7 @@
 //! response it returns.
 
 use super::backend::ActiveModel;
-use super::batcher::{BatchError, Job};
+use super::batcher::{BatchError, Job, Outcome};
 use super::config::{BatchConfig, Limits};
 use super::fair::FairPool;
 use super::outbox::OutboxCounters;
@@ -319,7 +319,7 @@ impl Service {
                         incoming,
                         key_site,
                         key_robot,
-                        site.as_deref(),
+                        site.as_ref(),
                         received,
                         &mut response,
                     )
@@ -366,7 +366,7 @@ impl Service {
         incoming: Incoming<'_>,
         key_site: &str,
         key_robot: &str,
-        site: Option<&Site>,
+        site: Option<&Arc<Site>>,
         received: Instant,
         response: &mut RelocalizeResponse,
     ) -> Result<Status, Rejection> {
@@ -495,43 +495,31 @@ impl Service {
         };
         // Decode and preprocess on the pool, off the async runtime; the
         // pool takes the sites' jobs in turn (one site's big images queue
-        // behind each other, not in front of another site's requests).
+        // behind each other, not in front of another site's requests). The
+        // pool thread hands the prepared sample to the site's batcher
+        // itself: the request's path has no wake-up of this task between
+        // preprocessing and inference.
         let (tx, rx) = oneshot::channel();
         let limits = ImageLimits {
             max_bytes: self.limits.max_image_bytes,
             max_width: self.limits.max_image_width,
             max_height: self.limits.max_image_height,
         };
-        let prep_model = model.clone();
+        let site_handle = site.clone();
         self.pool.spawn(key_site, move || {
             let t0 = Instant::now();
-            let r = prepare(&prep_model, image.as_ref(), scan.as_ref(), &limits);
-            let _ = tx.send((r, t0.elapsed()));
+            let r = prepare(&model, image.as_ref(), scan.as_ref(), &limits);
+            let took = t0.elapsed();
+            let queued =
+                r.and_then(|sample| enqueue(&site_handle, sample, model, deadline, budget_ms));
+            let _ = tx.send((queued, took));
         });
-        let (prepared, preprocess_time) = rx
+        let (queued, preprocess_time) = rx
             .await
             .map_err(|_| reject(Status::Internal, "preprocessing task failed"))?;
         let timings = response.timings.get_or_insert_with(Timings::default);
         timings.preprocess_us = preprocess_time.as_micros() as u64;
-        let sample = prepared?;
-        if deadline.is_some_and(|d| Instant::now() >= d) {
-            return Err(reject(
-                Status::DeadlineExceeded,
-                format!("deadline of {budget_ms} ms passed during preprocessing"),
-            ));
-        }
-
-        let (tx, rx) = oneshot::channel();
-        let job = Job {
-            sample,
-            prepared_for: model,
-            enqueued: Instant::now(),
-            deadline,
-            reply: tx,
-        };
-        if site.submit(job).is_err() {
-            return Err(reject(Status::ShuttingDown, "site is stopping"));
-        }
+        let rx = queued?;
         let out = rx
             .await
             .map_err(|_| reject(Status::Internal, "inference thread failed"))?;
@@ -582,6 +570,35 @@ impl Service {
         .await;
         drained
     }
+}
+
+/// Hands a prepared sample to `site`'s batcher (unless the deadline passed
+/// while it was prepared); the receiver gets the batcher's one outcome.
+fn enqueue(
+    site: &Site,
+    sample: PreparedSample,
+    model: Arc<ActiveModel>,
+    deadline: Option<Instant>,
+    budget_ms: u32,
+) -> Result<oneshot::Receiver<Outcome>, Rejection> {
+    if deadline.is_some_and(|d| Instant::now() >= d) {
+        return Err(reject(
+            Status::DeadlineExceeded,
+            format!("deadline of {budget_ms} ms passed during preprocessing"),
+        ));
+    }
+    let (tx, rx) = oneshot::channel();
+    let job = Job {
+        sample,
+        prepared_for: model,
+        enqueued: Instant::now(),
+        deadline,
+        reply: tx,
+    };
+    if site.submit(job).is_err() {
+        return Err(reject(Status::ShuttingDown, "site is stopping"));
+    }
+    Ok(rx)
 }
 
 /// The wire status of a batcher error.
