@@ -5,8 +5,9 @@
 # default model (`fusionloc model init --variant fusionloc`: ResNet-34 at
 # 256x256, 1,024 points) unless MODEL_ARGS says otherwise. Binaries alternate
 # within each round so they see the same machine. Prints per run the mean /
-# p50 / p99 round trip, the server's mean preprocess / queue / forward and
-# the overhead (mean round trip - mean forward).
+# p50 / p99 round trip, the server's mean preprocess / queue / forward, the
+# overhead (mean round trip - mean forward) and its transport and hand-off
+# parts.
 #   cargo build --release && BINS="new=target/release/fusionloc" scripts/service-overhead.sh
 #   BINS="old=/path/to/old/fusionloc new=target/release/fusionloc" ROUNDS=3 scripts/service-overhead.sh
 set -euo pipefail
@@ -39,6 +40,11 @@ print(f"round {sys.argv[3]} {sys.argv[2]:>6} (load {sys.argv[4]}): {r['ok']}/{r[
       f"round trip mean / p50 / p99 {l['mean_ms']:.1f} / {l['p50_ms']:.1f} / {l['p99_ms']:.1f} ms; "
       f"preprocess {r['mean_preprocess_ms']:.2f}, queue {r['mean_queue_ms']:.2f}, forward {r['mean_inference_ms']:.1f} ms "
       f"(batch {r['mean_batch_size']:.2f}); overhead {r['service_overhead_ms']:.2f} ms")
+# The overhead's parts: transport = robot round trip - the server's
+# receipt-to-reply time; hand-offs = that time - preprocess - queue - forward.
+s = r["server_latency"]
+print(f"    transport {l['mean_ms'] - s['mean_ms']:.2f} ms, hand-offs "
+      f"{s['mean_ms'] - r['mean_preprocess_ms'] - r['mean_queue_ms'] - r['mean_inference_ms']:.2f} ms")
 PY
   done
 done
