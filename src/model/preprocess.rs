@@ -504,6 +504,23 @@ mod tests {
         let tiny = RgbImage::new(4, 4);
         let e = both.prepare(Some(&tiny), Some(&scan)).unwrap_err();
         assert_eq!(e.input(), Input::Image);
+        // The service's one-pass image path and training's augmented path
+        // with the identity give the same floats.
+        let camera = noisy(420, 240, 7);
+        let spec = InputSpec::both(PreprocessConfig {
+            image_size: 64,
+            ..Default::default()
+        });
+        for crop in [Crop::Center, Crop::At { fx: 0.2, fy: 0.9 }] {
+            let one = spec.image_pixels(Some(&camera), crop).unwrap();
+            let two = spec
+                .image_pixels_augmented(Some(&camera), crop, |_| {})
+                .unwrap();
+            assert!(one
+                .iter()
+                .map(|v| v.to_bits())
+                .eq(two.iter().map(|v| v.to_bits())));
+        }
     }
 
     #[test]
