@@ -8,7 +8,8 @@
 //! the centre crop without jitter. Decoding and preparing is the model's one
 //! path ([`read_sample`] over [`InputSpec`], as at serving time); the loader
 //! only picks the crop and the jitter, applied to the 8-bit crop through
-//! [`InputSpec::image_pixels_augmented`]. Inputs the model does not read are
+//! [`InputSpec::image_pixels_augmented`] (without jitter it prepares as the
+//! server does, [`InputSpec::image_pixels`]). Inputs the model does not read are
 //! neither read nor decoded.
 //!
 //! Reproducibility: the epoch's order is a ChaCha8 shuffle of
@@ -389,7 +390,7 @@ fn prepare_sample(
         .ok_or_else(|| DataError::Loader(format!("sample index {index} out of range")))?;
     let raw = cache.get_or_read(index, || read_raw_sample(smp, inputs.image, inputs.scan))?;
     match cfg.jitter {
-        None => prepare_raw(smp, &raw, inputs, Crop::Center, |_| {}),
+        None => prepare_raw(smp, &raw, inputs, Crop::Center, None::<fn(&mut RgbImage)>),
         Some(j) => {
             let mut rng =
                 ChaCha8Rng::seed_from_u64(mix_seed(cfg.seed ^ 0xa076_1d64, epoch, index as u64));
@@ -397,9 +398,13 @@ fn prepare_sample(
                 fx: rng.random::<f32>(),
                 fy: rng.random::<f32>(),
             };
-            prepare_raw(smp, &raw, inputs, crop, |img| {
-                color_jitter(img, &j, &mut rng)
-            })
+            prepare_raw(
+                smp,
+                &raw,
+                inputs,
+                crop,
+                Some(|img: &mut RgbImage| color_jitter(img, &j, &mut rng)),
+            )
         }
     }
 }
@@ -506,29 +511,30 @@ pub fn read_raw_sample(smp: &Sample, image: bool, scan: bool) -> Result<RawSampl
 }
 
 /// Reads one dataset sample from disk and prepares it for a model reading
-/// `inputs`: the one decode ([`read_raw_sample`]) + prepare of dataset
-/// samples (the loader and evaluation's `train::prepare_sample` use it).
-/// Only the inputs the model reads are read and decoded; `crop` and
-/// `augment` (applied to the 8-bit crop) as in
-/// [`InputSpec::image_pixels_augmented`].
+/// `inputs`, without augmentation: the one decode ([`read_raw_sample`]) +
+/// the server's preparation ([`InputSpec::image_pixels`], `crop`) of
+/// dataset samples (evaluation's `train::prepare_sample` uses it; the
+/// loader prepares what it has read the same way). Only the inputs the
+/// model reads are read and decoded.
 pub fn read_sample(
     smp: &Sample,
     inputs: &InputSpec,
     crop: Crop,
-    augment: impl FnOnce(&mut RgbImage),
 ) -> Result<PreparedSample, DataError> {
     let raw = read_raw_sample(smp, inputs.image, inputs.scan)?;
-    prepare_raw(smp, &raw, inputs, crop, augment)
+    prepare_raw(smp, &raw, inputs, crop, None::<fn(&mut RgbImage)>)
 }
 
-/// [`read_sample`]'s preparation of a sample already read (`smp` names its
-/// files in errors).
+/// The preparation of a sample already read (`smp` names its files in
+/// errors): with `augment` (applied to the 8-bit crop) as in
+/// [`InputSpec::image_pixels_augmented`], without it as
+/// [`InputSpec::image_pixels`] (one pass, the same floats as the identity).
 fn prepare_raw(
     smp: &Sample,
     raw: &RawSample,
     inputs: &InputSpec,
     crop: Crop,
-    augment: impl FnOnce(&mut RgbImage),
+    augment: Option<impl FnOnce(&mut RgbImage)>,
 ) -> Result<PreparedSample, DataError> {
     let err = |p: &std::path::Path, m: String| DataError::Sample {
         path: p.to_path_buf(),
@@ -537,9 +543,11 @@ fn prepare_raw(
     let points = inputs
         .scan_points(raw.scan.as_ref())
         .map_err(|e| err(&smp.scan, e.to_string()))?;
-    let image = inputs
-        .image_pixels_augmented(raw.image.as_ref(), crop, augment)
-        .map_err(|e| err(&smp.image, e.to_string()))?;
+    let image = match augment {
+        Some(f) => inputs.image_pixels_augmented(raw.image.as_ref(), crop, f),
+        None => inputs.image_pixels(raw.image.as_ref(), crop),
+    }
+    .map_err(|e| err(&smp.image, e.to_string()))?;
     Ok(PreparedSample { image, points })
 }
 

@@ -179,7 +179,7 @@ pub fn pose_stats(poses: &[Pose2]) -> PoseStats {
 /// model config's [`crate::model::preprocess::InputSpec`], centre crop; see
 /// [`crate::data::read_sample`]).
 pub fn prepare_sample(cfg: &ModelConfig, s: &Sample) -> Result<PreparedSample, TrainError> {
-    Ok(read_sample(s, &cfg.inputs(), Crop::Center, |_| {})?)
+    Ok(read_sample(s, &cfg.inputs(), Crop::Center)?)
 }
 
 /// Predicts every sample through `predictor` in batches of `batch`
