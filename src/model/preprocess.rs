@@ -516,10 +516,7 @@ mod tests {
             let two = spec
                 .image_pixels_augmented(Some(&camera), crop, |_| {})
                 .unwrap();
-            assert!(one
-                .iter()
-                .map(|v| v.to_bits())
-                .eq(two.iter().map(|v| v.to_bits())));
+            assert!(same_bits(&one, &two), "{crop:?}");
         }
     }
 
@@ -533,6 +530,11 @@ mod tests {
             Crop::At { fx: 1.0, fy: 0.0 },
         );
         assert_eq!(c.dimensions(), (256, 256));
+    }
+
+    /// Same length and the same f32 bit patterns.
+    fn same_bits(a: &[f32], b: &[f32]) -> bool {
+        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
     }
 
     /// A deterministic noisy image (an LCG), so every tap weight matters.
@@ -608,10 +610,7 @@ mod tests {
                     );
                     let two_step = cfg.normalize(&want);
                     assert!(
-                        floats
-                            .iter()
-                            .zip(&two_step)
-                            .all(|(a, b)| a.to_bits() == b.to_bits()),
+                        same_bits(&floats, &two_step),
                         "{w}x{h} -> {s} {crop:?}: portable normalisation differs"
                     );
                 }
@@ -622,13 +621,8 @@ mod tests {
                     ..Default::default()
                 };
                 let fused = cfg.prepare_image_with(&img, crop).unwrap();
-                let two_step = cfg.normalize(&want);
-                assert_eq!(fused.len(), two_step.len());
                 assert!(
-                    fused
-                        .iter()
-                        .zip(&two_step)
-                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    same_bits(&fused, &cfg.normalize(&want)),
                     "{w}x{h} -> {s} {crop:?}: fused normalisation differs"
                 );
             }
