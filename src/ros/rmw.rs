@@ -3,26 +3,45 @@
 //! and service reply carries, and the liveliness tokens of the ROS graph.
 //! The transport (`serve::ros2`, `client::ros2`) declares them on a session.
 //!
-//! Checked against rmw_zenoh's `docs/design.md` and its sources
-//! (`liveliness_utils.cpp`, `attachment_helpers.cpp`, `type_support_common.cpp`);
-//! docs/ROS2.md names the releases.
+//! Checked against the rmw_zenoh_cpp release trees (the ROS build farm's
+//! release repository, tags `release/<distro>/rmw_zenoh_cpp/<version>`:
+//! Humble 0.1.x, Jazzy 0.2.0–0.2.10, Kilted 0.6.x, Rolling 0.3–0.12,
+//! Lyrical 0.10.5): `liveliness_utils.cpp`, `attachment_helpers.cpp`,
+//! `rmw_publisher_data.cpp`, `buffer_endpoint_helpers.hpp`; docs/ROS2.md
+//! says which release does what.
 //!
 //! - Topic / service key: `<domain>/<fully qualified name without the leading
 //!   slash>/<dds type>/<type hash>`, e.g.
 //!   `0/robot1/scan/sensor_msgs::msg::dds_::LaserScan_/RIHS01_64c1…`.
+//!   Rolling 0.12 / Lyrical 0.10.5 add per-subscriber channels under a
+//!   topic key for types with an unbounded `uint8[]` ([`Channel`]).
 //! - Liveliness token: `@ros2_lv/<domain>/<zid>/<node id>/<entity id>/<kind>/
-//!   <enclave>/<namespace>/<node>[/<topic>/<dds type>/<hash>/<qos>]`, every
-//!   `/` inside a name replaced by `%` (an empty namespace or enclave is `%`).
+//!   <enclave>/<namespace>/<node>[/<topic>/<dds type>/<hash>/<qos>[/<backends>]]`,
+//!   every `/` inside a name replaced by `%` (an empty namespace or enclave is `%`).
+//! - GID of an entity: XXH3-128 (seed 0) of its whole token ([`gid_of`]).
 //! - Attachment: two layouts, see [`AttachmentLayout`].
 
-use sha2::{Digest, Sha256};
+use std::fmt::Write as _;
 
 /// Liveliness admin space of rmw_zenoh's graph.
 pub const ADMIN_SPACE: &str = "@ros2_lv";
 
-/// A QoS chunk with every policy at rmw_zenoh's default (reliable, volatile,
-/// keep last) and depth 10, as rclcpp's default publisher/subscription QoS.
-pub const QOS_DEFAULT_DEPTH_10: &str = "::,10:,:,:,,";
+/// The QoS chunk of rclcpp's default publisher/subscription QoS: reliable,
+/// **volatile**, keep last 10, default deadline, lifespan and liveliness.
+///
+/// rmw_zenoh writes only the policies that differ from its own defaults and
+/// leaves the others empty (`<reliability>:<durability>:<history>,<depth>:
+/// <deadline>:<lifespan>:<liveliness>`; reliable = 1, transient local = 1,
+/// volatile = 2). Its default durability was TRANSIENT_LOCAL in Humble
+/// 0.1.0–0.1.1, Jazzy 0.2.0–0.2.2 and Rolling 0.3–0.4 and is VOLATILE since,
+/// so an empty durability (`::,10:,:,:,,`) reads differently by release;
+/// volatile written out reads the same everywhere.
+pub const QOS_RELIABLE_VOLATILE_DEPTH_10: &str = ":2:,10:,:,:,,";
+
+/// The 14th token chunk of a CPU-only buffer-aware subscription (Rolling
+/// 0.12, Lyrical 0.10.5): a buffer-aware publisher sends such a subscriber
+/// its messages on [`Channel::BufCpu`].
+pub const BACKENDS_CPU: &str = "backends:cpu:";
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum RmwError {
@@ -30,6 +49,8 @@ pub enum RmwError {
     BadAttachment(usize),
     #[error("key {0:?} is not <domain>/<name>/<type>/<hash>")]
     BadKey(String),
+    #[error("liveliness token {0:?} is not an rmw_zenoh entity token")]
+    BadToken(String),
 }
 
 /// Graph entity kinds of liveliness tokens.
@@ -43,6 +64,19 @@ pub enum EntityKind {
 }
 
 impl EntityKind {
+    /// The kind from its token code (`NN`, `MP`, ...).
+    pub fn from_code(code: &str) -> Option<Self> {
+        [
+            Self::Node,
+            Self::Publisher,
+            Self::Subscription,
+            Self::ServiceServer,
+            Self::ServiceClient,
+        ]
+        .into_iter()
+        .find(|k| k.code() == code)
+    }
+
     pub fn code(self) -> &'static str {
         match self {
             Self::Node => "NN",
@@ -102,17 +136,137 @@ pub fn data_key(domain: u32, fq_name: &str, dds_type: &str, hash: &str) -> Strin
     )
 }
 
-/// The parts of a data key: (domain, fully qualified name, dds type, hash).
-pub fn parse_data_key(key: &str) -> Result<(u32, String, &str, &str), RmwError> {
+/// Where on a topic's key a publication travels.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Channel {
+    /// The topic key itself (every release; and Rolling 0.12 publishers of
+    /// non-buffer types, or transient local ones).
+    Base,
+    /// `<key>/_buf_cpu`: a Rolling 0.12 / Lyrical 0.10.5 buffer-aware
+    /// publisher (a type with an unbounded `uint8[]`, such as
+    /// CompressedImage, not transient local) sends here for every
+    /// subscriber whose token says [`BACKENDS_CPU`]. Plain CDR, the usual
+    /// attachment.
+    BufCpu,
+    /// `<key>/_buf/<subscriber gid hex>`: the same publisher's channel for
+    /// one subscriber that said other backends, or none at all (an older
+    /// subscriber, which never subscribes there). CPU buffers are plain CDR.
+    Buf(String),
+}
+
+/// Suffix of [`Channel::BufCpu`].
+pub const BUF_CPU: &str = "_buf_cpu";
+/// Chunk before the GID of [`Channel::Buf`].
+pub const BUF: &str = "_buf";
+
+impl Channel {
+    /// The channel's key under the topic key `base`.
+    pub fn key(&self, base: &str) -> String {
+        match self {
+            Self::Base => base.to_string(),
+            Self::BufCpu => format!("{base}/{BUF_CPU}"),
+            Self::Buf(gid_hex) => format!("{base}/{BUF}/{gid_hex}"),
+        }
+    }
+}
+
+/// A data key's parts.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DataKey<'a> {
+    pub domain: u32,
+    /// Fully qualified name, with the leading `/`.
+    pub name: String,
+    pub dds_type: &'a str,
+    pub hash: &'a str,
+    pub channel: Channel,
+}
+
+/// Splits a data key (with or without a buffer channel suffix).
+pub fn parse_data_key(key: &str) -> Result<DataKey<'_>, RmwError> {
     let bad = || RmwError::BadKey(key.chars().take(160).collect());
-    let (domain, rest) = key.split_once('/').ok_or_else(bad)?;
+    let (key_part, channel) = if let Some(k) = key.strip_suffix(&format!("/{BUF_CPU}")) {
+        (k, Channel::BufCpu)
+    } else {
+        match key.rsplit_once('/') {
+            Some((k, gid))
+                if gid.len() == 32
+                    && gid.bytes().all(|b| b.is_ascii_hexdigit())
+                    && k.ends_with(&format!("/{BUF}")) =>
+            {
+                (&k[..k.len() - BUF.len() - 1], Channel::Buf(gid.to_string()))
+            }
+            _ => (key, Channel::Base),
+        }
+    };
+    let (domain, rest) = key_part.split_once('/').ok_or_else(bad)?;
     let domain: u32 = domain.parse().map_err(|_| bad())?;
     let (rest, hash) = rest.rsplit_once('/').ok_or_else(bad)?;
     let (name, ty) = rest.rsplit_once('/').ok_or_else(bad)?;
     if name.is_empty() || ty.is_empty() || hash.is_empty() {
         return Err(bad());
     }
-    Ok((domain, format!("/{name}"), ty, hash))
+    Ok(DataKey {
+        domain,
+        name: format!("/{name}"),
+        dds_type: ty,
+        hash,
+        channel,
+    })
+}
+
+/// An entity's liveliness token, read back.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EntityToken {
+    pub domain: u32,
+    pub zid: String,
+    pub kind: EntityKind,
+    /// The node's namespace (`/` or `/robot1`).
+    pub namespace: String,
+    pub node: String,
+    /// Fully qualified topic or service name.
+    pub fq_name: String,
+    pub dds_type: String,
+    pub hash: String,
+    pub qos: String,
+    /// The 14th chunk, when present (e.g. [`BACKENDS_CPU`]).
+    pub backends: Option<String>,
+}
+
+impl EntityToken {
+    /// Parses a publisher, subscription, service or client token (not a
+    /// node's: it has no topic).
+    pub fn parse(token: &str) -> Result<Self, RmwError> {
+        let bad = || RmwError::BadToken(token.chars().take(160).collect());
+        let parts: Vec<&str> = token.split('/').collect();
+        if !(13..=14).contains(&parts.len()) || parts[0] != ADMIN_SPACE {
+            return Err(bad());
+        }
+        let demangle = |s: &str| s.replace('%', "/");
+        Ok(Self {
+            domain: parts[1].parse().map_err(|_| bad())?,
+            zid: parts[2].to_string(),
+            kind: EntityKind::from_code(parts[5]).ok_or_else(bad)?,
+            namespace: demangle(parts[7]),
+            node: parts[8].to_string(),
+            fq_name: demangle(parts[9]),
+            dds_type: demangle(parts[10]),
+            hash: parts[11].to_string(),
+            qos: parts[12].to_string(),
+            backends: parts.get(13).map(|b| b.to_string()),
+        })
+    }
+
+    /// Where a Rolling 0.12 buffer-aware publisher sends this subscriber
+    /// its messages (`rmw_publisher_data.cpp`, `on_subscriber_discovered`):
+    /// the shared CPU channel when the subscriber said exactly
+    /// [`BACKENDS_CPU`], else its own channel, named by the GID of `token`.
+    pub fn buffer_channel(&self, token: &str) -> Channel {
+        if self.backends.as_deref() == Some(BACKENDS_CPU) {
+            Channel::BufCpu
+        } else {
+            Channel::Buf(gid_hex(&gid_of(token)))
+        }
+    }
 }
 
 /// Who declares a token: the session's Zenoh id and the node's place.
@@ -166,13 +320,21 @@ impl NodeIdentity {
     }
 }
 
-/// A 16-byte GID for an entity, derived from its liveliness token (rmw_zenoh
-/// also derives it from the token, with another hash; a GID is opaque).
+/// The 16-byte GID of an entity, as rmw_zenoh derives it
+/// (`liveliness_utils.cpp`, every release): XXH3-128 with seed 0 of the
+/// entity's whole liveliness token, low 64 bits then high 64 bits, each
+/// little endian. `ros2 topic info -v` shows it; attachments carry it.
 pub fn gid_of(token: &str) -> [u8; 16] {
-    let d = Sha256::digest(token.as_bytes());
-    let mut g = [0u8; 16];
-    g.copy_from_slice(&d[..16]);
-    g
+    xxhash_rust::xxh3::xxh3_128_with_seed(token.as_bytes(), 0).to_le_bytes()
+}
+
+/// A GID as rmw_zenoh writes it into a key: 32 lowercase hex digits, bytes
+/// in order.
+pub fn gid_hex(gid: &[u8; 16]) -> String {
+    gid.iter().fold(String::with_capacity(32), |mut s, b| {
+        let _ = write!(s, "{b:02x}");
+        s
+    })
 }
 
 /// The metadata rmw_zenoh attaches to each publication, request and reply.
@@ -193,15 +355,15 @@ pub struct Attachment {
 #[serde(rename_all = "lowercase")]
 pub enum AttachmentLayout {
     /// 33 bytes: `i64 sequence_number, i64 source_timestamp, 0x10, gid[16]`.
-    /// rmw_zenoh 0.2.4 on (Jazzy), 0.6.0 on (Kilted), Rolling (Humble's
-    /// binaries: not checked).
+    /// Jazzy 0.2.4 on, every Kilted release (0.6.x), Rolling 0.6.0 on,
+    /// Lyrical, and Humble 0.1.2 on (backported).
     #[default]
     Compact,
     /// 77 bytes: each field behind its name as a string:
     /// `"sequence_number", i64, "source_timestamp", i64, "source_gid", 0x10, gid[16]`.
-    /// rmw_zenoh 0.2.0 to 0.2.3 (Jazzy) and the Kilted/Rolling releases
-    /// before 0.6.0 (Zenoh 1.x, before the wire-breaking change of PRs
-    /// #601/#605).
+    /// Jazzy 0.2.0 to 0.2.3, Rolling up to 0.5.0, Humble 0.1.0 and 0.1.1
+    /// (before the wire-breaking change of rmw_zenoh PRs #601/#605). The GID
+    /// is 16 bytes in every release, Humble's too.
     Labelled,
 }
 
@@ -373,13 +535,15 @@ mod tests {
         );
         assert_eq!(qualify("/", "scan"), "/scan");
         assert_eq!(qualify("", "/abs/topic"), "/abs/topic");
+        let k = parse_data_key("3/robot1/camera/image_raw/compressed/sensor_msgs::msg::dds_::CompressedImage_/RIHS01_ab").unwrap();
         assert_eq!(
-            parse_data_key("3/robot1/camera/image_raw/compressed/sensor_msgs::msg::dds_::CompressedImage_/RIHS01_ab").unwrap(),
+            (k.domain, k.name.as_str(), k.dds_type, k.hash, k.channel),
             (
                 3,
-                "/robot1/camera/image_raw/compressed".to_string(),
+                "/robot1/camera/image_raw/compressed",
                 "sensor_msgs::msg::dds_::CompressedImage_",
-                "RIHS01_ab"
+                "RIHS01_ab",
+                Channel::Base
             )
         );
         assert!(parse_data_key("x/a/b/c").is_err());
@@ -408,5 +572,123 @@ mod tests {
             "@ros2_lv/0/8b20917502ee955ac4476e0266340d5c/0/10/MP/%/%/talker/%chatter/std_msgs::msg::dds_::String_/RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18/::,7:,:,:,,"
         );
         assert_ne!(gid_of("a"), gid_of("b"));
+    }
+
+    /// XXH3-128 (seed 0) of the reference implementation (python `xxhash`
+    /// 3.x, `xxh3_128(data).intdigest()`), over inputs that cover each of
+    /// the algorithm's length classes (0-16, 17-128, 129-240, longer).
+    #[test]
+    fn gids_are_rmw_zenohs_xxh3_of_the_token() {
+        let vectors: [(usize, u128); 13] = [
+            (0, 0x99aa06d3014798d86001c324468d497f),
+            (1, 0x495b62073ef70ca44c5cca45d0f4811f),
+            (3, 0x46f66cb93538156515f7093b173d005c),
+            (16, 0xda917c385cc874c00d463cb04ceffbaf),
+            (17, 0xd443578f2c4e2fb495c34448580e19c8),
+            (100, 0xaacc1d3c47a4615020d4a7247ef15e39),
+            (128, 0x22c34350373a38ae5b77925b2c683a12),
+            (129, 0xc4a7d8f7893f2090d6d9e73553568be1),
+            (200, 0x7d5b21c921158e644ec0706f02ef2a5b),
+            (240, 0xe29d70b8920fd24bc6ed4333f79384f8),
+            (241, 0xf91b3cb8ed0fa91a07525dbc14902c7f),
+            (500, 0x8f54717132f6993e821bfabe31bf88ff),
+            (1000, 0xe719034ed2c87a3684b0c79e3e1ac40e),
+        ];
+        let mut bad = Vec::new();
+        for (n, want) in vectors {
+            let data: Vec<u8> = (0..n).map(|i| ((i * 31 + 7) % 251) as u8).collect();
+            if xxhash_rust::xxh3::xxh3_128_with_seed(&data, 0) != want {
+                bad.push(n);
+            }
+        }
+        assert!(bad.is_empty(), "wrong for {bad:?} bytes");
+        // rmw_zenoh stores low64 then high64, little endian: the byte
+        // reverse of the digest's hex. The design.md example publisher:
+        let t = "@ros2_lv/0/8b20917502ee955ac4476e0266340d5c/0/10/MP/%/%/talker/%chatter/std_msgs::msg::dds_::String_/RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18/::,7:,:,:,,";
+        assert_eq!(gid_hex(&gid_of(t)), "eb85fa883b7846dc448a4501890ad062");
+        // A 247-byte subscription token with the backends chunk (the
+        // chunk is part of what is hashed).
+        let t = "@ros2_lv/0/8b20917502ee955ac4476e0266340d5c/0/3/MS/%/%robot1/fusionloc/%robot1%camera%image_raw%compressed/sensor_msgs::msg::dds_::CompressedImage_/RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a/:2:,10:,:,:,,/backends:cpu:";
+        assert_eq!(t.len(), 247);
+        assert_eq!(gid_hex(&gid_of(t)), "38b5e2c222f044f824092dc7d85b9f35");
+    }
+
+    #[test]
+    fn the_qos_chunk_says_volatile_explicitly() {
+        // reliability empty (reliable is the default everywhere), durability
+        // 2 = VOLATILE, keep last 10, the rest default.
+        let parts: Vec<&str> = QOS_RELIABLE_VOLATILE_DEPTH_10.split(':').collect();
+        assert_eq!(parts.len(), 6);
+        assert_eq!((parts[0], parts[1], parts[2]), ("", "2", ",10"));
+        assert_eq!(&parts[3..], [",", ",", ",,"]);
+    }
+
+    #[test]
+    fn buffer_channel_keys_parse_back_to_their_topic() {
+        let base = "0/robot1/camera/image_raw/compressed/sensor_msgs::msg::dds_::CompressedImage_/RIHS01_1564";
+        let gid = "38b5e2c222f044f824092dc7d85b9f35";
+        for ch in [Channel::Base, Channel::BufCpu, Channel::Buf(gid.into())] {
+            let key = ch.key(base);
+            let k = parse_data_key(&key).unwrap();
+            assert_eq!(k.name, "/robot1/camera/image_raw/compressed", "{key}");
+            assert_eq!(k.dds_type, "sensor_msgs::msg::dds_::CompressedImage_");
+            assert_eq!(k.hash, "RIHS01_1564");
+            assert_eq!(k.channel, ch);
+        }
+        assert_eq!(
+            Channel::BufCpu.key(base),
+            format!("{base}/_buf_cpu"),
+            "rmw_zenoh's make_cpu_group_key"
+        );
+        // A topic whose own name has a `_buf` part is still a base key.
+        let k = parse_data_key("0/a/_buf/b/T_/RIHS01_x").unwrap();
+        assert_eq!((k.name.as_str(), k.channel), ("/a/_buf/b", Channel::Base));
+        // `_buf/<not a 32-hex gid>` is not a channel either.
+        let k = parse_data_key("0/a/T_/RIHS01_x/_buf/zz").unwrap();
+        assert_eq!(k.channel, Channel::Base);
+        assert!(parse_data_key("0/_buf_cpu").is_err());
+    }
+
+    #[test]
+    fn entity_tokens_parse_and_choose_the_buffer_channel() {
+        let n = NodeIdentity {
+            domain: 0,
+            zid: "8b20917502ee955ac4476e0266340d5c".into(),
+            node_id: 0,
+            namespace: "/robot1".into(),
+            name: "fusionloc".into(),
+        };
+        let base = n.entity_token(
+            3,
+            EntityKind::Subscription,
+            "/robot1/camera/image_raw/compressed",
+            "sensor_msgs::msg::dds_::CompressedImage_",
+            "RIHS01_1564",
+            QOS_RELIABLE_VOLATILE_DEPTH_10,
+        );
+        let cpu = format!("{base}/{BACKENDS_CPU}");
+        let t = EntityToken::parse(&cpu).unwrap();
+        assert_eq!(t.kind, EntityKind::Subscription);
+        assert_eq!(t.namespace, "/robot1");
+        assert_eq!(t.node, "fusionloc");
+        assert_eq!(t.fq_name, "/robot1/camera/image_raw/compressed");
+        assert_eq!(t.dds_type, "sensor_msgs::msg::dds_::CompressedImage_");
+        assert_eq!(t.qos, QOS_RELIABLE_VOLATILE_DEPTH_10);
+        assert_eq!(t.backends.as_deref(), Some(BACKENDS_CPU));
+        assert_eq!(t.buffer_channel(&cpu), Channel::BufCpu);
+        // No backends chunk (an older subscriber) or other backends: its own channel.
+        let old = EntityToken::parse(&base).unwrap();
+        assert_eq!(old.backends, None);
+        assert_eq!(
+            old.buffer_channel(&base),
+            Channel::Buf(gid_hex(&gid_of(&base)))
+        );
+        let cuda = format!("{base}/backends:cpu:;cuda:x");
+        assert!(matches!(
+            EntityToken::parse(&cuda).unwrap().buffer_channel(&cuda),
+            Channel::Buf(_)
+        ));
+        assert!(EntityToken::parse(&n.node_token()).is_err());
+        assert!(EntityToken::parse("@ros2_lv/0/z/0/1/XX/%/%/n/%t/T/H/Q").is_err());
     }
 }

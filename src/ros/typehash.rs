@@ -218,6 +218,16 @@ mod tests {
             "tf2_msgs/msg/TFMessage",
             "RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087",
         ),
+        // The two types the bridge reads and writes besides LaserScan and
+        // Trigger (corroborated by independent tables, one captured from Jazzy).
+        (
+            "sensor_msgs/msg/CompressedImage",
+            "RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a",
+        ),
+        (
+            "geometry_msgs/msg/PoseWithCovarianceStamped",
+            "RIHS01_26432f9803e43727d3c8f668d1fdb3c630f548af631e2f4e31382371bfea3b6e",
+        ),
         (
             "std_srvs/srv/Trigger",
             "RIHS01_eeff2cd6fa5ad9d27cdf4dec64818317839b62f212a91e6b5304b634b2062c5f",
