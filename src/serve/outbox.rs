@@ -3,10 +3,15 @@
 //! A Zenoh send can block: a put or a query reply waits for room in the
 //! transport's queue, and a robot that subscribes to its pose key but does
 //! not read (a stuck callback) fills that queue. So replies never go out on
-//! the async runtime: each robot has a small queue drained by one blocking
-//! worker at a time (a stuck robot ties up at most that one worker), pose
-//! puts use `CongestionControl::Drop`, and a reply that finds its robot's
-//! queue full is dropped and counted. Every other robot keeps being served.
+//! the async runtime: each robot has a queue drained by one blocking worker
+//! at a time (a stuck robot ties up at most that one worker), pose puts use
+//! `CongestionControl::Drop`, and a robot that does not read loses its own
+//! replies: one that finds the robot's queue at `max_pending` while the
+//! robot's current send has been blocked for [`SLOW_SEND`] or longer is
+//! dropped and counted. A robot that reads but asks in a burst (2,000 calls
+//! at once) is not dropped: its queue takes up to [`BURST_FACTOR`] x
+//! `max_pending` replies while they keep going out. Every other robot keeps
+//! being served.
 
 use parking_lot::Mutex;
 use std::collections::{HashMap, VecDeque};
@@ -30,13 +35,29 @@ pub struct OutboxCounters {
     pub slow: AtomicU64,
 }
 
-/// A send taking longer than this counts as slow.
+/// A send taking longer than this counts as slow; a robot whose current
+/// send has taken this long is not reading (its replies may be dropped).
 pub const SLOW_SEND: Duration = Duration::from_millis(100);
+
+/// How many times `max_pending` a robot's queue holds while its replies go
+/// out (a burst); past it replies are dropped even so.
+pub const BURST_FACTOR: usize = 256;
 
 #[derive(Default)]
 struct RobotQueue {
     queue: VecDeque<SendFn>,
     sending: bool,
+    /// When the send in progress started (None between sends).
+    send_started: Option<Instant>,
+}
+
+impl RobotQueue {
+    /// Whether one more reply is dropped (see the module doc).
+    fn full(&self, max_pending: usize) -> bool {
+        let n = self.queue.len();
+        let stalled = self.send_started.is_some_and(|t| t.elapsed() >= SLOW_SEND);
+        (n >= max_pending && stalled) || n >= max_pending.saturating_mul(BURST_FACTOR)
+    }
 }
 
 /// Per-robot reply queues; see the module doc.
@@ -49,9 +70,10 @@ pub struct Outbox {
 }
 
 impl Outbox {
-    /// `max_pending`: replies a robot may have queued (not yet sent) before
-    /// new ones are dropped; counted in `counters`. Workers run on
-    /// `runtime`'s blocking pool.
+    /// `max_pending`: replies a robot that is not reading may have queued
+    /// (not yet sent) before new ones are dropped, counted in `counters`
+    /// (one that reads may queue [`BURST_FACTOR`] times as many). Workers
+    /// run on `runtime`'s blocking pool.
     pub fn new(
         max_pending: usize,
         counters: Arc<OutboxCounters>,
@@ -71,13 +93,13 @@ impl Outbox {
     }
 
     /// Queues `send` for `(site, robot)`; returns false (and drops it) when
-    /// the robot already has `max_pending` replies waiting.
+    /// the robot's queue is full (see the module doc).
     pub fn submit(self: &Arc<Self>, site: &str, robot: &str, send: SendFn) -> bool {
         let key = (site.to_string(), robot.to_string());
         let start = {
             let mut robots = self.robots.lock();
             let q = robots.entry(key.clone()).or_default();
-            if q.queue.len() >= self.max_pending {
+            if q.full(self.max_pending) {
                 drop(robots);
                 let n = self.counters.dropped.fetch_add(1, Ordering::Relaxed) + 1;
                 if let Some(suppressed) = self.warn.allow("dropped") {
@@ -110,7 +132,10 @@ impl Outbox {
                     return;
                 };
                 match q.queue.pop_front() {
-                    Some(s) => s,
+                    Some(s) => {
+                        q.send_started = Some(Instant::now());
+                        s
+                    }
                     None => {
                         robots.remove(&key);
                         return;
@@ -151,15 +176,22 @@ mod tests {
                 let _ = r.lock().unwrap().recv_timeout(Duration::from_secs(10));
             })
         ));
-        tokio::time::sleep(Duration::from_millis(50)).await;
-        let mut accepted = 0;
-        for _ in 0..10 {
+        // Before the send counts as stuck, a burst is queued.
+        assert!(ob.submit("s", "stuck", Box::new(|| {})));
+        assert!(ob.submit("s", "stuck", Box::new(|| {})));
+        assert!(
+            ob.submit("s", "stuck", Box::new(|| {})),
+            "3 > 2 queued: not yet stalled"
+        );
+        tokio::time::sleep(SLOW_SEND + Duration::from_millis(50)).await;
+        let mut accepted = 3;
+        for _ in 0..7 {
             if ob.submit("s", "stuck", Box::new(|| {})) {
                 accepted += 1;
             }
         }
-        assert_eq!(accepted, 2, "queue of 2 behind the blocked send");
-        assert_eq!(ob.counters().dropped.load(Ordering::Relaxed), 8);
+        assert_eq!(accepted, 3, "nothing more behind the stalled send");
+        assert_eq!(ob.counters().dropped.load(Ordering::Relaxed), 7);
         // Another robot is served at once.
         let (tx, rx) = tokio::sync::oneshot::channel();
         assert!(ob.submit(
@@ -181,5 +213,54 @@ mod tests {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
         assert_eq!(ob.queued(), 0);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_burst_is_queued_up_to_its_cap_and_answered() {
+        let ob = Outbox::new(2, Arc::default(), tokio::runtime::Handle::current());
+        let sent = Arc::new(AtomicU64::new(0));
+        let mut accepted = 0;
+        // Far more than max_pending at once, from a robot whose sends go out.
+        for _ in 0..2 * BURST_FACTOR {
+            let sent = sent.clone();
+            if ob.submit(
+                "s",
+                "bursty",
+                Box::new(move || {
+                    sent.fetch_add(1, Ordering::Relaxed);
+                }),
+            ) {
+                accepted += 1;
+            }
+        }
+        assert_eq!(
+            accepted,
+            2 * BURST_FACTOR,
+            "a reading robot's burst is not dropped"
+        );
+        for _ in 0..200 {
+            if sent.load(Ordering::Relaxed) == accepted as u64 {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        assert_eq!(sent.load(Ordering::Relaxed), accepted as u64);
+        // The cap holds even for a robot whose sends have not stalled yet.
+        let (release_tx, release_rx) = std::sync::mpsc::channel::<()>();
+        assert!(ob.submit(
+            "s",
+            "capped",
+            Box::new(move || {
+                let _ = release_rx.recv_timeout(Duration::from_secs(10));
+            })
+        ));
+        let n = (0..3 * BURST_FACTOR)
+            .filter(|_| ob.submit("s", "capped", Box::new(|| {})))
+            .count();
+        assert!(
+            (2 * BURST_FACTOR - 1..=2 * BURST_FACTOR).contains(&n),
+            "{n} queued behind one send"
+        );
+        release_tx.send(()).unwrap();
     }
 }
