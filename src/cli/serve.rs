@@ -4,7 +4,7 @@ use anyhow::{bail, Context};
 use clap::Args;
 use fusionloc::registry::Registry;
 use fusionloc::serve::admin;
-use fusionloc::serve::server_zenoh_config;
+use fusionloc::serve::{open_session_retrying, server_zenoh_config};
 use fusionloc::serve::{
     ModelManager, PredictorLoader, ServeConfig, Server, ServerOptions, Service, Shard,
     ShardOptions, Token,
@@ -12,6 +12,10 @@ use fusionloc::serve::{
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
+
+/// A ROS 2 robot from which nothing has arrived this long after start is
+/// reported (with what to check).
+const SILENT_ROBOT_WARNING_AFTER: Duration = Duration::from_secs(5);
 
 #[derive(Debug, Args)]
 pub struct ServeArgs {
@@ -25,9 +29,9 @@ pub struct ServeArgs {
     /// Zenoh router (or peer) to join (repeatable).
     #[arg(long = "zenoh-connect")]
     pub zenoh_connect: Vec<String>,
-    /// Zenoh mode: peer, client or router (default peer; with --shard and
-    /// --zenoh-connect: client, so that the servers see each other through
-    /// the router).
+    /// Zenoh mode: peer, client or router (default peer; with --zenoh-connect
+    /// and --shard or ROS 2 robots: client, so that the servers and the
+    /// robots' nodes see each other through the router).
     #[arg(long = "zenoh-mode")]
     pub zenoh_mode: Option<String>,
     /// Durable model registry: a folder (created if missing; default
@@ -163,13 +167,6 @@ fn config_from(a: &ServeArgs) -> anyhow::Result<ServeConfig> {
     if let Some(r) = a.replicas {
         cfg.shard.replicas = r;
     }
-    if let Some(m) = &a.zenoh_mode {
-        cfg.zenoh.mode = m.clone();
-    } else if (a.shard || a.replicas.is_some()) && !a.zenoh_connect.is_empty() {
-        // Zenoh peers reach each other only over direct links (or
-        // multicast); as clients of a router they see each other through it.
-        cfg.zenoh.mode = "client".into();
-    }
     let b = &mut cfg.batching;
     if let Some(v) = a.max_batch {
         b.max_batch_size = v;
@@ -199,6 +196,20 @@ fn config_from(a: &ServeArgs) -> anyhow::Result<ServeConfig> {
         let r = fusionloc::serve::ros2::Ros2Robot::from_flag(spec, a.ros2_domain)
             .map_err(anyhow::Error::msg)?;
         cfg.ros2.robots.push(r);
+    }
+    if let Some(m) = &a.zenoh_mode {
+        cfg.zenoh.mode = m.clone();
+    } else if (a.shard || a.replicas.is_some()) && !a.zenoh_connect.is_empty() {
+        // Zenoh peers reach each other only over direct links (or
+        // multicast); as clients of a router they see each other through it.
+        cfg.zenoh.mode = "client".into();
+    } else if !cfg.ros2.robots.is_empty() && !a.zenoh_connect.is_empty() && cfg.zenoh.mode == "peer"
+    {
+        // rmw_zenohd (failover brokering off) forwards nothing between two
+        // peers: a peer server behind it never meets the robot's nodes,
+        // while a client of it does (docs/ROS2.md).
+        cfg.zenoh.mode = "client".into();
+        tracing::info!(connect = ?cfg.zenoh.connect, "ROS 2 robots behind --zenoh-connect: the server runs as a Zenoh client of that router (rmw_zenohd routes nothing between peers)");
     }
     // A ROS 2 robot's site is served (NO_ACTIVE_MODEL until it has a model).
     let ros_sites: Vec<String> = cfg.ros2.robots.iter().map(|r| r.site.clone()).collect();
@@ -286,7 +297,20 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
         only_own_sites: !cfg.zenoh.answer_unknown_sites,
         sharded,
     };
-    let server = Arc::new(Server::start_with(service.clone(), zcfg, opts).await?);
+    if cfg.zenoh.mode == "client" {
+        eprintln!(
+            "fusionloc serve: connecting to the Zenoh router {:?} (client mode; waiting for it if it is not up)",
+            cfg.zenoh.connect
+        );
+    }
+    let session = tokio::select! {
+        s = open_session_retrying(zcfg, &cfg.zenoh) => s?,
+        _ = wait_for_signal() => {
+            eprintln!("fusionloc serve: stopped before the Zenoh router was reached");
+            return Ok(());
+        }
+    };
+    let server = Arc::new(Server::start_on(service.clone(), session, opts).await?);
     let shard = if sharded {
         let opts = ShardOptions {
             replicas: cfg.shard.replicas,
@@ -318,6 +342,14 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
         )
         .await?;
         eprintln!("fusionloc serve: ROS 2 (rmw_zenoh) robots {:?}", b.robots());
+        let network = fusionloc::serve::ros2::Ros2Network {
+            mode: cfg.zenoh.mode.clone(),
+            connect: cfg.zenoh.connect.clone(),
+        };
+        if let Some(w) = network.misconfiguration() {
+            tracing::warn!("{w}");
+        }
+        b.warn_if_silent(SILENT_ROBOT_WARNING_AFTER, network);
         Some(b)
     };
     let (admin_stop, admin_task) = if admin_enabled {

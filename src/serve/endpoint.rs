@@ -69,6 +69,55 @@ pub fn server_zenoh_config(
     Ok(c)
 }
 
+/// Retry schedule of [`open_session_retrying`]: the first wait, and the
+/// longest (each wait doubles).
+pub const OPEN_RETRY_FIRST: Duration = Duration::from_millis(500);
+pub const OPEN_RETRY_MAX: Duration = Duration::from_secs(10);
+
+/// Opens the server's Zenoh session, waiting for the router when the
+/// session is a client (`settings.mode == "client"`): a client session
+/// cannot open without one, and on a robot or a fleet host the router and
+/// the server start in any order. Each failed try is logged with the
+/// endpoints and the next wait (0.5 s doubling to 10 s); the call returns
+/// as soon as the router answers, and never gives up (the caller stops it
+/// by dropping the future). Other modes open once: a peer or a router
+/// opens without its connect endpoints and keeps trying them itself, and
+/// their errors (a listen port in use) do not go away by waiting. Once
+/// open, a client reconnects by itself when its router restarts, and its
+/// declarations follow it.
+pub async fn open_session_retrying(
+    config: zenoh::Config,
+    settings: &ZenohSettings,
+) -> Result<zenoh::Session, ServerError> {
+    if settings.mode != "client" {
+        return zenoh::open(config).await.map_err(zerr);
+    }
+    let mut wait = OPEN_RETRY_FIRST;
+    let mut tries = 0u64;
+    loop {
+        match zenoh::open(config.clone()).await {
+            Ok(s) => {
+                if tries > 0 {
+                    tracing::info!(connect = ?settings.connect, tries = tries + 1, "Zenoh router reached; serving");
+                }
+                return Ok(s);
+            }
+            Err(e) => {
+                tries += 1;
+                tracing::warn!(
+                    connect = ?settings.connect,
+                    error = %e,
+                    retry_in_ms = wait.as_millis() as u64,
+                    tries,
+                    "Zenoh router not reachable (client mode); waiting for it, the server serves as soon as it is up"
+                );
+                tokio::time::sleep(wait).await;
+                wait = (wait * 2).min(OPEN_RETRY_MAX);
+            }
+        }
+    }
+}
+
 /// How a [`Server`] presents itself on Zenoh.
 #[derive(Debug, Clone, Default)]
 pub struct ServerOptions {
@@ -147,6 +196,16 @@ impl Server {
         opts: ServerOptions,
     ) -> Result<Self, ServerError> {
         let session = zenoh::open(config).await.map_err(zerr)?;
+        Self::start_on(service, session, opts).await
+    }
+
+    /// Like [`Self::start_with`] on a session already open (see
+    /// [`open_session_retrying`]).
+    pub async fn start_on(
+        service: Arc<Service>,
+        session: zenoh::Session,
+        opts: ServerOptions,
+    ) -> Result<Self, ServerError> {
         let server_id = opts
             .server_id
             .unwrap_or_else(|| format!("fl-{}", session.zid()));

@@ -38,7 +38,9 @@ pub use config::{
     validate_reject_above_percentile, AdminSettings, BatchConfig, ConfigError, Limits, LoadMode,
     LoadPolicy, PolicyError, ServeConfig, ShardSettings, SiteSettings, Token, ZenohSettings,
 };
-pub use endpoint::{server_zenoh_config, Server, ServerError, ServerOptions, SiteRole};
+pub use endpoint::{
+    open_session_retrying, server_zenoh_config, Server, ServerError, ServerOptions, SiteRole,
+};
 pub use fusionloc::{FusionLocBackend, PrecisionPolicy, PredictorLoader};
 pub use models::{
     Activation, LoadOutcome, LoadedStats, ModelManager, Models, ModelsError, Readiness, SiteChange,
