@@ -119,6 +119,48 @@ fn now_ns() -> i64 {
         .unwrap_or(0)
 }
 
+/// How the server's session joined Zenoh, for the diagnoses of
+/// [`Ros2Bridge::warn_if_silent`].
+#[derive(Debug, Clone, Default)]
+pub struct Ros2Network {
+    /// `peer`, `client` or `router`.
+    pub mode: String,
+    /// The endpoints the session connects to.
+    pub connect: Vec<String>,
+}
+
+impl Ros2Network {
+    /// The setup docs/ROS2.md warns about: a peer connected to a router.
+    /// An rmw_zenohd router runs with failover brokering off and forwards
+    /// nothing between two peers, and the robot's nodes are peers that
+    /// listen on the robot's loopback only: such a server meets them only
+    /// when it runs on the robot itself.
+    pub fn misconfiguration(&self) -> Option<String> {
+        (self.mode == "peer" && !self.connect.is_empty()).then(|| {
+            format!(
+                "the server is a Zenoh peer connected to {:?}: an rmw_zenohd router forwards nothing between peers (failover brokering is off), so on another host the robots' ROS nodes and this server never meet; run it as a client of that router (--zenoh-mode client), docs/ROS2.md",
+                self.connect
+            )
+        })
+    }
+
+    fn silent_robot(&self, namespace: &str, domain: u32, after: Duration) -> String {
+        let mut m = format!(
+            "nothing from ROS 2 robot {namespace} (domain {domain}) arrived within {} s: no image, scan or service call",
+            after.as_secs()
+        );
+        match self.misconfiguration() {
+            Some(w) => m += &format!("; {w}"),
+            None if self.connect.is_empty() => m += "; the server connects nowhere: it meets the robot only if the robot's rmw_zenohd connects to it (docs/ROS2.md)",
+            None => m += &format!(
+                "; check that {:?} is the robot's (or the fleet's) router, that the robot's ROS_DOMAIN_ID is {domain} and its namespace {namespace} (docs/ROS2.md, \"Nothing arrives\")",
+                self.connect
+            ),
+        }
+        m
+    }
+}
+
 /// A topic this node publishes on: key, GID and sequence numbers.
 struct RosPub {
     key: String,
@@ -161,6 +203,8 @@ struct RobotLink {
     last_auto: Mutex<Option<Instant>>,
     auto_running: AtomicBool,
     next_request_id: AtomicU64,
+    /// Publications and calls received from the robot (of any type).
+    arrivals: AtomicU64,
 }
 
 impl RobotLink {
@@ -314,19 +358,33 @@ impl Ros2Bridge {
         let pose_t = expect(r, POSE_TOPIC, msg::PoseWithCovarianceStamped::TYPE_NAME)?;
 
         let mut tokens = vec![node.node_token()];
-        let mut entity = |kind: EntityKind, e: &Expect, id: u64| {
-            let t = node.entity_token(
+        let mut entity_with = |kind: EntityKind, e: &Expect, id: u64, backends: Option<&str>| {
+            let mut t = node.entity_token(
                 id,
                 kind,
                 &e.name,
                 &e.dds_type,
                 &e.hash,
-                rmw::QOS_DEFAULT_DEPTH_10,
+                rmw::QOS_RELIABLE_VOLATILE_DEPTH_10,
             );
+            if let Some(b) = backends {
+                t = format!("{t}/{b}");
+            }
             tokens.push(t.clone());
             t
         };
-        entity(EntityKind::Subscription, &image, id());
+        // The image subscription says it takes CPU buffers, so that a
+        // Rolling 0.12 / Lyrical 0.10.5 publisher (buffer-aware for
+        // CompressedImage) sends it the images on `<key>/_buf_cpu`; older
+        // releases ignore the 14th chunk.
+        let image_token = entity_with(
+            EntityKind::Subscription,
+            &image,
+            id(),
+            Some(rmw::BACKENDS_CPU),
+        );
+        let image_gid = rmw::gid_hex(&rmw::gid_of(&image_token));
+        let mut entity = |kind: EntityKind, e: &Expect, id: u64| entity_with(kind, e, id, None);
         entity(EntityKind::Subscription, &scan, id());
         if let Some(a) = &amcl {
             entity(EntityKind::Subscription, a, id());
@@ -356,20 +414,30 @@ impl Ros2Bridge {
             last_auto: Mutex::new(None),
             auto_running: AtomicBool::new(false),
             next_request_id: AtomicU64::new(1),
+            arrivals: AtomicU64::new(0),
         });
 
         // Any type and hash on the topic's name: mismatches are counted.
         let any = |e: &Expect| rmw::data_key(r.domain, &e.name, "*", "*");
+        // Images also on the buffer-aware channels a Rolling 0.12 publisher
+        // uses for this subscription (the CPU one, and its own by GID).
+        let image_keys = [
+            any(&link.image),
+            rmw::Channel::BufCpu.key(&any(&link.image)),
+            rmw::Channel::Buf(image_gid).key(&any(&link.image)),
+        ];
         let mut subs = Vec::new();
-        for (e, kind) in [(&link.image, Topic::Image), (&link.scan, Topic::Scan)]
+        for (key, kind) in image_keys
             .into_iter()
-            .chain(link.amcl.as_ref().map(|a| (a, Topic::Amcl)))
+            .map(|k| (k, Topic::Image))
+            .chain([(any(&link.scan), Topic::Scan)])
+            .chain(link.amcl.as_ref().map(|a| (any(a), Topic::Amcl)))
         {
             let (ctx, l) = (self.ctx.clone(), link.clone());
             let s = self
                 .ctx
                 .session
-                .declare_subscriber(any(e))
+                .declare_subscriber(key)
                 .callback(move |sample: Sample| on_topic(&ctx, &l, kind, sample))
                 .await
                 .map_err(zerr)?;
@@ -402,6 +470,24 @@ impl Ros2Bridge {
         self.subscribers.lock().extend(subs);
         self.queryables.lock().push(q);
         Ok(link)
+    }
+
+    /// After `after`, logs a warning for each robot from which nothing (no
+    /// publication, no call) has arrived, with what to check given how the
+    /// server joined Zenoh (`network`), and counts it as `silent_robot`.
+    pub fn warn_if_silent(&self, after: Duration, network: Ros2Network) {
+        let robots = self.robots.clone();
+        let counters = self.ctx.counters.clone();
+        self.ctx.runtime.spawn(async move {
+            tokio::time::sleep(after).await;
+            for r in robots {
+                if r.arrivals.load(Ordering::Relaxed) == 0 {
+                    counters.add("silent_robot");
+                    let ns = rmw::normalize_namespace(&r.cfg.namespace);
+                    tracing::warn!(robot = %r.robot_id, "{}", network.silent_robot(&ns, r.cfg.domain, after));
+                }
+            }
+        });
     }
 
     /// Outcome counts since start.
@@ -451,7 +537,7 @@ enum Topic {
 /// Checks a received key's type and hash against what the topic expects.
 fn check_key(ctx: &Ctx, key: &str, e: &Expect) -> bool {
     let (ty, hash) = match rmw::parse_data_key(key) {
-        Ok((_, _, ty, hash)) => (ty, hash),
+        Ok(k) => (k.dds_type, k.hash),
         Err(_) => {
             ctx.counters.add("wrong_type");
             return false;
@@ -492,6 +578,7 @@ fn malformed(ctx: &Ctx, what: &str, e: &cdr::CdrError) {
 /// A publication on one of the robot's topics (runs on Zenoh's thread:
 /// decodes and stores, nothing slow).
 fn on_topic(ctx: &Ctx, link: &Arc<RobotLink>, kind: Topic, sample: Sample) {
+    link.arrivals.fetch_add(1, Ordering::Relaxed);
     let e = match kind {
         Topic::Image => &link.image,
         Topic::Scan => &link.scan,
@@ -750,7 +837,8 @@ async fn relocalize(ctx: &Ctx, link: &Arc<RobotLink>) -> Outcome {
             &convert::scan_from_ros(&scan_msg),
             RangeEncoding::Metres,
         )),
-        deadline_ms: None,
+        // Within the robot's query timeout (settings: reply_within_ms).
+        deadline_ms: Some(cfg.reply_within_ms.min(u32::MAX as u64) as u32),
     };
     let reply = ctx
         .service
@@ -846,13 +934,15 @@ async fn relocalize(ctx: &Ctx, link: &Arc<RobotLink>) -> Outcome {
 
 /// A call of `<ns>/fusionloc/relocalize`: exactly one Trigger response.
 async fn on_call(ctx: Ctx, link: Arc<RobotLink>, query: Query) {
+    link.arrivals.fetch_add(1, Ordering::Relaxed);
     ctx.counters.add("service_call");
     let key = query.key_expr().as_str().to_string();
     let (type_ok, hash_ok) = match rmw::parse_data_key(&key) {
-        Ok((_, _, ty, hash)) => (
-            ty == link.service.dds_type,
-            hash == link.service.hash || hash == typehash::HASH_NOT_SUPPORTED,
+        Ok(k) if k.channel == rmw::Channel::Base => (
+            k.dds_type == link.service.dds_type,
+            k.hash == link.service.hash || k.hash == typehash::HASH_NOT_SUPPORTED,
         ),
+        Ok(_) => (false, false),
         Err(_) => (false, false),
     };
     if !type_ok {

@@ -22,9 +22,9 @@ pub enum AttachmentChoice {
     /// has arrived); service replies always use the request's layout.
     #[default]
     Auto,
-    /// rmw_zenoh 0.2.4+ (Jazzy), 0.6.0+ (Kilted), Rolling.
+    /// Jazzy 0.2.4+, Kilted, Rolling 0.6.0+, Lyrical, Humble 0.1.2+.
     Compact,
-    /// rmw_zenoh 0.2.0 to 0.2.3 (Jazzy).
+    /// Jazzy 0.2.0 to 0.2.3, Rolling up to 0.5.0, Humble 0.1.0 and 0.1.1.
     Labelled,
 }
 
@@ -95,7 +95,18 @@ pub struct Ros2Robot {
     pub default_covariance: [f64; 3],
     /// Relocalize when AMCL is lost; absent: only on a service call.
     pub auto_relocalize: Option<AutoRelocalize>,
+    /// The service core's budget for one relocalization (lazy model load,
+    /// preprocessing, batching, the forward pass), milliseconds: past it the
+    /// call is answered `success: false` with DEADLINE_EXCEEDED. The
+    /// default stays under the shortest `queries_default_timeout` of any
+    /// rmw_zenoh release (10 s: Jazzy 0.2.0, Humble 0.1.0), so the robot
+    /// always gets the reply before its client gives up.
+    pub reply_within_ms: u64,
 }
+
+/// Default of [`Ros2Robot::reply_within_ms`]: 2 s under the shortest
+/// `queries_default_timeout` of an rmw_zenoh release (10 s).
+pub const DEFAULT_REPLY_WITHIN_MS: u64 = 8_000;
 
 impl Default for Ros2Robot {
     fn default() -> Self {
@@ -113,6 +124,7 @@ impl Default for Ros2Robot {
             attachment: AttachmentChoice::Auto,
             default_covariance: [0.25, 0.25, 0.07],
             auto_relocalize: None,
+            reply_within_ms: DEFAULT_REPLY_WITHIN_MS,
         }
     }
 }
@@ -177,6 +189,11 @@ impl Ros2Settings {
                         "{what}: auto_relocalize.min_interval_s must be >= 0"
                     ));
                 }
+            }
+            if !(1..=600_000).contains(&r.reply_within_ms) {
+                return Err(format!(
+                    "{what}: reply_within_ms must be 1..=600000 (the robot's query timeout is 10 s to 600 s by release)"
+                ));
             }
             if r.map_frame.is_empty() {
                 return Err(format!("{what}: map_frame must not be empty"));
