@@ -4,15 +4,15 @@ use super::robots::RobotsArgs;
 use anyhow::bail;
 use clap::{Args, ValueEnum};
 use fusionloc::client::fleet::FleetFrame;
-use fusionloc::client::ros2::{run_ros2_fleet, Ros2FleetConfig};
+use fusionloc::client::ros2::{run_ros2_fleet, OwnRouter, RobotSession, Ros2FleetConfig};
 use fusionloc::ros::rmw::AttachmentLayout;
 use std::time::Duration;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum LayoutArg {
-    /// rmw_zenoh 0.2.4+ (Jazzy), 0.6.0+ (Kilted), Rolling.
+    /// Jazzy 0.2.4+, Kilted, Rolling 0.6.0+, Lyrical, Humble 0.1.2+.
     Compact,
-    /// rmw_zenoh 0.2.0 to 0.2.3 (Jazzy).
+    /// Jazzy 0.2.0 to 0.2.3, Rolling up to 0.5.0, Humble 0.1.0 and 0.1.1.
     Labelled,
 }
 
@@ -30,6 +30,25 @@ pub struct Ros2FleetArgs {
     /// Attachment layout the robots' rmw_zenoh release writes.
     #[arg(long = "ros2-attachment", value_enum, default_value = "compact")]
     pub ros2_attachment: LayoutArg,
+    /// Run the robots as a real rmw_zenoh deployment does: an rmw_zenohd
+    /// (router, failover brokering off) listening here, e.g.
+    /// tcp/0.0.0.0:7447, and each robot's node a peer of it that listens on
+    /// loopback only (--zenoh-connect is not used).
+    #[arg(long = "ros2-router", value_name = "LISTEN")]
+    pub ros2_router: Option<String>,
+    /// Where the --ros2-router router connects (repeatable): the fleet
+    /// router, as ZENOH_CONFIG_OVERRIDE='connect/endpoints=[...]' does on a
+    /// robot. None: the server connects to the robots' router.
+    #[arg(long = "ros2-router-connect", requires = "ros2_router")]
+    pub ros2_router_connect: Vec<String>,
+    /// The robots' sessions are rmw_zenoh node peers of the --zenoh-connect
+    /// router (a real rmw_zenohd), instead of Zenoh clients.
+    #[arg(long = "ros2-nodes", conflicts_with = "ros2_router")]
+    pub ros2_nodes: bool,
+    /// Publish images as Rolling 0.12 / Lyrical 0.10.5 do (buffer-aware:
+    /// only on each subscription's `_buf_cpu` / `_buf/<gid>` channel).
+    #[arg(long = "ros2-buffer-aware")]
+    pub ros2_buffer_aware: bool,
 }
 
 pub fn run(
@@ -49,6 +68,16 @@ pub fn run(
             LayoutArg::Compact => AttachmentLayout::Compact,
             LayoutArg::Labelled => AttachmentLayout::Labelled,
         },
+        session: if a.ros2.ros2_nodes {
+            RobotSession::RmwNode
+        } else {
+            RobotSession::Client
+        },
+        own_router: a.ros2.ros2_router.clone().map(|listen| OwnRouter {
+            listen,
+            connect: a.ros2.ros2_router_connect.clone(),
+        }),
+        buffer_aware: a.ros2.ros2_buffer_aware,
     };
     tracing::info!(
         robots = cfg.count,

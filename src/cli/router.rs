@@ -15,13 +15,23 @@ pub struct RouterArgs {
     pub connect: Vec<String>,
     /// A Zenoh JSON5 config file to start from (TLS, access control...);
     /// the flags above apply on top of it.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "rmw_zenohd")]
     pub config: Option<std::path::PathBuf>,
+    /// Run with the routing settings of ROS 2's rmw_zenohd (failover
+    /// brokering off, gossip as rmw_zenoh sets it): a stand-in for a
+    /// robot's router, to check a deployment without a robot (docs/ROS2.md).
+    #[arg(long)]
+    pub rmw_zenohd: bool,
 }
 
 /// The router's Zenoh configuration: router mode, explicit endpoints, no
 /// multicast scouting.
 pub fn router_config(a: &RouterArgs) -> anyhow::Result<zenoh::Config> {
+    if a.rmw_zenohd {
+        return Ok(fusionloc::client::ros2::rmw_zenohd_config(
+            &a.listen, &a.connect,
+        )?);
+    }
     let mut c = match &a.config {
         Some(p) => {
             zenoh::Config::from_file(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?
@@ -79,12 +89,23 @@ mod tests {
             listen: vec!["tcp/127.0.0.1:17447".into()],
             connect: vec!["tcp/10.0.0.2:7447".into()],
             config: None,
+            rmw_zenohd: false,
         };
         let c = router_config(&a).unwrap();
         let j = |k: &str| c.get_json(k).unwrap();
         assert_eq!(j("mode"), "\"router\"");
         assert!(j("listen/endpoints").contains("tcp/127.0.0.1:17447"));
         assert!(j("connect/endpoints").contains("tcp/10.0.0.2:7447"));
+        assert_eq!(j("scouting/multicast/enabled"), "false");
+        let c = router_config(&RouterArgs {
+            rmw_zenohd: true,
+            ..a
+        })
+        .unwrap();
+        let j = |k: &str| c.get_json(k).unwrap();
+        assert_eq!(j("mode"), "\"router\"");
+        assert!(j("listen/endpoints").contains("tcp/127.0.0.1:17447"));
+        assert_eq!(j("routing/router/peers_failover_brokering"), "false");
         assert_eq!(j("scouting/multicast/enabled"), "false");
     }
 }

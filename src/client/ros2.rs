@@ -12,14 +12,16 @@ use crate::ros::msg::{self, RosMessage};
 use crate::ros::rmw::{self, Attachment, AttachmentLayout, EntityKind, NodeIdentity};
 use crate::ros::{cdr, convert, typehash};
 use crate::sensor::{ImageFormat, LaserScan, Pose2};
+use parking_lot::Mutex;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicI64, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use tokio::sync::mpsc;
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::Subscriber;
-use zenoh::sample::Sample;
+use zenoh::sample::{Sample, SampleKind};
 
 fn terr(e: impl std::fmt::Display) -> ClientError {
     ClientError::Transport(e.to_string())
@@ -31,6 +33,116 @@ pub fn now_ns() -> i64 {
         .duration_since(UNIX_EPOCH)
         .map(|d| d.as_nanos() as i64)
         .unwrap_or(0)
+}
+
+/// Zenoh settings of an rmw_zenoh deployment, from the files rmw_zenoh_cpp
+/// ships (`config/DEFAULT_RMW_ZENOH_ROUTER_CONFIG.json5` and
+/// `DEFAULT_RMW_ZENOH_SESSION_CONFIG.json5`, the same in Jazzy 0.2.10 and
+/// Rolling 0.12): what decides who routes to whom.
+mod rmw_zenoh_config {
+    /// Both files: gossip on, one hop, a peer gossips to routers only.
+    pub const GOSSIP_TARGET: &str = r#"{ router: ["router", "peer"], peer: ["router"] }"#;
+    pub const TIMESTAMPING: &str = "{ router: true, peer: true, client: true }";
+    /// The session file: a node connects to a peer it learnt of by gossip
+    /// only when its Zenoh id is the greater.
+    pub const NODE_AUTOCONNECT_STRATEGY: &str =
+        r#"{ peer: { to_router: "always", to_peer: "greater-zid" } }"#;
+}
+
+fn set_json5(c: &mut zenoh::Config, k: &str, v: &str) -> Result<(), ClientError> {
+    c.insert_json5(k, v)
+        .map_err(|e| ClientError::Transport(format!("zenoh config {k} = {v}: {e}")))
+}
+
+/// The configuration `rmw_zenohd` runs with (the router of a ROS 2 robot
+/// on rmw_zenoh), listening on `listen` and joining `connect` (what
+/// `ZENOH_CONFIG_OVERRIDE='connect/endpoints=[...]'` gives it, Jazzy 0.2.3
+/// on). What matters for routing: router mode, multicast scouting off,
+/// gossip as rmw_zenoh sets it, and **failover brokering off**: the router
+/// forwards nothing from one peer (a ROS node) to another peer. Nodes reach
+/// each other over direct links learnt by gossip; clients of the router
+/// and other routers are served by it.
+pub fn rmw_zenohd_config(
+    listen: &[String],
+    connect: &[String],
+) -> Result<zenoh::Config, ClientError> {
+    let mut c = zenoh::Config::default();
+    set_json5(&mut c, "mode", "\"router\"")?;
+    set_json5(
+        &mut c,
+        "listen/endpoints",
+        &serde_json::json!(listen).to_string(),
+    )?;
+    set_json5(
+        &mut c,
+        "connect/endpoints",
+        &serde_json::json!(connect).to_string(),
+    )?;
+    set_json5(&mut c, "scouting/multicast/enabled", "false")?;
+    set_json5(&mut c, "scouting/gossip/enabled", "true")?;
+    set_json5(&mut c, "scouting/gossip/multihop", "false")?;
+    set_json5(
+        &mut c,
+        "scouting/gossip/target",
+        rmw_zenoh_config::GOSSIP_TARGET,
+    )?;
+    // Deprecated in Zenoh 1.10 (its routers never broker between peers),
+    // set as rmw_zenohd sets it for the zenoh-c 1.x it ships with.
+    set_json5(&mut c, "routing/router/peers_failover_brokering", "false")?;
+    set_json5(&mut c, "routing/peer", r#"{ mode: "peer_to_peer" }"#)?;
+    set_json5(
+        &mut c,
+        "timestamping/enabled",
+        rmw_zenoh_config::TIMESTAMPING,
+    )?;
+    Ok(c)
+}
+
+/// The configuration of one ROS node's session under rmw_zenoh: a peer
+/// that connects only to its router (`router`, rmw_zenoh's default
+/// `tcp/localhost:7447`), listens on the host's loopback only
+/// (`tcp/127.0.0.1:0`, rmw_zenoh's `tcp/localhost:0`), multicast scouting
+/// off, gossip and autoconnect as rmw_zenoh sets them.
+pub fn rmw_node_config(router: &[String]) -> Result<zenoh::Config, ClientError> {
+    let mut c = zenoh::Config::default();
+    set_json5(&mut c, "mode", "\"peer\"")?;
+    set_json5(
+        &mut c,
+        "connect/endpoints",
+        &serde_json::json!(router).to_string(),
+    )?;
+    set_json5(&mut c, "listen/endpoints", r#"["tcp/127.0.0.1:0"]"#)?;
+    set_json5(&mut c, "scouting/multicast/enabled", "false")?;
+    set_json5(&mut c, "scouting/gossip/enabled", "true")?;
+    set_json5(&mut c, "scouting/gossip/multihop", "false")?;
+    set_json5(
+        &mut c,
+        "scouting/gossip/target",
+        rmw_zenoh_config::GOSSIP_TARGET,
+    )?;
+    set_json5(
+        &mut c,
+        "scouting/gossip/autoconnect_strategy",
+        rmw_zenoh_config::NODE_AUTOCONNECT_STRATEGY,
+    )?;
+    set_json5(
+        &mut c,
+        "timestamping/enabled",
+        rmw_zenoh_config::TIMESTAMPING,
+    )?;
+    Ok(c)
+}
+
+/// How a simulated robot's session joins Zenoh.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum RobotSession {
+    /// A Zenoh client of the given endpoints (the server, or a router):
+    /// the shortest path, for tests of the wire format.
+    #[default]
+    Client,
+    /// A peer as an rmw_zenoh node is ([`rmw_node_config`]): the endpoints
+    /// are the robot's own `rmw_zenohd`.
+    RmwNode,
 }
 
 /// How a simulated robot presents itself.
@@ -45,6 +157,12 @@ pub struct SimRobotConfig {
     pub layout: AttachmentLayout,
     /// Humble: keys carry `TypeHashNotSupported`.
     pub humble: bool,
+    pub session: RobotSession,
+    /// Publish images as a Rolling 0.12 / Lyrical 0.10.5 publisher does for
+    /// CompressedImage (buffer-aware): only on each discovered
+    /// subscription's channel (`<key>/_buf_cpu` or `<key>/_buf/<gid>`,
+    /// [`rmw::EntityToken::buffer_channel`]), nothing while none is known.
+    pub buffer_aware: bool,
 }
 
 impl SimRobotConfig {
@@ -56,6 +174,8 @@ impl SimRobotConfig {
             scan_topic: "scan".into(),
             layout: AttachmentLayout::Compact,
             humble: false,
+            session: RobotSession::Client,
+            buffer_aware: false,
         }
     }
 }
@@ -83,6 +203,10 @@ struct Pub {
     seq: AtomicI64,
 }
 
+/// The image subscriptions a buffer-aware publisher has discovered: token
+/// -> the channel key it publishes on for it.
+type BufferTargets = Arc<Mutex<BTreeMap<String, String>>>;
+
 /// One simulated ROS 2 robot (see the module doc).
 pub struct SimRobot {
     cfg: SimRobotConfig,
@@ -94,6 +218,8 @@ pub struct SimRobot {
     service_key: String,
     initialpose: tokio::sync::Mutex<mpsc::UnboundedReceiver<ReceivedPose>>,
     pose: tokio::sync::Mutex<mpsc::UnboundedReceiver<ReceivedPose>>,
+    /// Buffer-aware mode: where each image goes (see [`SimRobotConfig::buffer_aware`]).
+    buffer_targets: Option<BufferTargets>,
     _subs: Vec<Subscriber<()>>,
     _tokens: Vec<LivelinessToken>,
 }
@@ -115,12 +241,15 @@ fn key_of(cfg: &SimRobotConfig, rel: &str, type_name: &str) -> Result<String, Cl
 }
 
 impl SimRobot {
-    /// Opens a client session to `endpoints` and declares the robot's node
-    /// (`<ns>/sim_robot`), publishers, subscriptions and service client.
+    /// Opens a session to `endpoints` (as [`SimRobotConfig::session`]
+    /// says) and declares the robot's node (`<ns>/sim_robot`), publishers,
+    /// subscriptions and service client.
     pub async fn connect(endpoints: &[String], cfg: SimRobotConfig) -> Result<Self, ClientError> {
-        let session = zenoh::open(client_zenoh_config(endpoints)?)
-            .await
-            .map_err(terr)?;
+        let zcfg = match cfg.session {
+            RobotSession::Client => client_zenoh_config(endpoints)?,
+            RobotSession::RmwNode => rmw_node_config(endpoints)?,
+        };
+        let session = zenoh::open(zcfg).await.map_err(terr)?;
         let node = NodeIdentity {
             domain: cfg.domain,
             zid: session.zid().to_string(),
@@ -138,7 +267,7 @@ impl SimRobot {
                     &rmw::qualify(&cfg.namespace, rel),
                     &msg::dds_type_name(type_name),
                     &hash_of(&cfg, type_name)?,
-                    rmw::QOS_DEFAULT_DEPTH_10,
+                    rmw::QOS_RELIABLE_VOLATILE_DEPTH_10,
                 );
                 next += 1;
                 tokens.push(t.clone());
@@ -202,6 +331,43 @@ impl SimRobot {
             subs.push(s);
             rxs.push(rx);
         }
+        let buffer_targets = if cfg.buffer_aware {
+            let targets = BufferTargets::default();
+            let t = targets.clone();
+            let topic = rmw::qualify(&cfg.namespace, &cfg.image_topic);
+            let (image_type, base) = (
+                msg::dds_type_name(msg::CompressedImage::TYPE_NAME),
+                image.key.clone(),
+            );
+            let s = session
+                .liveliness()
+                .declare_subscriber(format!("{}/{}/**", rmw::ADMIN_SPACE, cfg.domain))
+                .history(true)
+                .callback(move |sample: Sample| {
+                    let token = sample.key_expr().as_str();
+                    let Ok(e) = rmw::EntityToken::parse(token) else {
+                        return;
+                    };
+                    if e.kind != rmw::EntityKind::Subscription
+                        || e.fq_name != topic
+                        || e.dds_type != image_type
+                    {
+                        return;
+                    }
+                    let mut t = t.lock();
+                    if sample.kind() == SampleKind::Delete {
+                        t.remove(token);
+                    } else {
+                        t.insert(token.to_string(), e.buffer_channel(token).key(&base));
+                    }
+                })
+                .await
+                .map_err(terr)?;
+            subs.push(s);
+            Some(targets)
+        } else {
+            None
+        };
         let mut declared = Vec::new();
         for t in tokens {
             declared.push(session.liveliness().declare_token(t).await.map_err(terr)?);
@@ -218,6 +384,7 @@ impl SimRobot {
             service_key,
             initialpose: tokio::sync::Mutex::new(initialpose),
             pose: tokio::sync::Mutex::new(pose),
+            buffer_targets,
             _subs: subs,
             _tokens: declared,
         })
@@ -232,7 +399,8 @@ impl SimRobot {
     }
 
     /// Waits until the server's Trigger service is in the ROS graph (its
-    /// `SS` liveliness token for this namespace).
+    /// `SS` liveliness token for this namespace) and, buffer-aware, until
+    /// an image subscription is known.
     pub async fn wait_for_service(&self, timeout: Duration) -> Result<(), ClientError> {
         let name = rmw::mangle(&rmw::qualify(&self.cfg.namespace, "fusionloc/relocalize"));
         let deadline = Instant::now() + timeout;
@@ -252,7 +420,12 @@ impl SimRobot {
                     found |= k.contains("/SS/") && k.contains(&format!("/{name}/"));
                 }
             }
-            if found {
+            // A buffer-aware publisher also needs the image subscription.
+            let channels = self
+                .buffer_targets
+                .as_ref()
+                .is_none_or(|t| !t.lock().is_empty());
+            if found && channels {
                 return Ok(());
             }
             if Instant::now() >= deadline {
@@ -287,8 +460,28 @@ impl SimRobot {
             data: data.to_vec(),
         };
         let bytes = cdr::encode(&m).map_err(terr)?;
-        self.publish_raw(&self.image.key, bytes, Some(self.attach(&self.image)))
-            .await
+        let Some(targets) = &self.buffer_targets else {
+            return self
+                .publish_raw(&self.image.key, bytes, Some(self.attach(&self.image)))
+                .await;
+        };
+        // As rmw_zenoh 0.12's publish_buffer_aware: one put per distinct
+        // channel (each with its own sequence number), none without a
+        // discovered subscription.
+        let keys: std::collections::BTreeSet<String> = targets.lock().values().cloned().collect();
+        for key in keys {
+            self.publish_raw(&key, bytes.clone(), Some(self.attach(&self.image)))
+                .await?;
+        }
+        Ok(())
+    }
+
+    /// Buffer-aware mode: the channel keys images go to now (one per
+    /// discovered image subscription); `None` in the plain mode.
+    pub fn image_channels(&self) -> Option<Vec<String>> {
+        self.buffer_targets
+            .as_ref()
+            .map(|t| t.lock().values().cloned().collect())
     }
 
     /// Publishes a scan stamped `stamp_ns` in frame `laser`.
@@ -422,6 +615,32 @@ pub struct Ros2FleetConfig {
     pub duration: Duration,
     pub timeout: Duration,
     pub layout: AttachmentLayout,
+    /// How each robot joins: a client of `endpoints`, or rmw_zenoh nodes.
+    pub session: RobotSession,
+    /// Run the robots' own `rmw_zenohd`; every robot is then an rmw_zenoh
+    /// node of that router and `endpoints` is not used.
+    pub own_router: Option<OwnRouter>,
+    /// Images as Rolling 0.12's buffer-aware publishers send them.
+    pub buffer_aware: bool,
+}
+
+/// The robots' own `rmw_zenohd` ([`rmw_zenohd_config`]).
+#[derive(Debug, Clone)]
+pub struct OwnRouter {
+    /// Where it listens: an explicit port, e.g. `tcp/0.0.0.0:7447`.
+    pub listen: String,
+    /// Where it connects: a fleet router (on a robot:
+    /// `ZENOH_CONFIG_OVERRIDE='connect/endpoints=[...]'`); empty when the
+    /// server connects to it.
+    pub connect: Vec<String>,
+}
+
+/// `tcp/0.0.0.0:7447` -> `tcp/127.0.0.1:7447` (`[::]` -> `[::1]`): where a
+/// node on the same host reaches a router listening on every interface.
+pub fn local_endpoint(listen: &str) -> String {
+    listen
+        .replacen("/0.0.0.0:", "/127.0.0.1:", 1)
+        .replacen("/[::]:", "/[::1]:", 1)
 }
 
 /// What a ROS 2 fleet run measured.
@@ -501,12 +720,39 @@ pub async fn run_ros2_fleet(
             ..Default::default()
         });
     }
+    // The robots' rmw_zenohd, when they bring their own.
+    let (router, node_endpoints, session) = match &cfg.own_router {
+        Some(OwnRouter { listen, connect }) => {
+            if listen.ends_with(":0") {
+                return Err(terr(format!(
+                    "the robots' router needs an explicit port, not {listen}"
+                )));
+            }
+            let r = zenoh::open(rmw_zenohd_config(std::slice::from_ref(listen), connect)?)
+                .await
+                .map_err(|e| terr(format!("starting the robots' rmw_zenohd on {listen}: {e}")))?;
+            tracing::info!(listen = %listen, connect = ?connect, "robots' rmw_zenohd up");
+            (Some(r), vec![local_endpoint(listen)], RobotSession::RmwNode)
+        }
+        None => (None, cfg.endpoints.clone(), cfg.session),
+    };
     let mut robots = Vec::new();
     for i in 0..cfg.count {
         let mut rc = SimRobotConfig::new(cfg.domain, &format!("{}{i}", cfg.namespace_prefix));
         rc.layout = cfg.layout;
-        let r = SimRobot::connect(&cfg.endpoints, rc).await?;
-        r.wait_for_service(Duration::from_secs(10)).await?;
+        rc.session = session;
+        rc.buffer_aware = cfg.buffer_aware;
+        let r = SimRobot::connect(&node_endpoints, rc).await?;
+        r.wait_for_service(Duration::from_secs(10))
+            .await
+            .map_err(|e| match e {
+                ClientError::Timeout(t) => terr(format!(
+                    "the server's {} did not appear in the ROS graph within {t:?}: it is not \
+                     on this robot's Zenoh network (docs/ROS2.md, \"Nothing arrives\")",
+                    rmw::qualify(&r.config().namespace, "fusionloc/relocalize")
+                )),
+                e => e,
+            })?;
         robots.push(r);
     }
     let period = Duration::from_secs_f64(1.0 / cfg.rate_hz);
@@ -575,6 +821,9 @@ pub async fn run_ros2_fleet(
         );
     }
     let elapsed = start.elapsed().as_secs_f64();
+    if let Some(r) = router {
+        let _ = r.close().await;
+    }
     let mut rep = Ros2FleetReport {
         robots: cfg.count,
         rate_hz: cfg.rate_hz,
