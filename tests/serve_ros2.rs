@@ -678,3 +678,152 @@ async fn a_low_confidence_pose_goes_to_fusionloc_pose_only() {
     })
     .await;
 }
+
+/// A robot that calls the service 2,000 times at once gets exactly one
+/// Trigger reply per call (success, or success=false with the reason), as
+/// protobuf robots get one reply per query: a ROS 2 client with no reply
+/// would wait for its whole query timeout.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flood_of_trigger_calls_gets_one_reply_each() {
+    bounded(async {
+        let ts = start_cafe().await;
+        let br = bridge(&ts, vec![robot_cfg("robot1", "cafe")]).await;
+        let robot = Arc::new(sim(&ts, "robot1", AttachmentLayout::Compact).await);
+        let stamp = now_ns();
+        robot.publish_scan(stamp, &scan(5)).await.unwrap();
+        robot
+            .publish_image(stamp, &png(48, 40, 9), ImageFormat::Png)
+            .await
+            .unwrap();
+        const CALLS: usize = 2_000;
+        let started = std::time::Instant::now();
+        let calls: Vec<_> = (0..CALLS)
+            .map(|_| {
+                let r = robot.clone();
+                tokio::spawn(async move { r.call_relocalize(Duration::from_secs(30)).await })
+            })
+            .collect();
+        let (mut ok, mut refused, mut none) = (0, 0, Vec::new());
+        for c in calls {
+            match c.await.unwrap() {
+                Ok(a) if a.response.success => ok += 1,
+                Ok(a) => {
+                    assert!(!a.response.message.is_empty());
+                    refused += 1
+                }
+                Err(e) => none.push(e.to_string()),
+            }
+        }
+        eprintln!(
+            "{CALLS} calls in {:.2} s: {ok} success, {refused} refused, {} without a reply",
+            started.elapsed().as_secs_f64(),
+            none.len()
+        );
+        assert!(
+            none.is_empty(),
+            "{} calls got no reply: {:?}",
+            none.len(),
+            &none[..none.len().min(3)]
+        );
+        assert_eq!(ok + refused, CALLS);
+        assert!(ok > 0);
+        assert_eq!(br.counters().get("service_call"), CALLS as u64);
+        br.shutdown().await;
+    })
+    .await;
+}
+
+/// A Rolling 0.12 / Lyrical 0.10.5 robot publishes CompressedImage
+/// "buffer-aware": only on the per-subscriber channels it derives from the
+/// subscriptions' tokens, never on the topic key. The server's image
+/// subscription says `backends:cpu:`, so the images come on `_buf_cpu`, and
+/// the Trigger call gets its pose; a subscriber whose token has no backends
+/// chunk (every older release) is sent its images on `_buf/<its gid>`,
+/// where it does not listen.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rolling_buffer_aware_robot_sends_images_the_server_receives() {
+    bounded(async {
+        let ts = start_cafe().await;
+        let br = bridge(&ts, vec![robot_cfg("robot1", "cafe")]).await;
+        // An older subscriber of the same image topic: its token has no
+        // backends chunk, and it listens on the topic key only.
+        let old_session = zenoh::open(
+            fusionloc::client::client_zenoh_config(std::slice::from_ref(&ts.endpoint)).unwrap(),
+        )
+        .await
+        .unwrap();
+        let hash = typehash::rihs01(msg::CompressedImage::TYPE_NAME).unwrap();
+        let image_type = msg::dds_type_name(msg::CompressedImage::TYPE_NAME);
+        let old_token = rmw::NodeIdentity {
+            domain: 0,
+            zid: old_session.zid().to_string(),
+            node_id: 0,
+            namespace: "/robot1".into(),
+            name: "old_viewer".into(),
+        }
+        .entity_token(
+            1,
+            rmw::EntityKind::Subscription,
+            "/robot1/camera/image_raw/compressed",
+            &image_type,
+            &hash,
+            "::,10:,:,:,,",
+        );
+        let _old_token = old_session
+            .liveliness()
+            .declare_token(old_token.clone())
+            .await
+            .unwrap();
+        let base_key = rmw::data_key(0, "/robot1/camera/image_raw/compressed", &image_type, &hash);
+        let on_base = old_session
+            .declare_subscriber(base_key.clone())
+            .await
+            .unwrap();
+
+        let mut c = SimRobotConfig::new(0, "robot1");
+        c.buffer_aware = true;
+        let robot = SimRobot::connect(std::slice::from_ref(&ts.endpoint), c)
+            .await
+            .unwrap();
+        robot.wait_for_service(T).await.unwrap();
+        // Both subscriptions discovered (the old one may come a moment later).
+        let want_old = rmw::Channel::Buf(rmw::gid_hex(&rmw::gid_of(&old_token))).key(&base_key);
+        let mut channels = Vec::new();
+        for _ in 0..100 {
+            channels = robot.image_channels().unwrap();
+            if channels.len() == 2 {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        channels.sort();
+        let mut want = vec![rmw::Channel::BufCpu.key(&base_key), want_old];
+        want.sort();
+        assert_eq!(
+            channels, want,
+            "the server's CPU channel and the old subscriber's own"
+        );
+
+        let (image, s) = (png(40, 30, 6), scan(9));
+        let t = now_ns();
+        robot.publish_scan(t, &s).await.unwrap();
+        robot
+            .publish_image(t, &image, ImageFormat::Png)
+            .await
+            .unwrap();
+        let a = robot.call_relocalize(T).await.unwrap();
+        assert!(a.response.success, "{}", a.response.message);
+        let ip = robot.next_initialpose(T).await.expect("initialpose");
+        assert_eq!(ip.msg.header.stamp, msg::Time::from_nanos(t));
+        assert_eq!(br.counters().get("image"), 1, "one image, on _buf_cpu");
+        assert_eq!(br.counters().get("wrong_type"), 0);
+        // Nothing went to the topic key itself: a server that subscribes only
+        // there (as before) would have had no image.
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        assert!(on_base.try_recv().unwrap().is_none());
+        robot.close().await.unwrap();
+        old_session.close().await.unwrap();
+        br.shutdown().await;
+    })
+    .await;
+}
