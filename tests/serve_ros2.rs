@@ -827,3 +827,52 @@ async fn a_rolling_buffer_aware_robot_sends_images_the_server_receives() {
     })
     .await;
 }
+
+/// A relocalization that takes longer than the robot's budget
+/// (`reply_within_ms`: a forward pass that does not finish) is answered
+/// `success: false` with DEADLINE_EXCEEDED within that budget, so the robot's
+/// service client (10 s query timeout on the oldest releases) always has a reply.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_relocalization_past_the_reply_budget_is_answered_in_time() {
+    bounded(async {
+        let (b, gate) = TestBackend::gated(0.0);
+        let backend: Arc<dyn PoseBackend> = b;
+        let ts = start_server(
+            vec![("cafe", Some(backend))],
+            BatchConfig::default(),
+            Limits::default(),
+        )
+        .await;
+        let mut rc = robot_cfg("robot1", "cafe");
+        rc.reply_within_ms = 400;
+        let br = bridge(&ts, vec![rc]).await;
+        let robot = sim(&ts, "robot1", AttachmentLayout::Compact).await;
+        let t = now_ns();
+        robot.publish_scan(t, &scan(2)).await.unwrap();
+        robot
+            .publish_image(t, &png(40, 30, 2), ImageFormat::Png)
+            .await
+            .unwrap();
+        let started = std::time::Instant::now();
+        let a = robot.call_relocalize(T).await.unwrap();
+        let took = started.elapsed();
+        assert!(!a.response.success);
+        assert!(
+            a.response.message.starts_with("deadline_exceeded"),
+            "{}",
+            a.response.message
+        );
+        assert!(
+            took >= Duration::from_millis(350) && took < Duration::from_secs(3),
+            "{took:?}"
+        );
+        assert_eq!(br.counters().get("initialpose_published"), 0);
+        assert!(robot
+            .next_initialpose(Duration::from_millis(200))
+            .await
+            .is_none());
+        gate.send(()).unwrap();
+        br.shutdown().await;
+    })
+    .await;
+}

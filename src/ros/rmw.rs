@@ -49,7 +49,7 @@ pub enum RmwError {
     BadAttachment(usize),
     #[error("key {0:?} is not <domain>/<name>/<type>/<hash>")]
     BadKey(String),
-    #[error("liveliness token {0:?} is not an rmw_zenoh entity token")]
+    #[error("liveliness token {0:?} is not an entity token of the ROS graph")]
     BadToken(String),
 }
 

@@ -840,15 +840,32 @@ async fn relocalize(ctx: &Ctx, link: &Arc<RobotLink>) -> Outcome {
         // Within the robot's query timeout (settings: reply_within_ms).
         deadline_ms: Some(cfg.reply_within_ms.min(u32::MAX as u64) as u32),
     };
-    let reply = ctx
-        .service
-        .relocalize_request(
+    // The service's deadline covers a cold start and the queues; a forward
+    // pass already under way is not cut by it, so the call's reply is bounded
+    // here too: the robot's client gives up after its query timeout, and an
+    // answer after that is lost to it.
+    let budget = Duration::from_millis(cfg.reply_within_ms);
+    let reply = match tokio::time::timeout(
+        budget,
+        ctx.service.relocalize_request(
             request,
             image.wire_bytes + scan.wire_bytes,
             &cfg.site,
             &link.robot_id,
-        )
-        .await;
+        ),
+    )
+    .await
+    {
+        Ok(reply) => reply,
+        Err(_) => {
+            ctx.counters.add("reply_deadline");
+            return Outcome::failed(format!(
+                "{}: no answer within reply_within_ms = {} ms (the robot's query timeout is 10 s on the oldest releases)",
+                Status::DeadlineExceeded.code_name(),
+                cfg.reply_within_ms
+            ));
+        }
+    };
     let r = &reply.response;
     let status = r.status();
     let low = status == Status::LowConfidence;

@@ -97,7 +97,7 @@ pub struct Ros2Robot {
     pub auto_relocalize: Option<AutoRelocalize>,
     /// The service core's budget for one relocalization (lazy model load,
     /// preprocessing, batching, the forward pass), milliseconds: past it the
-    /// call is answered `success: false` with DEADLINE_EXCEEDED. The
+    /// call is answered `success: false` (`deadline_exceeded: ...`). The
     /// default stays under the shortest `queries_default_timeout` of any
     /// rmw_zenoh release (10 s: Jazzy 0.2.0, Humble 0.1.0), so the robot
     /// always gets the reply before its client gives up.
