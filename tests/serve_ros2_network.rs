@@ -374,7 +374,8 @@ fn dataset_and_model(dir: &std::path::Path) -> (std::path::PathBuf, std::path::P
 /// The operator's check on one host, all three commands as documented:
 /// `fusionloc router --rmw-zenohd` stands in for the robot's router, the
 /// server joins it with `--zenoh-connect` (a client by default with
-/// `--ros2-robot`), and `robots --ros2 --ros2-nodes` are its nodes.
+/// `--ros2-robot`), and `robots --ros2 --ros2-nodes` are its nodes, here
+/// as Rolling 0.12 robots (images on the buffer-aware channels only).
 #[test]
 fn the_cli_check_through_an_rmw_zenohd_router() {
     let dir = tempfile::tempdir().unwrap();
@@ -402,6 +403,8 @@ fn the_cli_check_through_an_rmw_zenohd_router() {
             ])
             .arg(&data)
             .args(["--count", "1", "--rate", "4", "--duration", "1", "--json"])
+            // Buffer-aware images, compact attachments.
+            .args(["--ros2-release", "rolling/0.12.0"])
             .output()
             .unwrap();
         if out.status.success() {

@@ -5,7 +5,7 @@ use anyhow::bail;
 use clap::{Args, ValueEnum};
 use fusionloc::client::fleet::FleetFrame;
 use fusionloc::client::ros2::{run_ros2_fleet, OwnRouter, RobotSession, Ros2FleetConfig};
-use fusionloc::ros::rmw::AttachmentLayout;
+use fusionloc::ros::rmw::{AttachmentLayout, RmwRelease};
 use std::time::Duration;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -49,6 +49,11 @@ pub struct Ros2FleetArgs {
     /// only on each subscription's `_buf_cpu` / `_buf/<gid>` channel).
     #[arg(long = "ros2-buffer-aware")]
     pub ros2_buffer_aware: bool,
+    /// Act as this rmw_zenoh_cpp release, e.g. jazzy/0.2.3 or
+    /// rolling/0.12.0: sets the attachment layout, buffer-aware images and
+    /// (Humble) keys without type hashes.
+    #[arg(long = "ros2-release", value_name = "DISTRO/VERSION", conflicts_with_all = ["ros2_attachment", "ros2_buffer_aware"])]
+    pub ros2_release: Option<RmwRelease>,
 }
 
 pub fn run(
@@ -56,7 +61,7 @@ pub fn run(
     sequences: &[Vec<FleetFrame>],
     verdict: impl Fn(usize, usize) -> Result<(), String>,
 ) -> anyhow::Result<()> {
-    let cfg = Ros2FleetConfig {
+    let mut cfg = Ros2FleetConfig {
         endpoints: a.zenoh_connect.clone(),
         domain: a.ros2.ros2_domain,
         namespace_prefix: a.ros2.ros2_namespace_prefix.clone(),
@@ -78,7 +83,11 @@ pub fn run(
             connect: a.ros2.ros2_router_connect.clone(),
         }),
         buffer_aware: a.ros2.ros2_buffer_aware,
+        humble: false,
     };
+    if let Some(r) = a.ros2.ros2_release {
+        cfg.as_release(r);
+    }
     tracing::info!(
         robots = cfg.count,
         domain = cfg.domain,

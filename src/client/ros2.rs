@@ -622,6 +622,18 @@ pub struct Ros2FleetConfig {
     pub own_router: Option<OwnRouter>,
     /// Images as Rolling 0.12's buffer-aware publishers send them.
     pub buffer_aware: bool,
+    /// Humble robots: keys carry `TypeHashNotSupported`.
+    pub humble: bool,
+}
+
+impl Ros2FleetConfig {
+    /// Sets what depends on the robots' rmw_zenoh release: the attachment
+    /// layout, buffer-aware images, type hashes.
+    pub fn as_release(&mut self, release: rmw::RmwRelease) {
+        self.layout = release.attachment_layout();
+        self.buffer_aware = release.buffer_aware_images();
+        self.humble = release.without_type_hashes();
+    }
 }
 
 /// The robots' own `rmw_zenohd` ([`rmw_zenohd_config`]).
@@ -742,6 +754,7 @@ pub async fn run_ros2_fleet(
         rc.layout = cfg.layout;
         rc.session = session;
         rc.buffer_aware = cfg.buffer_aware;
+        rc.humble = cfg.humble;
         let r = SimRobot::connect(&node_endpoints, rc).await?;
         r.wait_for_service(Duration::from_secs(10))
             .await

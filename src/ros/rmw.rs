@@ -337,6 +337,138 @@ pub fn gid_hex(gid: &[u8; 16]) -> String {
     })
 }
 
+/// A ROS 2 distribution rmw_zenoh_cpp is released for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Distro {
+    Humble,
+    Jazzy,
+    Kilted,
+    Rolling,
+    Lyrical,
+}
+
+/// One rmw_zenoh_cpp release (`jazzy/0.2.3`), and what of the wire format
+/// and the defaults depends on it, as the release trees show (the build
+/// farm's tags `release/<distro>/rmw_zenoh_cpp/<version>`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RmwRelease {
+    pub distro: Distro,
+    /// (major, minor, patch).
+    pub version: (u32, u32, u32),
+}
+
+impl std::str::FromStr for RmwRelease {
+    type Err = String;
+
+    /// `<distro>/<major>.<minor>.<patch>`, e.g. `jazzy/0.2.10`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("{s:?}: expected <distro>/<version>, e.g. jazzy/0.2.10");
+        let (d, v) = s.split_once('/').ok_or_else(bad)?;
+        let distro = match d.to_ascii_lowercase().as_str() {
+            "humble" => Distro::Humble,
+            "jazzy" => Distro::Jazzy,
+            "kilted" => Distro::Kilted,
+            "rolling" => Distro::Rolling,
+            "lyrical" => Distro::Lyrical,
+            _ => {
+                return Err(format!(
+                    "{s:?}: unknown distro {d:?} (humble, jazzy, kilted, rolling, lyrical)"
+                ))
+            }
+        };
+        let n: Vec<u32> = v
+            .split('.')
+            .map(|p| p.parse().map_err(|_| bad()))
+            .collect::<Result<_, _>>()?;
+        let [a, b, c] = n[..] else {
+            return Err(bad());
+        };
+        Ok(Self {
+            distro,
+            version: (a, b, c),
+        })
+    }
+}
+
+impl RmwRelease {
+    fn at_least(&self, v: (u32, u32, u32)) -> bool {
+        self.version >= v
+    }
+
+    /// The attachment layout it writes: labelled in Jazzy 0.2.0–0.2.3,
+    /// Rolling ≤ 0.5.0 and Humble 0.1.0–0.1.1; compact in every later
+    /// release (Humble's from 0.1.2 is a backport), all of Kilted and
+    /// Lyrical.
+    pub fn attachment_layout(&self) -> AttachmentLayout {
+        let compact = match self.distro {
+            Distro::Humble => self.at_least((0, 1, 2)),
+            Distro::Jazzy => self.at_least((0, 2, 4)),
+            Distro::Rolling => self.at_least((0, 6, 0)),
+            Distro::Kilted | Distro::Lyrical => true,
+        };
+        if compact {
+            AttachmentLayout::Compact
+        } else {
+            AttachmentLayout::Labelled
+        }
+    }
+
+    /// Whether an empty durability in a token's QoS chunk means
+    /// TRANSIENT_LOCAL (its default durability): Humble 0.1.0–0.1.1, Jazzy
+    /// 0.2.0–0.2.2, Rolling 0.3–0.4. Later: VOLATILE.
+    pub fn empty_durability_is_transient_local(&self) -> bool {
+        match self.distro {
+            Distro::Humble => !self.at_least((0, 1, 2)),
+            Distro::Jazzy => !self.at_least((0, 2, 3)),
+            Distro::Rolling => !self.at_least((0, 5, 0)),
+            Distro::Kilted | Distro::Lyrical => false,
+        }
+    }
+
+    /// Its `queries_default_timeout`: how long a service client waits for
+    /// the reply.
+    pub fn query_timeout(&self) -> std::time::Duration {
+        let ms = match self.distro {
+            Distro::Humble if !self.at_least((0, 1, 2)) => 10_000,
+            Distro::Humble if !self.at_least((0, 1, 7)) => 60_000,
+            Distro::Jazzy if !self.at_least((0, 2, 3)) => 10_000,
+            Distro::Jazzy if !self.at_least((0, 2, 8)) => 60_000,
+            Distro::Kilted if !self.at_least((0, 6, 5)) => 60_000,
+            Distro::Rolling if !self.at_least((0, 5, 0)) => 10_000,
+            Distro::Rolling if !self.at_least((0, 10, 0)) => 60_000,
+            _ => 600_000,
+        };
+        std::time::Duration::from_millis(ms)
+    }
+
+    /// Whether it publishes CompressedImage buffer-aware ([`Channel`]):
+    /// Rolling 0.12 on, Lyrical 0.10.5 on.
+    pub fn buffer_aware_images(&self) -> bool {
+        match self.distro {
+            Distro::Rolling => self.at_least((0, 12, 0)),
+            Distro::Lyrical => self.at_least((0, 10, 5)),
+            _ => false,
+        }
+    }
+
+    /// Whether its keys carry `TypeHashNotSupported` (Humble has no type hashes).
+    pub fn without_type_hashes(&self) -> bool {
+        self.distro == Distro::Humble
+    }
+
+    /// Whether `ZENOH_CONFIG_OVERRIDE` exists (Humble 0.1.2, Jazzy 0.2.3,
+    /// Rolling 0.5.0 on; every Kilted and Lyrical): before it, a router's
+    /// connect endpoints need a config file (`ZENOH_ROUTER_CONFIG_URI`).
+    pub fn has_config_override(&self) -> bool {
+        match self.distro {
+            Distro::Humble => self.at_least((0, 1, 2)),
+            Distro::Jazzy => self.at_least((0, 2, 3)),
+            Distro::Rolling => self.at_least((0, 5, 0)),
+            Distro::Kilted | Distro::Lyrical => true,
+        }
+    }
+}
+
 /// The metadata rmw_zenoh attaches to each publication, request and reply.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Attachment {
@@ -690,5 +822,60 @@ mod tests {
         ));
         assert!(EntityToken::parse(&n.node_token()).is_err());
         assert!(EntityToken::parse("@ros2_lv/0/z/0/1/XX/%/%/n/%t/T/H/Q").is_err());
+    }
+
+    #[test]
+    fn what_each_release_does() {
+        let r = |s: &str| s.parse::<RmwRelease>().unwrap();
+        use AttachmentLayout::{Compact, Labelled};
+        for (rel, layout) in [
+            ("humble/0.1.0", Labelled),
+            ("humble/0.1.1", Labelled),
+            ("humble/0.1.2", Compact),
+            ("jazzy/0.2.0", Labelled),
+            ("jazzy/0.2.3", Labelled),
+            ("jazzy/0.2.4", Compact),
+            ("jazzy/0.2.10", Compact),
+            ("kilted/0.6.0", Compact),
+            ("rolling/0.3.0", Labelled),
+            ("rolling/0.5.0", Labelled),
+            ("rolling/0.6.0", Compact),
+            ("rolling/0.12.0", Compact),
+            ("lyrical/0.10.5", Compact),
+        ] {
+            assert_eq!(r(rel).attachment_layout(), layout, "{rel}");
+        }
+        for (rel, tl) in [
+            ("humble/0.1.1", true),
+            ("humble/0.1.2", false),
+            ("jazzy/0.2.2", true),
+            ("jazzy/0.2.3", false),
+            ("rolling/0.4.0", true),
+            ("rolling/0.5.0", false),
+            ("kilted/0.6.0", false),
+        ] {
+            assert_eq!(r(rel).empty_durability_is_transient_local(), tl, "{rel}");
+        }
+        let secs = |rel: &str| r(rel).query_timeout().as_secs();
+        assert_eq!(secs("humble/0.1.0"), 10);
+        assert_eq!(secs("jazzy/0.2.0"), 10);
+        assert_eq!(secs("jazzy/0.2.3"), 60);
+        assert_eq!(secs("jazzy/0.2.4"), 60);
+        assert_eq!(secs("jazzy/0.2.10"), 600);
+        assert_eq!(secs("kilted/0.6.0"), 60);
+        assert_eq!(secs("rolling/0.5.0"), 60);
+        assert_eq!(secs("rolling/0.6.0"), 60);
+        assert_eq!(secs("rolling/0.12.0"), 600);
+        assert_eq!(secs("rolling/0.3.0"), 10);
+        assert!(r("rolling/0.12.0").buffer_aware_images());
+        assert!(r("lyrical/0.10.5").buffer_aware_images());
+        assert!(!r("rolling/0.11.0").buffer_aware_images());
+        assert!(!r("jazzy/0.2.10").buffer_aware_images());
+        assert!(r("humble/0.1.9").without_type_hashes());
+        assert!(!r("jazzy/0.2.2").has_config_override());
+        assert!(r("jazzy/0.2.3").has_config_override());
+        for bad in ["jazzy", "iron/0.1.0", "jazzy/0.2", "jazzy/x.y.z"] {
+            assert!(bad.parse::<RmwRelease>().is_err(), "{bad}");
+        }
     }
 }

@@ -240,6 +240,24 @@ mod tests {
     }
 
     #[test]
+    fn the_default_reply_budget_is_under_every_releases_query_timeout() {
+        use crate::ros::rmw::RmwRelease;
+        for rel in [
+            "humble/0.1.0",
+            "jazzy/0.2.0",
+            "rolling/0.3.0",
+            "kilted/0.6.0",
+        ] {
+            let t = rel.parse::<RmwRelease>().unwrap().query_timeout();
+            // 2 s left for the pairing, the sends and the robot's own side.
+            assert!(
+                std::time::Duration::from_millis(DEFAULT_REPLY_WITHIN_MS + 2_000) <= t,
+                "{rel}: {t:?}"
+            );
+        }
+    }
+
+    #[test]
     fn parses_defaults_flags_and_rejects_bad_robots() {
         let s: Ros2Settings = toml::from_str(
             r#"
