@@ -689,12 +689,7 @@ async fn a_flood_of_trigger_calls_gets_one_reply_each() {
         let ts = start_cafe().await;
         let br = bridge(&ts, vec![robot_cfg("robot1", "cafe")]).await;
         let robot = Arc::new(sim(&ts, "robot1", AttachmentLayout::Compact).await);
-        let stamp = now_ns();
-        robot.publish_scan(stamp, &scan(5)).await.unwrap();
-        robot
-            .publish_image(stamp, &png(48, 40, 9), ImageFormat::Png)
-            .await
-            .unwrap();
+        publish_ros2_pair(&robot, 5).await;
         const CALLS: usize = 2_000;
         let started = std::time::Instant::now();
         let calls: Vec<_> = (0..CALLS)
@@ -804,17 +799,8 @@ async fn a_rolling_buffer_aware_robot_sends_images_the_server_receives() {
             "the server's CPU channel and the old subscriber's own"
         );
 
-        let (image, s) = (png(40, 30, 6), scan(9));
-        let t = now_ns();
-        robot.publish_scan(t, &s).await.unwrap();
-        robot
-            .publish_image(t, &image, ImageFormat::Png)
-            .await
-            .unwrap();
-        let a = robot.call_relocalize(T).await.unwrap();
-        assert!(a.response.success, "{}", a.response.message);
-        let ip = robot.next_initialpose(T).await.expect("initialpose");
-        assert_eq!(ip.msg.header.stamp, msg::Time::from_nanos(t));
+        let t = publish_ros2_pair(&robot, 6).await;
+        relocalize_ros2(&robot, t).await;
         assert_eq!(br.counters().get("image"), 1, "one image, on _buf_cpu");
         assert_eq!(br.counters().get("wrong_type"), 0);
         // Nothing went to the topic key itself: a server that subscribes only
@@ -847,12 +833,7 @@ async fn a_relocalization_past_the_reply_budget_is_answered_in_time() {
         rc.reply_within_ms = 400;
         let br = bridge(&ts, vec![rc]).await;
         let robot = sim(&ts, "robot1", AttachmentLayout::Compact).await;
-        let t = now_ns();
-        robot.publish_scan(t, &scan(2)).await.unwrap();
-        robot
-            .publish_image(t, &png(40, 30, 2), ImageFormat::Png)
-            .await
-            .unwrap();
+        publish_ros2_pair(&robot, 2).await;
         let started = std::time::Instant::now();
         let a = robot.call_relocalize(T).await.unwrap();
         let took = started.elapsed();

@@ -15,7 +15,6 @@
 mod serve_common;
 
 use fusionloc::client::ros2::{rmw_zenohd_config, RobotSession, SimRobot, SimRobotConfig};
-use fusionloc::sensor::ImageFormat;
 use fusionloc::serve::ros2::{Ros2Bridge, Ros2Robot, Ros2Settings};
 use fusionloc::serve::{open_session_retrying, Server, ServerOptions, ZenohSettings};
 use serve_common::*;
@@ -91,24 +90,18 @@ async fn robot_gets_a_pose(router: &str) {
     c.session = RobotSession::RmwNode;
     let robot = SimRobot::connect(&[router.to_string()], c).await.unwrap();
     robot.wait_for_service(T).await.unwrap();
-    let (image, s) = (png(40, 30, 4), scan(6));
-    let t = fusionloc::client::ros2::now_ns();
-    robot.publish_scan(t, &s).await.unwrap();
-    robot
-        .publish_image(t, &image, ImageFormat::Png)
-        .await
-        .unwrap();
-    let a = robot.call_relocalize(T).await.unwrap();
-    assert!(a.response.success, "{}", a.response.message);
-    let ip = robot
-        .next_initialpose(T)
-        .await
-        .expect("a pose on initialpose");
-    assert_eq!(
-        ip.msg.header.stamp,
-        fusionloc::ros::msg::Time::from_nanos(t)
-    );
+    let t = publish_ros2_pair(&robot, 4).await;
+    relocalize_ros2(&robot, t).await;
     robot.close().await.unwrap();
+}
+
+/// The server in `mode` connected to `server_connect`, a robot node of the
+/// router at `robot_router`: one relocalization, then everything closed.
+async fn served_through(mode: &str, server_connect: &str, robot_router: &str) {
+    let (server, bridge) = server(mode, server_connect).await;
+    robot_gets_a_pose(robot_router).await;
+    bridge.shutdown().await;
+    server.shutdown(Duration::from_secs(5)).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -116,10 +109,7 @@ async fn the_server_as_a_client_of_the_robots_rmw_zenohd() {
     bounded(async {
         let ep = free_endpoint();
         let router = rmw_router(&ep, &[]).await;
-        let (server, bridge) = server("client", &ep).await;
-        robot_gets_a_pose(&ep).await;
-        bridge.shutdown().await;
-        server.shutdown(Duration::from_secs(5)).await;
+        served_through("client", &ep, &ep).await;
         router.close().await.unwrap();
     })
     .await;
@@ -132,10 +122,7 @@ async fn a_fleet_router_the_robots_rmw_zenohd_joins_and_the_server_a_client_of_i
         let fleet = fleet_router(&fleet_ep).await;
         // On the robot: ZENOH_CONFIG_OVERRIDE='connect/endpoints=["<fleet>"]'.
         let robot_router = rmw_router(&robot_ep, std::slice::from_ref(&fleet_ep)).await;
-        let (server, bridge) = server("client", &fleet_ep).await;
-        robot_gets_a_pose(&robot_ep).await;
-        bridge.shutdown().await;
-        server.shutdown(Duration::from_secs(5)).await;
+        served_through("client", &fleet_ep, &robot_ep).await;
         robot_router.close().await.unwrap();
         fleet.close().await.unwrap();
     })
@@ -147,10 +134,7 @@ async fn the_server_as_a_router_joined_to_the_robots_rmw_zenohd() {
     bounded(async {
         let ep = free_endpoint();
         let router = rmw_router(&ep, &[]).await;
-        let (server, bridge) = server("router", &ep).await;
-        robot_gets_a_pose(&ep).await;
-        bridge.shutdown().await;
-        server.shutdown(Duration::from_secs(5)).await;
+        served_through("router", &ep, &ep).await;
         router.close().await.unwrap();
     })
     .await;

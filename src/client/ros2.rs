@@ -66,35 +66,11 @@ pub fn rmw_zenohd_config(
     listen: &[String],
     connect: &[String],
 ) -> Result<zenoh::Config, ClientError> {
-    let mut c = zenoh::Config::default();
-    set_json5(&mut c, "mode", "\"router\"")?;
-    set_json5(
-        &mut c,
-        "listen/endpoints",
-        &serde_json::json!(listen).to_string(),
-    )?;
-    set_json5(
-        &mut c,
-        "connect/endpoints",
-        &serde_json::json!(connect).to_string(),
-    )?;
-    set_json5(&mut c, "scouting/multicast/enabled", "false")?;
-    set_json5(&mut c, "scouting/gossip/enabled", "true")?;
-    set_json5(&mut c, "scouting/gossip/multihop", "false")?;
-    set_json5(
-        &mut c,
-        "scouting/gossip/target",
-        rmw_zenoh_config::GOSSIP_TARGET,
-    )?;
+    let mut c = rmw_common_config("router", listen, connect)?;
     // Deprecated in Zenoh 1.10 (its routers never broker between peers),
     // set as rmw_zenohd sets it for the zenoh-c 1.x it ships with.
     set_json5(&mut c, "routing/router/peers_failover_brokering", "false")?;
     set_json5(&mut c, "routing/peer", r#"{ mode: "peer_to_peer" }"#)?;
-    set_json5(
-        &mut c,
-        "timestamping/enabled",
-        rmw_zenoh_config::TIMESTAMPING,
-    )?;
     Ok(c)
 }
 
@@ -104,32 +80,35 @@ pub fn rmw_zenohd_config(
 /// (`tcp/127.0.0.1:0`, rmw_zenoh's `tcp/localhost:0`), multicast scouting
 /// off, gossip and autoconnect as rmw_zenoh sets them.
 pub fn rmw_node_config(router: &[String]) -> Result<zenoh::Config, ClientError> {
-    let mut c = zenoh::Config::default();
-    set_json5(&mut c, "mode", "\"peer\"")?;
-    set_json5(
-        &mut c,
-        "connect/endpoints",
-        &serde_json::json!(router).to_string(),
-    )?;
-    set_json5(&mut c, "listen/endpoints", r#"["tcp/127.0.0.1:0"]"#)?;
-    set_json5(&mut c, "scouting/multicast/enabled", "false")?;
-    set_json5(&mut c, "scouting/gossip/enabled", "true")?;
-    set_json5(&mut c, "scouting/gossip/multihop", "false")?;
-    set_json5(
-        &mut c,
-        "scouting/gossip/target",
-        rmw_zenoh_config::GOSSIP_TARGET,
-    )?;
+    let mut c = rmw_common_config("peer", &["tcp/127.0.0.1:0".to_string()], router)?;
     set_json5(
         &mut c,
         "scouting/gossip/autoconnect_strategy",
         rmw_zenoh_config::NODE_AUTOCONNECT_STRATEGY,
     )?;
-    set_json5(
-        &mut c,
-        "timestamping/enabled",
-        rmw_zenoh_config::TIMESTAMPING,
-    )?;
+    Ok(c)
+}
+
+/// What rmw_zenoh's router and session files both set: the mode and
+/// endpoints, multicast scouting off, one-hop gossip to routers,
+/// timestamps.
+fn rmw_common_config(
+    mode: &str,
+    listen: &[String],
+    connect: &[String],
+) -> Result<zenoh::Config, ClientError> {
+    let mut c = zenoh::Config::default();
+    set_json5(&mut c, "mode", &serde_json::json!(mode).to_string())?;
+    let json = |v: &[String]| serde_json::json!(v).to_string();
+    set_json5(&mut c, "listen/endpoints", &json(listen))?;
+    set_json5(&mut c, "connect/endpoints", &json(connect))?;
+    set_json5(&mut c, "scouting/multicast/enabled", "false")?;
+    set_json5(&mut c, "scouting/gossip/enabled", "true")?;
+    set_json5(&mut c, "scouting/gossip/multihop", "false")?;
+    let target = rmw_zenoh_config::GOSSIP_TARGET;
+    set_json5(&mut c, "scouting/gossip/target", target)?;
+    let stamps = rmw_zenoh_config::TIMESTAMPING;
+    set_json5(&mut c, "timestamping/enabled", stamps)?;
     Ok(c)
 }
 

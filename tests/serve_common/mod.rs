@@ -244,3 +244,35 @@ pub fn assert_pose_eq(a: &Pose2, b: &Pose2) {
         "{a:?} != {b:?}"
     );
 }
+
+/// Publishes a fresh pair on a simulated ROS 2 robot, scan then image (a
+/// PNG from `seed`), both stamped now; returns the stamp.
+pub async fn publish_ros2_pair(robot: &fusionloc::client::ros2::SimRobot, seed: u8) -> i64 {
+    let t = fusionloc::client::ros2::now_ns();
+    robot.publish_scan(t, &scan(seed as u32)).await.unwrap();
+    robot
+        .publish_image(t, &png(40, 30, seed), fusionloc::sensor::ImageFormat::Png)
+        .await
+        .unwrap();
+    t
+}
+
+/// Calls the robot's Trigger service, which must succeed, and returns the
+/// pose that came on initialpose for the pair stamped `stamp`.
+pub async fn relocalize_ros2(
+    robot: &fusionloc::client::ros2::SimRobot,
+    stamp: i64,
+) -> fusionloc::client::ros2::ReceivedPose {
+    let t = Duration::from_secs(15);
+    let a = robot.call_relocalize(t).await.unwrap();
+    assert!(a.response.success, "{}", a.response.message);
+    let ip = robot
+        .next_initialpose(t)
+        .await
+        .expect("a pose on initialpose");
+    assert_eq!(
+        ip.msg.header.stamp,
+        fusionloc::ros::msg::Time::from_nanos(stamp)
+    );
+    ip
+}
