@@ -462,16 +462,6 @@ async fn a_lost_amcl_triggers_one_relocalization_per_interval() {
 }
 
 /// Kills the child process when the test ends (also on a failure).
-struct Child(std::process::Child);
-
-impl Drop for Child {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// The user's path: `fusionloc serve --ros2-robot` and `fusionloc robots --ros2`.
 #[test]
 fn the_cli_serves_a_simulated_ros2_fleet() {
     let bin = || {
@@ -480,23 +470,7 @@ fn the_cli_serves_a_simulated_ros2_fleet() {
         c
     };
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("set01");
-    let out = bin()
-        .args([
-            "sim", "generate", "--site", "set01", "--scale", "0.01", "--out",
-        ])
-        .arg(&data)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let cfg = ModelConfig::tiny(Variant::FusionLoc, 32, 64);
-    let (vm, _, _) = build_model(&cfg, 2, &Device::Cpu).unwrap();
-    let model = dir.path().join("m.safetensors");
-    std::fs::write(&model, model_to_bytes(&vm, &cfg).unwrap()).unwrap();
+    let (data, model) = dataset_and_model(dir.path());
     let ep = free_endpoint();
     let _server = Child(
         bin()

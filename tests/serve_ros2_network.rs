@@ -269,31 +269,6 @@ impl Drop for RobotHost {
     }
 }
 
-struct Child(std::process::Child);
-
-impl Drop for Child {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-impl Child {
-    /// SIGINT, then what the process wrote on stderr.
-    fn stop(mut self) -> String {
-        // SAFETY: kill(2) on our own child's pid.
-        unsafe {
-            libc::kill(self.0.id() as i32, libc::SIGINT);
-        }
-        let mut err = String::new();
-        if let Some(mut e) = self.0.stderr.take() {
-            use std::io::Read;
-            let _ = e.read_to_string(&mut err);
-        }
-        err
-    }
-}
-
 /// `fusionloc robots --ros2 --ros2-router ...` on the robot's host: one
 /// robot (`robot0`) with its own rmw_zenohd; the report's JSON, or stderr.
 fn robots_on(
@@ -331,28 +306,6 @@ fn serve(model: &std::path::Path, dir: &std::path::Path, extra: &[&str]) -> Chil
             .spawn()
             .unwrap(),
     )
-}
-
-/// A tiny simulated set01 and an untrained small FusionLoc model in `dir`.
-fn dataset_and_model(dir: &std::path::Path) -> (std::path::PathBuf, std::path::PathBuf) {
-    let data = dir.join("set01");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_fusionloc"))
-        .args([
-            "sim", "generate", "--site", "set01", "--scale", "0.01", "--out",
-        ])
-        .arg(&data)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let cfg = fusionloc::model::ModelConfig::tiny(fusionloc::model::Variant::FusionLoc, 32, 64);
-    let (vm, _, _) = fusionloc::model::build_model(&cfg, 2, &candle_core::Device::Cpu).unwrap();
-    let model = dir.join("m.safetensors");
-    std::fs::write(&model, fusionloc::model::model_to_bytes(&vm, &cfg).unwrap()).unwrap();
-    (data, model)
 }
 
 /// The operator's check on one host, all three commands as documented:
