@@ -30,8 +30,8 @@ pub struct ServeArgs {
     #[arg(long = "zenoh-connect")]
     pub zenoh_connect: Vec<String>,
     /// Zenoh mode: peer, client or router (default peer; with --zenoh-connect
-    /// and --shard or ROS 2 robots: client, so that the servers and the
-    /// robots' nodes see each other through the router).
+    /// and --shard, or ROS 2 robots without --zenoh-listen: client, so that
+    /// the servers and the robots' nodes see each other through the router).
     #[arg(long = "zenoh-mode")]
     pub zenoh_mode: Option<String>,
     /// Durable model registry: a folder (created if missing; default
@@ -203,7 +203,10 @@ fn config_from(a: &ServeArgs) -> anyhow::Result<ServeConfig> {
         // Zenoh peers reach each other only over direct links (or
         // multicast); as clients of a router they see each other through it.
         cfg.zenoh.mode = "client".into();
-    } else if !cfg.ros2.robots.is_empty() && !a.zenoh_connect.is_empty() && cfg.zenoh.mode == "peer"
+    } else if !cfg.ros2.robots.is_empty()
+        && !a.zenoh_connect.is_empty()
+        && a.zenoh_listen.is_empty()
+        && cfg.zenoh.mode == "peer"
     {
         // rmw_zenohd (failover brokering off) forwards nothing between two
         // peers: a peer server behind it never meets the robot's nodes,
