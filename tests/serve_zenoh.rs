@@ -533,6 +533,94 @@ async fn graceful_shutdown_answers_what_it_accepted() {
     .await;
 }
 
+/// Shutdown under load with a slow model: 100 queries and 30 pub/sub
+/// requests from one robot in flight (most refused OVERLOADED at once, the
+/// admitted ones held by the model), then the server stops. Every one of
+/// the 130 gets exactly one reply: the refusals of a burst are not dropped
+/// by the robot's reply queue, and the accepted ones are answered before
+/// the session closes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_under_load_answers_every_request_once() {
+    bounded(async {
+        let (b, gate) = TestBackend::gated(0.0);
+        let batching = BatchConfig {
+            max_batch_size: 4,
+            max_queue_delay_ms: 0,
+            queue_capacity: 8,
+            inference_threads: 1,
+            compute_threads: 0,
+        };
+        let srv = start_server(
+            vec![("cafe", Some(b.clone() as Arc<dyn PoseBackend>))],
+            batching,
+            Limits::default(),
+        )
+        .await;
+        let c = Arc::new(robot(&srv.endpoint, "cafe", "r1").await);
+        let (image, s) = (png(20, 20, 7), scan(7));
+        let mut calls = Vec::new();
+        for i in 0..130 {
+            let (c, image, s) = (c.clone(), image.clone(), s.clone());
+            let transport = if i < 100 {
+                Transport::Query
+            } else {
+                Transport::PubSub
+            };
+            let opts = RequestOptions {
+                transport,
+                ..Default::default()
+            };
+            calls.push(tokio::spawn(async move {
+                c.relocalize_with(&image, ImageFormat::Png, &s, T, opts)
+                    .await
+            }));
+        }
+        let site = srv.service().site("cafe").unwrap();
+        // All 130 in: answered (the refusals) or held by the model.
+        loop {
+            let st = site.stats();
+            if st.requests + st.pending as u64 >= 130 {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        let server = Arc::new(srv.server);
+        let stopping = {
+            let server = server.clone();
+            tokio::spawn(async move { server.shutdown(T).await })
+        };
+        // The slow model: one batch every 50 ms.
+        let released = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let done = released.clone();
+        let release = std::thread::spawn(move || {
+            while !done.load(std::sync::atomic::Ordering::Relaxed) && gate.send(()).is_ok() {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        });
+        let (mut ok, mut refused, mut none) = (0, 0, Vec::new());
+        for (i, call) in calls.into_iter().enumerate() {
+            match call.await.unwrap() {
+                Ok(_) => ok += 1,
+                Err(ClientError::Server { status, .. }) => {
+                    assert!(
+                        matches!(status, Status::Overloaded | Status::ShuttingDown),
+                        "{status:?}"
+                    );
+                    refused += 1
+                }
+                Err(e) => none.push(format!("request {i}: {e}")),
+            }
+        }
+        assert!(none.is_empty(), "{} without a reply: {none:?}", none.len());
+        assert_eq!(ok + refused, 130);
+        assert!(ok > 0 && refused > 0, "{ok} ok, {refused} refused");
+        released.store(true, std::sync::atomic::Ordering::Relaxed);
+        assert!(stopping.await.unwrap());
+        let _ = release.join();
+    })
+    .await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn two_servers_behind_a_router_split_the_sites() {
     bounded(async {

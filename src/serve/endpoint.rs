@@ -382,6 +382,7 @@ impl Server {
                 let _ = d.queryable.undeclare().await;
             }
         }
+        let started = std::time::Instant::now();
         let drained = self.service.shutdown(timeout).await;
         let declared = std::mem::take(&mut *self.declared.lock().await);
         for (_, d) in declared {
@@ -389,6 +390,18 @@ impl Server {
                 let _ = s.undeclare().await;
             }
             let _ = d.queryable.undeclare().await;
+        }
+        // Refusals (OVERLOADED, SHUTTING_DOWN) hold no admission, so the
+        // service does not wait for their sends: the session stays open
+        // until every queued reply (this server's and the ROS 2 bridge's)
+        // has gone out, within what is left of `timeout`.
+        let left = timeout.saturating_sub(started.elapsed());
+        let replies = self.service.reply_counters();
+        if !replies.wait_sent(left).await {
+            tracing::warn!(
+                pending = replies.pending(),
+                "shutdown: replies still queued when the session closed"
+            );
         }
         if let Err(e) = self.session.close().await {
             tracing::warn!(error = %e, "closing zenoh session");

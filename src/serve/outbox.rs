@@ -27,12 +27,35 @@ pub type SendFn = Box<dyn FnOnce() + Send + 'static>;
 /// Counters of the outbox.
 #[derive(Debug, Default)]
 pub struct OutboxCounters {
+    /// Replies queued (accepted by [`Outbox::submit`]).
+    pub queued: AtomicU64,
     /// Replies sent (or handed to Zenoh, which may still drop a pose put).
     pub sent: AtomicU64,
     /// Replies dropped because their robot's queue was full.
     pub dropped: AtomicU64,
     /// Sends that took longer than [`SLOW_SEND`] (a robot not reading).
     pub slow: AtomicU64,
+}
+
+impl OutboxCounters {
+    /// Replies queued and not sent yet, every outbox these counters serve.
+    pub fn pending(&self) -> u64 {
+        let sent = self.sent.load(Ordering::Acquire);
+        self.queued.load(Ordering::Acquire).saturating_sub(sent)
+    }
+
+    /// Waits (polling every 5 ms, at most `timeout`) until no reply is
+    /// pending; returns whether none is.
+    pub async fn wait_sent(&self, timeout: Duration) -> bool {
+        let end = Instant::now() + timeout;
+        while self.pending() > 0 {
+            if Instant::now() >= end {
+                return false;
+            }
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        true
+    }
 }
 
 /// A send taking longer than this counts as slow; a robot whose current
@@ -114,6 +137,7 @@ impl Outbox {
                 return false;
             }
             q.queue.push_back(send);
+            self.counters.queued.fetch_add(1, Ordering::AcqRel);
             !std::mem::replace(&mut q.sending, true)
         };
         if start {
@@ -144,7 +168,7 @@ impl Outbox {
             };
             let t0 = Instant::now();
             next();
-            self.counters.sent.fetch_add(1, Ordering::Relaxed);
+            self.counters.sent.fetch_add(1, Ordering::AcqRel);
             if t0.elapsed() >= SLOW_SEND {
                 self.counters.slow.fetch_add(1, Ordering::Relaxed);
             }
