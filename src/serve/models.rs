@@ -939,6 +939,12 @@ impl Models for ModelManager {
             stored?;
             self.changed(site, SiteChangeKind::Activated, meta.version);
         } else {
+            // Served from now on, without a model (NO_ACTIVE_MODEL), as it
+            // is after a restart (load_active serves every stored site);
+            // sharded, its owners add it.
+            if self.placement.get().is_none() {
+                self.add_site(site)?;
+            }
             self.changed(site, SiteChangeKind::Stored, meta.version);
         }
         Ok(Uploaded {
@@ -1226,6 +1232,29 @@ mod tests {
         ));
         m.delete("cafe", 1).unwrap();
         assert_eq!(m.sites()[0].versions, 1);
+    }
+
+    /// A site whose versions are all inactive answers the same before and
+    /// after a restart: served without a model (NO_ACTIVE_MODEL), not
+    /// unknown.
+    #[test]
+    fn a_site_with_only_inactive_versions_is_served_without_a_model_before_and_after_a_restart() {
+        let dir = tempfile::tempdir().unwrap();
+        let (m, _) = manager(dir.path());
+        let up = m
+            .upload("cafe", b"M-one", "ops", UploadOptions::default())
+            .unwrap();
+        assert_eq!(up.active_version, None);
+        let served = |m: &ModelManager| {
+            m.service
+                .site("cafe")
+                .map(|s| s.active_model().is_none())
+        };
+        assert_eq!(served(&m), Some(true), "served, without a model");
+        drop(m);
+        let (m, _) = manager(dir.path());
+        assert!(m.load_active().is_empty());
+        assert_eq!(served(&m), Some(true), "the same after a restart");
     }
 
     #[test]
