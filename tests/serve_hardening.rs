@@ -164,6 +164,50 @@ async fn corrupt_or_missing_active_version_is_no_active_model_and_not_ready() {
         assert_eq!(r.status().as_u16(), 503);
         let v: serde_json::Value = r.json().await.unwrap();
         assert_eq!(v["not_ready"], serde_json::json!(["bad"]), "{v}");
+        // The problem in typed fields, one entry for the version.
+        let problems = v["problems"].as_array().unwrap();
+        assert_eq!(problems.len(), 1, "{v}");
+        let p = &problems[0];
+        assert_eq!(
+            (
+                &p["site"],
+                &p["version"],
+                &p["state"],
+                &p["recorded_active"]
+            ),
+            (
+                &serde_json::json!("bad"),
+                &serde_json::json!(1),
+                &serde_json::json!("corrupt"),
+                &serde_json::json!(true)
+            ),
+            "{v}"
+        );
+        let reason = p["reason"].as_str().unwrap();
+        assert!(!reason.is_empty() && !reason.contains("Some("), "{reason}");
+        // The site listing shows every stored version with its state.
+        let sites: serde_json::Value = reqwest::get(format!("{url}/v1/sites"))
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let site = |name: &str| {
+            sites
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|s| s["site"] == name)
+                .cloned()
+                .unwrap_or_else(|| panic!("{name} missing: {sites}"))
+        };
+        let bad = site("bad");
+        assert_eq!(bad["versions"], 0, "{bad}");
+        assert_eq!(bad["stored"][0]["version"], 1, "{bad}");
+        assert_eq!(bad["stored"][0]["state"], "corrupt", "{bad}");
+        assert!(bad["stored"][0]["reason"].as_str().is_some(), "{bad}");
+        assert_eq!(site("good")["stored"][0]["state"], "active");
+        assert_eq!(site("idle")["stored"][0]["state"], "inactive");
     })
     .await;
 }

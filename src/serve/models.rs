@@ -189,13 +189,54 @@ pub struct Activation {
 #[derive(Debug, Clone, PartialEq)]
 pub struct SiteModels {
     pub site: String,
+    /// Intact stored versions (corrupt ones are in `stored` only).
     pub versions: usize,
+    /// Every version in the store, intact or not, with its state, oldest first.
+    pub stored: Vec<StoredVersion>,
     pub active_version: Option<u64>,
     /// The version the service is serving right now.
     pub loaded_version: Option<ModelVersion>,
     /// With sharding ([`ModelManager::set_placement`]): the servers that
     /// serve the site now, primary first. `None`: not sharded.
     pub served_by: Option<Vec<String>>,
+}
+
+/// The state of one stored version.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum VersionState {
+    /// The site's active version, intact.
+    Active,
+    /// Intact, not active.
+    Inactive,
+    /// Unreadable, incomplete or failing its checks (a corrupt active
+    /// version leaves the site without a model).
+    Corrupt,
+}
+
+/// One version in the store, as an operator sees it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct StoredVersion {
+    pub version: u64,
+    pub state: VersionState,
+    /// Whether site.json names it active (also when it is corrupt).
+    pub recorded_active: bool,
+    /// Why it is corrupt.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+}
+
+/// A problem found in the store, for `/readyz`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct StoreProblem {
+    pub site: String,
+    /// The version concerned; none for the site's own state (site.json).
+    pub version: Option<u64>,
+    /// `corrupt` for a version (see [`VersionState`]); `site_state_unreadable` for site.json.
+    pub state: String,
+    /// Whether site.json names the version active (the site has no model then).
+    pub recorded_active: bool,
+    pub reason: String,
 }
 
 /// A change a manager made to the (shared) registry, as told to the hook of
@@ -223,8 +264,70 @@ pub struct Readiness {
     /// Sites whose recorded active version is not (yet) the one being served
     /// (not loaded yet, failed to load, missing or corrupt on disk).
     pub not_ready: Vec<String>,
-    /// Registry problems found at start-up (corrupt files and the like).
-    pub problems: Vec<String>,
+    /// Registry problems found at start-up (corrupt files and the like),
+    /// one per site and version.
+    pub problems: Vec<StoreProblem>,
+}
+
+/// The registry's problems, one per (site, version), reasons joined.
+fn store_problems(reg: &Registry) -> Vec<StoreProblem> {
+    let mut out: Vec<StoreProblem> = Vec::new();
+    for p in reg.problems() {
+        if let Some(q) = out
+            .iter_mut()
+            .find(|q| q.site == p.site && q.version == p.version)
+        {
+            q.reason = format!("{}; {}", q.reason, p.detail);
+            continue;
+        }
+        out.push(StoreProblem {
+            site: p.site.clone(),
+            version: p.version,
+            state: if p.version.is_some() {
+                "corrupt".into()
+            } else {
+                "site_state_unreadable".into()
+            },
+            recorded_active: p.version.is_some() && p.version == reg.recorded_active(&p.site),
+            reason: p.detail.clone(),
+        });
+    }
+    out
+}
+
+/// Every version of `site` in the store: the intact ones and those with a
+/// problem, oldest first.
+fn stored_versions(reg: &Registry, site: &str, problems: &[StoreProblem]) -> Vec<StoredVersion> {
+    let recorded = reg.recorded_active(site);
+    let mut out: Vec<StoredVersion> = reg
+        .versions(site)
+        .unwrap_or_default()
+        .into_iter()
+        .map(|m| StoredVersion {
+            version: m.version,
+            state: if Some(m.version) == recorded {
+                VersionState::Active
+            } else {
+                VersionState::Inactive
+            },
+            recorded_active: Some(m.version) == recorded,
+            reason: None,
+        })
+        .collect();
+    for p in problems.iter().filter(|p| p.site == site) {
+        let Some(v) = p.version else { continue };
+        if out.iter().any(|s| s.version == v) {
+            continue;
+        }
+        out.push(StoredVersion {
+            version: v,
+            state: VersionState::Corrupt,
+            recorded_active: Some(v) == recorded,
+            reason: Some(p.reason.clone()),
+        });
+    }
+    out.sort_by_key(|s| s.version);
+    out
 }
 
 /// The model lifecycle as the admin API uses it. Methods that load a model
@@ -851,10 +954,12 @@ impl Models for ModelManager {
         self.registry_sites();
         let mut out: Vec<SiteModels> = {
             let reg = self.registry.lock();
+            let problems = store_problems(&reg);
             reg.sites()
                 .into_iter()
                 .map(|site| SiteModels {
                     versions: reg.versions(&site).map(|v| v.len()).unwrap_or(0),
+                    stored: stored_versions(&reg, &site, &problems),
                     active_version: reg.active(&site).map(|m| m.version),
                     loaded_version: None,
                     served_by: None,
@@ -1025,11 +1130,7 @@ impl Models for ModelManager {
                         })
             })
             .collect();
-        let problems = reg
-            .problems()
-            .iter()
-            .map(|p| format!("{} {:?}: {}", p.site, p.version, p.detail))
-            .collect();
+        let problems = store_problems(&reg);
         Readiness {
             not_ready,
             problems,
@@ -1245,11 +1346,7 @@ mod tests {
             .upload("cafe", b"M-one", "ops", UploadOptions::default())
             .unwrap();
         assert_eq!(up.active_version, None);
-        let served = |m: &ModelManager| {
-            m.service
-                .site("cafe")
-                .map(|s| s.active_model().is_none())
-        };
+        let served = |m: &ModelManager| m.service.site("cafe").map(|s| s.active_model().is_none());
         assert_eq!(served(&m), Some(true), "served, without a model");
         drop(m);
         let (m, _) = manager(dir.path());

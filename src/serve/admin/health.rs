@@ -15,8 +15,9 @@ pub struct Readiness {
     /// Sites whose recorded active version is not (yet) the one being
     /// served: not loaded yet, failed to load, or missing/corrupt on disk.
     pub not_ready: Vec<String>,
-    /// Registry problems found at start-up (corrupt files and the like).
-    pub problems: Vec<String>,
+    /// Registry problems found at start-up (corrupt files and the like):
+    /// site, version, state, reason.
+    pub problems: Vec<crate::serve::models::StoreProblem>,
 }
 
 /// The process is up.

@@ -172,7 +172,8 @@ impl AdminState {
     ),
     components(schemas(
         Problem, SiteStats, models::PolicyView, models::PolicyUpdate, Bucket, models::SiteSummary, models::VersionView, models::ActivateReply,
-        health::Readiness
+        health::Readiness, crate::serve::models::StoredVersion, crate::serve::models::VersionState,
+        crate::serve::models::StoreProblem
     )),
     modifiers(&BearerAuth)
 )]

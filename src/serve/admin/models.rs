@@ -18,7 +18,11 @@ use crate::serve::models::{Activation, SiteModels, SitePolicy, UploadOptions};
 #[derive(Debug, Serialize, ToSchema)]
 pub struct SiteSummary {
     pub site: String,
+    /// Intact stored versions.
     pub versions: usize,
+    /// Every version in the store with its state (active, inactive,
+    /// corrupt), oldest first: what to delete or replace.
+    pub stored: Vec<crate::serve::models::StoredVersion>,
     pub active_version: Option<u64>,
     /// The version the service is serving right now: a registry version
     /// number, or the `file-…` name of a model file given on the command line.
@@ -35,6 +39,7 @@ impl From<SiteModels> for SiteSummary {
         Self {
             site: s.site,
             versions: s.versions,
+            stored: s.stored,
             active_version: s.active_version,
             loaded_version: s.loaded_version,
             served_by: s.served_by,

@@ -30,9 +30,25 @@ impl Models for FakeModels {
             return vec![];
         }
         let active = *self.active.lock();
+        let stored = self
+            .versions
+            .lock()
+            .iter()
+            .map(|m| crate::serve::models::StoredVersion {
+                version: m.version,
+                state: if Some(m.version) == active {
+                    crate::serve::models::VersionState::Active
+                } else {
+                    crate::serve::models::VersionState::Inactive
+                },
+                recorded_active: Some(m.version) == active,
+                reason: None,
+            })
+            .collect();
         vec![SiteModels {
             site: "cafe".into(),
             versions: n,
+            stored,
             active_version: active,
             loaded_version: active.map(ModelVersion::Stored),
             served_by: None,
