@@ -258,6 +258,34 @@ async fn closed_within(s: &mut tokio::net::TcpStream, within: Duration) -> (bool
     (r.is_ok(), got)
 }
 
+// A 500 MiB upload of bytes that are no safetensors file is refused (422)
+// after its first chunk, not after it has all arrived: the server answers
+// while the client is still sending, and keeps no file.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_upload_of_random_bytes_is_refused_at_its_first_bytes() {
+    bounded(async {
+        let dir = tempfile::tempdir().unwrap();
+        let state = cpu_admin(dir.path(), AdminConfig::default());
+        let (_url, addr) = start_admin(state, HttpLimits::default()).await;
+        let mut c = tokio::net::TcpStream::connect(addr).await.unwrap();
+        c.write_all(
+            b"POST /v1/sites/cafe/models HTTP/1.1\r\nHost: x\r\nContent-Type: application/octet-stream\r\nContent-Length: 524288000\r\n\r\n",
+        )
+        .await
+        .unwrap();
+        // 64 KiB of the 500 MiB announced, then nothing more.
+        c.write_all(&[0xab; 65536]).await.unwrap();
+        let (_, reply) = closed_within(&mut c, Duration::from_secs(5)).await;
+        let text = String::from_utf8_lossy(&reply);
+        assert!(text.starts_with("HTTP/1.1 422"), "{text}");
+        assert!(text.contains("not a safetensors file"), "{text}");
+        let incoming = dir.path().join(fusionloc::registry::INCOMING_DIR);
+        let left = std::fs::read_dir(&incoming).map(|d| d.count()).unwrap_or(0);
+        assert_eq!(left, 0, "no temporary file left");
+    })
+    .await;
+}
+
 // (3) Idle and half-sent-header connections are closed after the header read
 // timeout; beyond the connection limit new ones get 503 at once, and once the
 // idle ones are gone /healthz answers again.
@@ -323,7 +351,7 @@ async fn stalled_upload_times_out_and_concurrent_uploads_are_capped() {
         let (url, addr) = start_admin(state, HttpLimits::default()).await;
         let mut slow = tokio::net::TcpStream::connect(addr).await.unwrap();
         slow.write_all(
-            b"POST /v1/sites/cafe/models HTTP/1.1\r\nHost: x\r\nContent-Type: application/octet-stream\r\nContent-Length: 100000\r\n\r\n0123456789",
+            b"POST /v1/sites/cafe/models HTTP/1.1\r\nHost: x\r\nContent-Type: application/octet-stream\r\nContent-Length: 100000\r\n\r\n\x02\0\0\0\0\0\0\0{}",
         )
         .await
         .unwrap();

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
 use super::error::{ApiError, Problem};
-use super::upload_body::{body_to_file, BodyError, BodyLimits, ReceivedFile};
+use super::upload_body::{body_to_file, BodyError, BodyLimits, ReceivedFile, SafetensorsPrefix};
 use super::{AdminState, SiteStats};
 use crate::registry::VersionMeta;
 use crate::serve::backend::ModelVersion;
@@ -126,6 +126,7 @@ fn body_error(e: BodyError) -> ApiError {
         BodyError::Idle(_) | BodyError::Slow(_) => ApiError::Timeout(e.to_string()),
         BodyError::Read(_) => ApiError::BadRequest(e.to_string()),
         BodyError::Io(_) => ApiError::Internal(e.to_string()),
+        BodyError::NotSafetensors(_) => ApiError::InvalidModel(e.to_string()),
     }
 }
 
@@ -153,7 +154,9 @@ async fn read_upload(req: Request, state: &AdminState) -> Result<ReceivedFile, A
         .is_some_and(|v| v.starts_with("multipart/form-data"));
     if !is_multipart {
         let body = req.into_body().into_data_stream();
-        return body_to_file(body, &dir, limits).await.map_err(body_error);
+        return body_to_file(body, &dir, limits, Some(SafetensorsPrefix::default()))
+            .await
+            .map_err(body_error);
     }
     let mut mp = Multipart::from_request(req, state)
         .await
@@ -174,7 +177,9 @@ async fn read_upload(req: Request, state: &AdminState) -> Result<ReceivedFile, A
             Ok(Ok(Some(f))) => f,
         };
         if field.name() == Some("model") || field.file_name().is_some() {
-            return body_to_file(field, &dir, limits).await.map_err(body_error);
+            return body_to_file(field, &dir, limits, Some(SafetensorsPrefix::default()))
+                .await
+                .map_err(body_error);
         }
     }
 }

@@ -86,6 +86,7 @@ impl Models for FakeModels {
         uploaded_by: &str,
         options: UploadOptions,
     ) -> Result<Uploaded, ModelsError> {
+        let bytes = bytes.strip_prefix(ST_PREFIX).unwrap_or(bytes);
         self.calls
             .lock()
             .push(format!("upload {site} {} by {uploaded_by}", bytes.len()));
@@ -206,7 +207,21 @@ async fn call(app: &Router, req: Request<Body>) -> (StatusCode, serde_json::Valu
     (status, json)
 }
 
+/// What the fake models' bodies start with: the smallest safetensors header
+/// (`{}`), which the handler checks before anything else is read.
+const ST_PREFIX: &[u8] = b"\x02\0\0\0\0\0\0\0{}";
+
+/// A POST of `body` behind [`ST_PREFIX`] (an empty body stays empty).
 fn post(uri: &str, body: &'static [u8], token: Option<&str>) -> Request<Body> {
+    let body = if body.is_empty() {
+        Vec::new()
+    } else {
+        [ST_PREFIX, body].concat()
+    };
+    post_raw(uri, body, token)
+}
+
+fn post_raw(uri: &str, body: Vec<u8>, token: Option<&str>) -> Request<Body> {
     let mut b = Request::post(uri).header("content-type", "application/octet-stream");
     if let Some(t) = token {
         b = b.header("authorization", format!("Bearer {t}"));
@@ -288,6 +303,25 @@ async fn bad_requests_get_problem_documents() {
     let (st, p) = call(&app, post("/v1/sites/cafe/models", b"bad", Some("s3cret"))).await;
     assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
     assert_eq!(p["detail"], "not a model");
+    // Bytes that do not start as a safetensors file never reach the models.
+    let calls = models.calls.lock().len();
+    let (st, p) = call(
+        &app,
+        post_raw(
+            "/v1/sites/cafe/models",
+            b"random bytes".to_vec(),
+            Some("s3cret"),
+        ),
+    )
+    .await;
+    assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(
+        p["detail"]
+            .as_str()
+            .is_some_and(|d| d.starts_with("not a safetensors file")),
+        "{p}"
+    );
+    assert_eq!(models.calls.lock().len(), calls);
     let (st, _) = call(
         &app,
         post("/v1/sites/ca%2Ffe/models", b"model", Some("s3cret")),
