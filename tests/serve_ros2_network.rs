@@ -346,8 +346,9 @@ fn the_cli_check_through_an_rmw_zenohd_router() {
             .unwrap();
         if out.status.success() {
             assert_served(&serde_json::from_slice(&out.stdout).unwrap());
+            // A client of the router: no start-up warning about peers.
             let log = server.stop();
-            assert!(!log.contains("nothing from ROS 2 robot"), "{log}");
+            assert!(!log.contains("forwards nothing between peers"), "{log}");
             return;
         }
         last = String::from_utf8_lossy(&out.stderr).into_owned();
