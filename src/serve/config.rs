@@ -82,7 +82,7 @@ pub struct Limits {
     pub robot_rate: f64,
     pub robot_burst: u32,
     /// Replies to one robot queued and not yet sent while its current send
-    /// has been blocked for 100 ms or more; further replies to it are
+    /// has been blocked for 500 ms or more; further replies to it are
     /// dropped and counted (a robot that does not read its pose key must
     /// not hold up the others). A robot whose replies go out may queue
     /// `serve::outbox::BURST_FACTOR` (256) times as many, a burst of calls.
