@@ -286,6 +286,58 @@ async fn an_upload_of_random_bytes_is_refused_at_its_first_bytes() {
     .await;
 }
 
+// A client that sends requests and never reads the responses holds a
+// connection only for the write timeout: the server closes it, with most of
+// the responses never written, instead of waiting on it for ever.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_that_never_reads_is_cut_off_after_the_write_timeout() {
+    bounded(async {
+        let dir = tempfile::tempdir().unwrap();
+        let state = cpu_admin(dir.path(), AdminConfig::default());
+        let limits = HttpLimits {
+            write_timeout: Duration::from_millis(300),
+            ..Default::default()
+        };
+        let (url, addr) = start_admin(state, limits).await;
+        let one = reqwest::get(format!("{url}/openapi.json"))
+            .await
+            .unwrap()
+            .bytes()
+            .await
+            .unwrap()
+            .len();
+        // Enough pipelined requests that their responses overflow every
+        // socket buffer on the way (the client's receive buffer is small).
+        const N: usize = 2_000;
+        let sock = tokio::net::TcpSocket::new_v4().unwrap();
+        sock.set_recv_buffer_size(4096).unwrap();
+        let mut c = sock.connect(addr).await.unwrap();
+        let req = b"GET /openapi.json HTTP/1.1\r\nHost: x\r\n\r\n";
+        let all: Vec<u8> = req.iter().copied().cycle().take(req.len() * N).collect();
+        // The server may stop reading once it is stuck writing: send what it takes.
+        let _ = tokio::time::timeout(Duration::from_secs(2), c.write_all(&all)).await;
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+        let (closed, got) = closed_within(&mut c, Duration::from_secs(10)).await;
+        let responses = String::from_utf8_lossy(&got)
+            .matches("HTTP/1.1 200")
+            .count();
+        assert!(closed, "the connection is still open");
+        assert!(
+            responses < N,
+            "{responses} of {N} responses ({one} bytes each) arrived: no write timeout"
+        );
+        // The server itself is fine.
+        assert_eq!(
+            reqwest::get(format!("{url}/healthz"))
+                .await
+                .unwrap()
+                .status(),
+            200
+        );
+    })
+    .await;
+}
+
 // (3) Idle and half-sent-header connections are closed after the header read
 // timeout; beyond the connection limit new ones get 503 at once, and once the
 // idle ones are gone /healthz answers again.

@@ -275,6 +275,10 @@ pub struct AdminSettings {
     pub body_idle_timeout_ms: u64,
     /// Longest time a whole upload body may take, seconds; then 408.
     pub upload_timeout_s: u64,
+    /// Longest time a response may wait for the client to take its bytes
+    /// (a client that never reads), milliseconds; then the connection is
+    /// closed.
+    pub write_timeout_ms: u64,
     /// Most admin connections open at once; more get 503 and are closed.
     pub max_connections: usize,
     /// Uploads received or validated at once; more get 429.
@@ -290,6 +294,7 @@ impl Default for AdminSettings {
             header_read_timeout_ms: 10_000,
             body_idle_timeout_ms: 30_000,
             upload_timeout_s: 600,
+            write_timeout_ms: 30_000,
             max_connections: 256,
             max_concurrent_uploads: 2,
         }
@@ -456,6 +461,7 @@ impl ServeConfig {
         }
         let a = &self.admin;
         if a.header_read_timeout_ms == 0
+            || a.write_timeout_ms == 0
             || a.body_idle_timeout_ms == 0
             || a.upload_timeout_s == 0
             || a.max_connections == 0

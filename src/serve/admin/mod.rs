@@ -131,6 +131,7 @@ impl HttpLimits {
     pub fn from_settings(s: &super::config::AdminSettings) -> Self {
         Self {
             header_read_timeout: std::time::Duration::from_millis(s.header_read_timeout_ms),
+            write_timeout: std::time::Duration::from_millis(s.write_timeout_ms),
             max_connections: s.max_connections,
             ..Default::default()
         }
