@@ -15,6 +15,29 @@ use std::time::Duration;
 
 const T: Duration = Duration::from_secs(20);
 
+/// Site `cafe` on a gated test backend (each forward pass waits for one
+/// `()` on the returned sender), one inference thread, no batching delay.
+async fn gated_cafe(
+    max_batch_size: usize,
+    queue_capacity: usize,
+) -> (TestServer, Arc<TestBackend>, std::sync::mpsc::Sender<()>) {
+    let (b, gate) = TestBackend::gated(0.0);
+    let batching = BatchConfig {
+        max_batch_size,
+        max_queue_delay_ms: 0,
+        queue_capacity,
+        inference_threads: 1,
+        compute_threads: 0,
+    };
+    let srv = start_server(
+        vec![("cafe", Some(b.clone() as Arc<dyn PoseBackend>))],
+        batching,
+        Limits::default(),
+    )
+    .await;
+    (srv, b, gate)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn robots_get_the_backend_pose_over_query_and_pubsub() {
     bounded(async {
@@ -302,20 +325,7 @@ async fn each_bad_input_gets_its_typed_error_and_good_robots_keep_working() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn full_queue_answers_overloaded_at_once_and_the_rest_succeed() {
     bounded(async {
-        let (b, gate) = TestBackend::gated(0.0);
-        let batching = BatchConfig {
-            max_batch_size: 2,
-            max_queue_delay_ms: 0,
-            queue_capacity: 3,
-            inference_threads: 1,
-            compute_threads: 0,
-        };
-        let srv = start_server(
-            vec![("cafe", Some(b.clone() as Arc<dyn PoseBackend>))],
-            batching,
-            Limits::default(),
-        )
-        .await;
+        let (srv, _b, gate) = gated_cafe(2, 3).await;
         let c = Arc::new(robot(&srv.endpoint, "cafe", "r1").await);
         let image = png(20, 20, 3);
         let s = scan(3);
@@ -359,20 +369,7 @@ async fn full_queue_answers_overloaded_at_once_and_the_rest_succeed() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn queued_past_its_deadline_is_answered_deadline_exceeded() {
     bounded(async {
-        let (b, gate) = TestBackend::gated(0.0);
-        let batching = BatchConfig {
-            max_batch_size: 1,
-            max_queue_delay_ms: 0,
-            queue_capacity: 8,
-            inference_threads: 1,
-            compute_threads: 0,
-        };
-        let srv = start_server(
-            vec![("cafe", Some(b.clone() as Arc<dyn PoseBackend>))],
-            batching,
-            Limits::default(),
-        )
-        .await;
+        let (srv, b, gate) = gated_cafe(1, 8).await;
         let c = Arc::new(robot(&srv.endpoint, "cafe", "r1").await);
         let image = png(20, 20, 3);
         let s = scan(3);
@@ -467,20 +464,7 @@ async fn hot_swap_finishes_the_batch_in_flight_on_the_old_model() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn graceful_shutdown_answers_what_it_accepted() {
     bounded(async {
-        let (b, gate) = TestBackend::gated(0.0);
-        let batching = BatchConfig {
-            max_batch_size: 1,
-            max_queue_delay_ms: 0,
-            queue_capacity: 16,
-            inference_threads: 1,
-            compute_threads: 0,
-        };
-        let srv = start_server(
-            vec![("cafe", Some(b.clone() as Arc<dyn PoseBackend>))],
-            batching,
-            Limits::default(),
-        )
-        .await;
+        let (srv, _b, gate) = gated_cafe(1, 16).await;
         let c = Arc::new(robot(&srv.endpoint, "cafe", "r1").await);
         let image = png(20, 20, 5);
         let s = scan(5);
@@ -542,20 +526,7 @@ async fn graceful_shutdown_answers_what_it_accepted() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_under_load_answers_every_request_once() {
     bounded(async {
-        let (b, gate) = TestBackend::gated(0.0);
-        let batching = BatchConfig {
-            max_batch_size: 4,
-            max_queue_delay_ms: 0,
-            queue_capacity: 8,
-            inference_threads: 1,
-            compute_threads: 0,
-        };
-        let srv = start_server(
-            vec![("cafe", Some(b.clone() as Arc<dyn PoseBackend>))],
-            batching,
-            Limits::default(),
-        )
-        .await;
+        let (srv, _b, gate) = gated_cafe(4, 8).await;
         let c = Arc::new(robot(&srv.endpoint, "cafe", "r1").await);
         let (image, s) = (png(20, 20, 7), scan(7));
         let mut calls = Vec::new();
