@@ -175,18 +175,17 @@ pub struct RobotClient {
 /// multicast scouting.
 pub fn client_zenoh_config(endpoints: &[String]) -> Result<zenoh::Config, ClientError> {
     let mut c = zenoh::Config::default();
-    let set = |c: &mut zenoh::Config, k: &str, v: String| {
-        c.insert_json5(k, &v)
-            .map_err(|e| ClientError::Transport(format!("config {k} = {v}: {e}")))
-    };
-    set(&mut c, "mode", "\"client\"".into())?;
-    set(
-        &mut c,
-        "connect/endpoints",
-        serde_json::json!(endpoints).to_string(),
-    )?;
-    set(&mut c, "scouting/multicast/enabled", "false".into())?;
+    set_json5(&mut c, "mode", "\"client\"")?;
+    let endpoints = serde_json::json!(endpoints).to_string();
+    set_json5(&mut c, "connect/endpoints", &endpoints)?;
+    set_json5(&mut c, "scouting/multicast/enabled", "false")?;
     Ok(c)
+}
+
+/// Sets one key of a Zenoh configuration (a `/` path, a JSON5 value).
+pub(crate) fn set_json5(c: &mut zenoh::Config, k: &str, v: &str) -> Result<(), ClientError> {
+    c.insert_json5(k, v)
+        .map_err(|e| ClientError::Transport(format!("zenoh config {k} = {v}: {e}")))
 }
 
 impl RobotClient {

@@ -7,7 +7,7 @@
 
 use super::fleet::PoseErrorSummary;
 use super::fleet::{summarize_latency, summarize_pose_errors, FleetFrame, LatencySummary};
-use super::{client_zenoh_config, ClientError};
+use super::{client_zenoh_config, set_json5, ClientError};
 use crate::ros::msg::{self, RosMessage};
 use crate::ros::rmw::{self, Attachment, AttachmentLayout, EntityKind, NodeIdentity};
 use crate::ros::{cdr, convert, typehash};
@@ -47,11 +47,6 @@ mod rmw_zenoh_config {
     /// only when its Zenoh id is the greater.
     pub const NODE_AUTOCONNECT_STRATEGY: &str =
         r#"{ peer: { to_router: "always", to_peer: "greater-zid" } }"#;
-}
-
-fn set_json5(c: &mut zenoh::Config, k: &str, v: &str) -> Result<(), ClientError> {
-    c.insert_json5(k, v)
-        .map_err(|e| ClientError::Transport(format!("zenoh config {k} = {v}: {e}")))
 }
 
 /// The configuration `rmw_zenohd` runs with (the router of a ROS 2 robot
@@ -628,7 +623,7 @@ pub struct OwnRouter {
 
 /// `tcp/0.0.0.0:7447` -> `tcp/127.0.0.1:7447` (`[::]` -> `[::1]`): where a
 /// node on the same host reaches a router listening on every interface.
-pub fn local_endpoint(listen: &str) -> String {
+fn local_endpoint(listen: &str) -> String {
     listen
         .replacen("/0.0.0.0:", "/127.0.0.1:", 1)
         .replacen("/[::]:", "/[::1]:", 1)

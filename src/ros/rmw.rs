@@ -21,8 +21,6 @@
 //! - GID of an entity: XXH3-128 (seed 0) of its whole token ([`gid_of`]).
 //! - Attachment: two layouts, see [`AttachmentLayout`].
 
-use std::fmt::Write as _;
-
 /// Liveliness admin space of rmw_zenoh's graph.
 pub const ADMIN_SPACE: &str = "@ros2_lv";
 
@@ -182,21 +180,21 @@ pub struct DataKey<'a> {
 }
 
 /// Splits a data key (with or without a buffer channel suffix).
-pub fn parse_data_key(key: &str) -> Result<DataKey<'_>, RmwError> {
+pub fn parse_data_key<'a>(key: &'a str) -> Result<DataKey<'a>, RmwError> {
     let bad = || RmwError::BadKey(key.chars().take(160).collect());
-    let (key_part, channel) = if let Some(k) = key.strip_suffix(&format!("/{BUF_CPU}")) {
+    // `<key>/_buf_cpu`, `<key>/_buf/<32 hex>` or the topic key itself.
+    let under = |k: &'a str, chunk: &str| k.strip_suffix(chunk)?.strip_suffix('/');
+    let buf_gid = || {
+        let (k, gid) = key.rsplit_once('/')?;
+        let is_gid = gid.len() == 32 && gid.bytes().all(|b| b.is_ascii_hexdigit());
+        Some((under(k, BUF).filter(|_| is_gid)?, gid))
+    };
+    let (key_part, channel) = if let Some(k) = under(key, BUF_CPU) {
         (k, Channel::BufCpu)
+    } else if let Some((k, gid)) = buf_gid() {
+        (k, Channel::Buf(gid.to_string()))
     } else {
-        match key.rsplit_once('/') {
-            Some((k, gid))
-                if gid.len() == 32
-                    && gid.bytes().all(|b| b.is_ascii_hexdigit())
-                    && k.ends_with(&format!("/{BUF}")) =>
-            {
-                (&k[..k.len() - BUF.len() - 1], Channel::Buf(gid.to_string()))
-            }
-            _ => (key, Channel::Base),
-        }
+        (key, Channel::Base)
     };
     let (domain, rest) = key_part.split_once('/').ok_or_else(bad)?;
     let domain: u32 = domain.parse().map_err(|_| bad())?;
@@ -331,10 +329,7 @@ pub fn gid_of(token: &str) -> [u8; 16] {
 /// A GID as rmw_zenoh writes it into a key: 32 lowercase hex digits, bytes
 /// in order.
 pub fn gid_hex(gid: &[u8; 16]) -> String {
-    gid.iter().fold(String::with_capacity(32), |mut s, b| {
-        let _ = write!(s, "{b:02x}");
-        s
-    })
+    hex::encode(gid)
 }
 
 /// A ROS 2 distribution rmw_zenoh_cpp is released for.

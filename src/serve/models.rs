@@ -226,14 +226,23 @@ pub struct StoredVersion {
     pub reason: Option<String>,
 }
 
+/// What a [`StoreProblem`] is about.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ProblemState {
+    /// A version: unreadable, incomplete or failing its checks.
+    Corrupt,
+    /// The site's own state (site.json): no active version is known.
+    SiteStateUnreadable,
+}
+
 /// A problem found in the store, for `/readyz`.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
 pub struct StoreProblem {
     pub site: String,
     /// The version concerned; none for the site's own state (site.json).
     pub version: Option<u64>,
-    /// `corrupt` for a version (see [`VersionState`]); `site_state_unreadable` for site.json.
-    pub state: String,
+    pub state: ProblemState,
     /// Whether site.json names the version active (the site has no model then).
     pub recorded_active: bool,
     pub reason: String,
@@ -284,9 +293,9 @@ fn store_problems(reg: &Registry) -> Vec<StoreProblem> {
             site: p.site.clone(),
             version: p.version,
             state: if p.version.is_some() {
-                "corrupt".into()
+                ProblemState::Corrupt
             } else {
-                "site_state_unreadable".into()
+                ProblemState::SiteStateUnreadable
             },
             recorded_active: p.version.is_some() && p.version == reg.recorded_active(&p.site),
             reason: p.detail.clone(),
@@ -957,13 +966,19 @@ impl Models for ModelManager {
             let problems = store_problems(&reg);
             reg.sites()
                 .into_iter()
-                .map(|site| SiteModels {
-                    versions: reg.versions(&site).map(|v| v.len()).unwrap_or(0),
-                    stored: stored_versions(&reg, &site, &problems),
-                    active_version: reg.active(&site).map(|m| m.version),
-                    loaded_version: None,
-                    served_by: None,
-                    site,
+                .map(|site| {
+                    let stored = stored_versions(&reg, &site, &problems);
+                    SiteModels {
+                        versions: stored
+                            .iter()
+                            .filter(|v| v.state != VersionState::Corrupt)
+                            .count(),
+                        stored,
+                        active_version: reg.active(&site).map(|m| m.version),
+                        loaded_version: None,
+                        served_by: None,
+                        site,
+                    }
                 })
                 .collect()
         };

@@ -174,7 +174,7 @@ impl AdminState {
     components(schemas(
         Problem, SiteStats, models::PolicyView, models::PolicyUpdate, Bucket, models::SiteSummary, models::VersionView, models::ActivateReply,
         health::Readiness, crate::serve::models::StoredVersion, crate::serve::models::VersionState,
-        crate::serve::models::StoreProblem
+        crate::serve::models::StoreProblem, crate::serve::models::ProblemState
     )),
     modifiers(&BearerAuth)
 )]

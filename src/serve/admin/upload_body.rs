@@ -88,7 +88,7 @@ impl SafetensorsPrefix {
                 }
                 self.need = Some(8 + n as usize);
             }
-            if self.buf.len() == 9 && self.buf[8] != b'{' {
+            if self.buf.get(8).is_some_and(|&b| b != b'{') {
                 return Err("its header does not start with '{' (a JSON object)".into());
             }
             if Some(self.buf.len()) == self.need {
@@ -267,6 +267,10 @@ mod tests {
         let mut c = SafetensorsPrefix::default();
         let mut junk = 100u64.to_le_bytes().to_vec();
         junk.push(b'x');
+        assert!(c.feed(&junk, max).unwrap_err().contains("'{'"));
+        // The same when the 9th byte comes inside a larger first chunk.
+        let mut c = SafetensorsPrefix::default();
+        junk.extend_from_slice(&[b'y'; 40]);
         assert!(c.feed(&junk, max).unwrap_err().contains("'{'"));
         // A header longer than the body may be.
         let mut c = SafetensorsPrefix::default();

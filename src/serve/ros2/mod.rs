@@ -959,8 +959,8 @@ async fn on_call(ctx: Ctx, link: Arc<RobotLink>, query: Query) {
             k.dds_type == link.service.dds_type,
             k.hash == link.service.hash || k.hash == typehash::HASH_NOT_SUPPORTED,
         ),
-        Ok(_) => (false, false),
-        Err(_) => (false, false),
+        // A buffer channel or no data key: not a Trigger call.
+        _ => (false, false),
     };
     if !type_ok {
         // Not a Trigger call: a Trigger response would not parse there.
