@@ -155,6 +155,47 @@ fn admin_is_http_only() {
 }
 
 #[test]
+fn the_service_core_knows_no_wire_format() {
+    // Ids (`proto::keys`) are the key space's, shared by every transport;
+    // the wire types are not.
+    let wire = [
+        "crate::proto::{",
+        "crate::proto;",
+        "proto::Relocalize",
+        "proto::Status",
+        "proto::Image",
+        "proto::LaserScan",
+        "proto::Timings",
+        "prost",
+        "ros::cdr",
+        "cdr::",
+        "endpoint::wire",
+    ];
+    for core in [
+        "serve/service.rs",
+        "serve/request.rs",
+        "serve/site.rs",
+        "serve/stats.rs",
+        "serve/batcher.rs",
+        "serve/fair.rs",
+        "serve/outbox.rs",
+    ] {
+        forbid(
+            "the service core takes and answers domain types; each transport converts its own wire format",
+            core,
+            &[],
+            &wire,
+        );
+    }
+    forbid(
+        "the ROS 2 bridge converts CDR into the core's request, never into protobuf",
+        "serve/ros2",
+        &[],
+        &wire[..8],
+    );
+}
+
+#[test]
 fn config_and_batcher_depend_on_nothing_above_them() {
     forbid(
         "serve::config imports neither admin nor anything that runs",

@@ -100,22 +100,22 @@ async fn truncated_jpeg_is_undecodable_image() {
         let sos = full.windows(2).position(|w| w == [0xFF, 0xDA]).unwrap();
         let data = sos + 2 + u16::from_be_bytes([full[sos + 2], full[sos + 3]]) as usize;
         let s = scan(1);
-        let ok = service
-            .relocalize(
-                &request(full.clone(), proto::ImageFormat::Jpeg, &s).encode_to_vec(),
+        let ok = relocalize_bytes(
+            &service,
+            &request(full.clone(), proto::ImageFormat::Jpeg, &s).encode_to_vec(),
+            "cafe",
+            "r1",
+        )
+        .await;
+        assert_eq!(ok.response.status(), Status::Ok, "{}", ok.response.message);
+        for cut in [data, data + (full.len() - data) / 2] {
+            let r = relocalize_bytes(
+                &service,
+                &request(full[..cut].to_vec(), proto::ImageFormat::Jpeg, &s).encode_to_vec(),
                 "cafe",
                 "r1",
             )
             .await;
-        assert_eq!(ok.response.status(), Status::Ok, "{}", ok.response.message);
-        for cut in [data, data + (full.len() - data) / 2] {
-            let r = service
-                .relocalize(
-                    &request(full[..cut].to_vec(), proto::ImageFormat::Jpeg, &s).encode_to_vec(),
-                    "cafe",
-                    "r1",
-                )
-                .await;
             assert_eq!(
                 r.response.status(),
                 Status::UndecodableImage,
@@ -154,7 +154,7 @@ async fn corrupt_or_missing_active_version_is_no_active_model_and_not_ready() {
             ("good", Status::Ok),
             ("nowhere", Status::UnknownSite),
         ] {
-            let r = service.relocalize(&payload, site, "r1").await;
+            let r = relocalize_bytes(&service, &payload, site, "r1").await;
             assert_eq!(r.response.status(), want, "{site}: {}", r.response.message);
         }
 
@@ -549,7 +549,7 @@ async fn a_flooding_robot_is_rate_limited_and_others_are_served() {
         let payload = request(png(20, 20, 1), proto::ImageFormat::Png, &scan(1)).encode_to_vec();
         let mut limited = 0;
         for _ in 0..30 {
-            let r = service.relocalize(&payload, "cafe", "flood").await;
+            let r = relocalize_bytes(&service, &payload, "cafe", "flood").await;
             if r.response.status() == Status::Overloaded {
                 assert!(
                     r.response.message.contains("requests/s"),
@@ -560,7 +560,7 @@ async fn a_flooding_robot_is_rate_limited_and_others_are_served() {
             }
         }
         assert!(limited >= 25, "only {limited} of 30 limited");
-        let r = service.relocalize(&payload, "cafe", "calm").await;
+        let r = relocalize_bytes(&service, &payload, "cafe", "calm").await;
         assert_eq!(r.response.status(), Status::Ok);
     })
     .await;
@@ -588,14 +588,14 @@ async fn one_sites_big_images_do_not_starve_another_site() {
         for k in 0..n {
             let (svc, big, done) = (service.clone(), big.clone(), done.clone());
             flood.push(tokio::spawn(async move {
-                let r = svc.relocalize(&big, "busy", &format!("r{k}")).await;
+                let r = relocalize_bytes(&svc, &big, "busy", &format!("r{k}")).await;
                 done.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
                 r.response.status()
             }));
         }
         tokio::time::sleep(Duration::from_millis(30)).await;
         let small = request(png(32, 32, 1), proto::ImageFormat::Png, &scan(1)).encode_to_vec();
-        let r = service.relocalize(&small, "quiet", "q1").await;
+        let r = relocalize_bytes(&service, &small, "quiet", "q1").await;
         let busy_done = done.load(std::sync::atomic::Ordering::SeqCst);
         assert_eq!(r.response.status(), Status::Ok);
         for f in flood {

@@ -13,7 +13,7 @@ use fusionloc::registry::Registry;
 use fusionloc::sensor::ImageFormat;
 use fusionloc::serve::server_zenoh_config;
 use fusionloc::serve::{
-    BackendError, BatchConfig, Limits, LoadMode, LoadPolicy, LoadedModel, ModelLoader,
+    wire, BackendError, BatchConfig, Limits, LoadMode, LoadPolicy, LoadedModel, ModelLoader,
     ModelManager, ModelSummary, Models, PoseBackend, PredictorLoader, Server, Service,
     ZenohSettings,
 };
@@ -231,8 +231,11 @@ async fn requests_wait_for_a_load_within_their_deadline() {
             async move {
                 let mut req = request(png(40, 40, 1), proto::ImageFormat::Png, &scan(1));
                 req.deadline_ms = Some(deadline_ms);
-                let reply = service.relocalize(&req.encode_to_vec(), "cafe", "r1").await;
-                reply.response
+                let bytes = req.encode_to_vec();
+                let reply = service
+                    .relocalize(wire::ProtoRequest(&bytes), "cafe", "r1")
+                    .await;
+                wire::response(&reply.answer, "cafe", "r1")
             }
         };
         // The load is held: a request with a short deadline gives up.

@@ -111,7 +111,11 @@ async fn serve(bytes: &[u8]) -> Arc<Service> {
 }
 
 async fn ask(service: &Service, k: u32) -> RelocalizeResponse {
-    service.relocalize(&request(k), "cafe", "r1").await.response
+    let bytes = request(k);
+    let reply = service
+        .relocalize(fusionloc::serve::wire::ProtoRequest(&bytes), "cafe", "r1")
+        .await;
+    fusionloc::serve::wire::response(&reply.answer, "cafe", "r1")
 }
 
 const N: u32 = 12;

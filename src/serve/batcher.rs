@@ -28,7 +28,7 @@ pub(crate) struct Job {
 /// the uncertainty score for the model that computed it (when the site has
 /// `reject_above_percentile` and the model a calibration).
 #[derive(Debug)]
-pub(crate) struct Answer {
+pub(crate) struct Computed {
     pub(crate) prediction: Inferred,
     pub(crate) score_threshold: Option<f64>,
 }
@@ -69,7 +69,7 @@ pub(crate) enum BatchError {
 /// What the batcher answers for one job.
 #[derive(Debug)]
 pub(crate) struct Outcome {
-    pub(crate) result: Result<Answer, BatchError>,
+    pub(crate) result: Result<Computed, BatchError>,
     /// The model that ran the job, `None` when none did.
     pub(crate) model_version: Option<ModelVersion>,
     pub(crate) queue: Duration,
@@ -214,7 +214,7 @@ fn run_group(shared: &SiteShared, model: &ActiveModel, jobs: Vec<Job>, start: In
         Ok(poses) => {
             for ((enqueued, reply), prediction) in rest.into_iter().zip(poses) {
                 let _ = reply.send(Outcome {
-                    result: Ok(Answer {
+                    result: Ok(Computed {
                         prediction,
                         score_threshold,
                     }),

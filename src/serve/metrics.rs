@@ -294,9 +294,9 @@ pub fn render_with_loading(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::proto::Status;
     use crate::serve::backend::ModelVersion;
     use crate::serve::stats::SiteStats;
+    use crate::serve::ReplyStatus as Status;
     use std::time::Duration;
 
     #[test]

@@ -3,9 +3,11 @@
 //! active model on dedicated inference threads, and every request gets
 //! exactly one reply (a pose or a typed error). See docs/PROTOCOL.md.
 //!
-//! Data path: [`Server`] (Zenoh endpoint) -> [`Service::relocalize`] (limits,
-//! decoding, preprocessing on a thread pool) -> [`Site`] queue ->
-//! batcher -> [`PoseBackend::infer`].
+//! Data path: a transport ([`Server`], the Zenoh endpoint with protobuf; the
+//! [`ros2`] bridge with CDR) turns its wire format into an [`Incoming`]
+//! request -> [`Service::relocalize`] (limits, decoding, preprocessing on a
+//! thread pool) -> [`Site`] queue -> batcher -> [`PoseBackend::infer`] -> one
+//! [`Answer`], which the transport turns back into its wire format.
 //!
 //! Model path: [`admin`] (HTTP) -> [`ModelManager`] (validate once, store,
 //! activate with roll-back) -> registry + [`Site`] slot. The FusionLoc model
@@ -22,6 +24,7 @@ mod metrics;
 mod models;
 mod outbox;
 mod rate;
+mod request;
 pub mod ros2;
 mod service;
 mod shard;
@@ -38,6 +41,8 @@ pub use config::{
     validate_reject_above_percentile, AdminSettings, BatchConfig, ConfigError, Limits, LoadMode,
     LoadPolicy, PolicyError, ServeConfig, ShardSettings, SiteSettings, Token, ZenohSettings,
 };
+/// The Zenoh endpoint's protobuf conversions (requests in, answers out).
+pub use endpoint::wire;
 pub use endpoint::{
     open_session_retrying, server_zenoh_config, Server, ServerError, ServerOptions, SiteRole,
 };
@@ -47,6 +52,10 @@ pub use models::{
     SiteChangeKind, SiteModels, SitePolicy, UploadOptions, Uploaded,
 };
 pub use outbox::OutboxCounters;
+pub use request::{
+    Answer, AnswerSpread, Decoded, EncodedImage, Incoming, LocalizeRequest, Refusal, ReplyStatus,
+    RequestTimings,
+};
 pub use service::{ColdStart, ColdStartError, Reply, Service, ServiceError, UNROUTED};
 pub use shard::{owners, rendezvous_weight, role_of, Shard, ShardOptions};
 pub use site::{Site, SiteError};

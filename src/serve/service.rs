@@ -1,8 +1,8 @@
 //! The transport-independent core: admission, decoding, preprocessing and the
-//! hand-off to a site's batcher. The Zenoh endpoint (and tests) feed it raw
-//! request bytes ([`Service::relocalize`]), the ROS 2 transport already
-//! decoded requests ([`Service::relocalize_request`]); both publish the one
-//! response it returns.
+//! hand-off to a site's batcher. A transport hands it an [`Incoming`] request
+//! (the Zenoh endpoint its protobuf bytes, decoded here once admitted; the
+//! ROS 2 bridge a request it has decoded) and sends the one [`Answer`] it
+//! returns in its own wire format. No wire type is known here.
 
 use super::backend::ActiveModel;
 use super::batcher::{BatchError, Job, Outcome};
@@ -10,14 +10,15 @@ use super::config::{BatchConfig, Limits};
 use super::fair::FairPool;
 use super::outbox::OutboxCounters;
 use super::rate::RobotRateLimiter;
+use super::request::{
+    Answer, AnswerSpread, EncodedImage, Incoming, Refusal, ReplyStatus as Status,
+};
 use super::site::{Site, SiteError};
 use super::stats::{SiteStats, SiteStatsSnapshot};
 use crate::model::preprocess::{Crop, Input, PrepareError, PreparedSample};
 use crate::proto::keys;
-use crate::proto::{self, RelocalizeRequest, RelocalizeResponse, Status, Timings};
-use crate::sensor::{decode_image, ImageLimits};
+use crate::sensor::{decode_image, ImageLimits, LaserScan};
 use parking_lot::RwLock;
-use prost::Message;
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -65,10 +66,10 @@ pub trait ColdStart: Send + Sync + 'static {
     ) -> futures_util::future::BoxFuture<'static, Result<Duration, ColdStartError>>;
 }
 
-/// A response plus the admission permit of its request: keep it until the
-/// response has been sent, so that shutdown waits for the send too.
+/// An answer plus the admission permit of its request: keep it until the
+/// answer has been sent, so that shutdown waits for the send too.
 pub struct Reply {
-    pub response: RelocalizeResponse,
+    pub answer: Answer,
     _permit: Option<OwnedSemaphorePermit>,
 }
 
@@ -96,25 +97,6 @@ pub struct Service {
     transport_events: parking_lot::Mutex<BTreeMap<(&'static str, &'static str), u64>>,
     /// Lazy loading; `None`: an empty slot is NO_ACTIVE_MODEL.
     cold_start: RwLock<Option<std::sync::Weak<dyn ColdStart>>>,
-}
-
-/// A request as a transport hands it over: protobuf bytes, or already
-/// decoded (with the size of the messages it came in).
-enum Incoming<'a> {
-    Bytes(&'a [u8]),
-    Decoded(Box<RelocalizeRequest>, usize),
-}
-
-struct Rejection {
-    status: Status,
-    message: String,
-}
-
-fn reject(status: Status, message: impl Into<String>) -> Rejection {
-    Rejection {
-        status,
-        message: message.into(),
-    }
 }
 
 impl Service {
@@ -256,157 +238,94 @@ impl Service {
     }
 
     /// Handles one request received on the key of `(key_site, key_robot)`
-    /// (already validated ids). Every call yields exactly one response.
-    pub async fn relocalize(&self, payload: &[u8], key_site: &str, key_robot: &str) -> Reply {
-        let request_id = proto::peek_request_id(payload).unwrap_or(0);
-        self.handle(Incoming::Bytes(payload), request_id, key_site, key_robot)
-            .await
-    }
-
-    /// The same for a transport that decodes its own wire format (the ROS 2
-    /// side): `request` is already decoded, `wire_bytes` is the size of the
-    /// messages it came in (checked against `limits.max_message_bytes` as a
-    /// protobuf payload would be). Same limits, batching, stats and exactly
-    /// one response.
-    pub async fn relocalize_request(
+    /// (already validated ids). Every call yields exactly one answer.
+    pub async fn relocalize<I: Incoming>(
         &self,
-        request: RelocalizeRequest,
-        wire_bytes: usize,
-        key_site: &str,
-        key_robot: &str,
-    ) -> Reply {
-        let request_id = request.request_id;
-        self.handle(
-            Incoming::Decoded(Box::new(request), wire_bytes),
-            request_id,
-            key_site,
-            key_robot,
-        )
-        .await
-    }
-
-    async fn handle(
-        &self,
-        incoming: Incoming<'_>,
-        request_id: u64,
+        incoming: I,
         key_site: &str,
         key_robot: &str,
     ) -> Reply {
         let received = Instant::now();
         let site = self.site(key_site);
-        let mut response = RelocalizeResponse {
-            request_id,
-            site_id: key_site.to_string(),
-            robot_id: key_robot.to_string(),
-            ..Default::default()
-        };
+        let mut answer = Answer::new(incoming.request_id());
         let mut permit = None;
-        let outcome = if !self.accepting.load(Ordering::Acquire) {
-            Err(reject(Status::ShuttingDown, "server is shutting down"))
-        } else if !self.robot_rate.allow(key_site, key_robot) {
-            Err(reject(
+        let outcome = match self.admit(key_site, key_robot) {
+            Err(r) => Err(r),
+            Ok(p) => {
+                permit = Some(p);
+                self.process(
+                    incoming,
+                    key_site,
+                    key_robot,
+                    site.as_ref(),
+                    received,
+                    &mut answer,
+                )
+                .await
+            }
+        };
+        match outcome {
+            Ok(status) => answer.status = status,
+            Err(r) => {
+                answer.status = r.status;
+                answer.message = r.message;
+                answer.pose = None;
+            }
+        }
+        let total = received.elapsed();
+        answer.timings.total = total;
+        let status = answer.status;
+        match &site {
+            Some(s) => s.record_reply(status, total),
+            None => self.unrouted.record_reply(status, total),
+        }
+        if !status.has_pose() {
+            tracing::debug!(site = key_site, robot = key_robot, request_id = answer.request_id, status = status.code_name(), message = %answer.message, "error reply");
+        }
+        Reply {
+            answer,
+            _permit: permit,
+        }
+    }
+
+    /// Server-wide admission: accepting, the robot's rate, the in-flight cap.
+    fn admit(&self, key_site: &str, key_robot: &str) -> Result<OwnedSemaphorePermit, Refusal> {
+        if !self.accepting.load(Ordering::Acquire) {
+            return Err(reject(Status::ShuttingDown, "server is shutting down"));
+        }
+        if !self.robot_rate.allow(key_site, key_robot) {
+            return Err(reject(
                 Status::Overloaded,
                 format!(
                     "robot {key_robot:?} sends more than {} requests/s (burst {})",
                     self.limits.robot_rate, self.limits.robot_burst
                 ),
-            ))
-        } else {
-            match self.inflight.clone().try_acquire_owned() {
-                Ok(p) => {
-                    permit = Some(p);
-                    self.process(
-                        incoming,
-                        key_site,
-                        key_robot,
-                        site.as_ref(),
-                        received,
-                        &mut response,
-                    )
-                    .await
-                }
-                Err(_) => Err(reject(
-                    Status::Overloaded,
-                    format!(
-                        "server handles {} requests already",
-                        self.limits.max_inflight
-                    ),
-                )),
-            }
-        };
-        match outcome {
-            Ok(status) => response.status = status as i32,
-            Err(r) => {
-                response.status = r.status as i32;
-                response.message = r.message;
-                response.pose = None;
-            }
+            ));
         }
-        let total = received.elapsed();
-        response
-            .timings
-            .get_or_insert_with(Timings::default)
-            .total_us = total.as_micros() as u64;
-        let status = response.status();
-        match &site {
-            Some(s) => s.record_reply(status, total),
-            None => self.unrouted.record_reply(status, total),
-        }
-        if !matches!(status, Status::Ok | Status::LowConfidence) {
-            tracing::debug!(site = key_site, robot = key_robot, request_id, status = status.code_name(), message = %response.message, "error reply");
-        }
-        Reply {
-            response,
-            _permit: permit,
-        }
+        self.inflight.clone().try_acquire_owned().map_err(|_| {
+            reject(
+                Status::Overloaded,
+                format!(
+                    "server handles {} requests already",
+                    self.limits.max_inflight
+                ),
+            )
+        })
     }
 
-    async fn process(
+    /// An admitted request, step by step: read it, find its site, admit it
+    /// to the site, make sure the site's model is loaded, prepare and
+    /// enqueue it, and await the batch's answer.
+    async fn process<I: Incoming>(
         &self,
-        incoming: Incoming<'_>,
+        incoming: I,
         key_site: &str,
         key_robot: &str,
         site: Option<&Arc<Site>>,
         received: Instant,
-        response: &mut RelocalizeResponse,
-    ) -> Result<Status, Rejection> {
-        let size = match &incoming {
-            Incoming::Bytes(p) => p.len(),
-            Incoming::Decoded(_, n) => *n,
-        };
-        if size > self.limits.max_message_bytes {
-            return Err(reject(
-                Status::PayloadTooLarge,
-                format!(
-                    "message is {size} bytes, more than the {} allowed",
-                    self.limits.max_message_bytes
-                ),
-            ));
-        }
-        let req = match incoming {
-            Incoming::Bytes(payload) => RelocalizeRequest::decode(payload).map_err(|e| {
-                reject(
-                    Status::MalformedMessage,
-                    format!("not a RelocalizeRequest: {e}"),
-                )
-            })?,
-            Incoming::Decoded(req, _) => *req,
-        };
-        response.request_id = req.request_id;
-        response.stamp_ns = req.stamp_ns;
-        for (field, body, key) in [
-            ("site_id", &req.site_id, key_site),
-            ("robot_id", &req.robot_id, key_robot),
-        ] {
-            if !body.is_empty() && body != key {
-                // (The body's id is untrusted and may be huge: echo only its start.)
-                let body = super::warn_limit::truncate_for_log(body, keys::MAX_ID_LEN);
-                return Err(reject(
-                    Status::MalformedMessage,
-                    format!("{field} {body:?} does not match the key's {key:?}"),
-                ));
-            }
-        }
+        answer: &mut Answer,
+    ) -> Result<Status, Refusal> {
+        let req = self.read(incoming, key_site, key_robot, answer)?;
         let site = site.ok_or_else(|| {
             reject(
                 Status::UnknownSite,
@@ -424,67 +343,129 @@ impl Service {
                 ),
             ));
         };
-        let budget_ms = match req.deadline_ms {
-            Some(ms) if ms > 0 => ms,
-            _ => self.limits.default_deadline_ms,
-        };
-        let deadline = (budget_ms > 0).then(|| received + Duration::from_millis(budget_ms as u64));
-        let mut model = site.active_model();
-        if model.is_none() {
-            if let Some(cold) = self.cold_start() {
-                let waited = Instant::now();
-                let load = cold.load(key_site);
-                let r = match deadline {
-                    Some(d) => tokio::time::timeout_at(d.into(), load).await.ok(),
-                    None => Some(load.await),
-                };
-                // Reported also when the deadline cut the wait short.
-                response
-                    .timings
-                    .get_or_insert_with(Timings::default)
-                    .cold_start_us = waited.elapsed().as_micros() as u64;
-                let r = r.ok_or_else(|| {
-                    reject(
-                        Status::DeadlineExceeded,
-                        format!(
-                            "deadline of {budget_ms} ms passed while site {key_site:?}'s model was loading"
-                        ),
-                    )
-                })?;
-                match r {
-                    Ok(_) => model = site.active_model(),
-                    Err(ColdStartError::NoModel(m)) => {
-                        return Err(reject(Status::NoActiveModel, m))
-                    }
-                    Err(ColdStartError::Busy(m)) => return Err(reject(Status::Overloaded, m)),
-                }
-            }
-        }
-        let model = model.ok_or_else(|| {
-            reject(
-                Status::NoActiveModel,
-                format!("site {key_site:?} has no active model"),
-            )
-        })?;
+        let deadline = Deadline::new(req.deadline_ms, self.limits.default_deadline_ms, received);
+        let model = self.ensure_model(site, key_site, deadline, answer).await?;
         model
             .backend
             .inputs()
             .check_present(req.image.is_some(), req.scan.is_some())
             .map_err(|e| prepare_rejection(&e))?;
-        let (image, scan) = (req.image, req.scan);
+        let batched = self
+            .prepare_and_enqueue(site, key_site, model, req.image, req.scan, deadline, answer)
+            .await?;
+        await_answer(batched, answer).await
+    }
 
+    /// The size limit, the decoding and the ids' check against the key's.
+    fn read<I: Incoming>(
+        &self,
+        incoming: I,
+        key_site: &str,
+        key_robot: &str,
+        answer: &mut Answer,
+    ) -> Result<super::request::LocalizeRequest, Refusal> {
+        let size = incoming.wire_bytes();
+        if size > self.limits.max_message_bytes {
+            return Err(reject(
+                Status::PayloadTooLarge,
+                format!(
+                    "message is {size} bytes, more than the {} allowed",
+                    self.limits.max_message_bytes
+                ),
+            ));
+        }
+        let req = incoming.decode()?;
+        answer.request_id = req.request_id;
+        answer.stamp_ns = req.stamp_ns;
+        for (field, body, key) in [
+            ("site_id", &req.site_id, key_site),
+            ("robot_id", &req.robot_id, key_robot),
+        ] {
+            if !body.is_empty() && body != key {
+                // (The body's id is untrusted and may be huge: echo only its start.)
+                let body = super::warn_limit::truncate_for_log(body, keys::MAX_ID_LEN);
+                return Err(reject(
+                    Status::MalformedMessage,
+                    format!("{field} {body:?} does not match the key's {key:?}"),
+                ));
+            }
+        }
+        Ok(req)
+    }
+
+    /// The site's active model, loaded on demand (lazy loading) within the
+    /// request's deadline.
+    async fn ensure_model(
+        &self,
+        site: &Site,
+        key_site: &str,
+        deadline: Deadline,
+        answer: &mut Answer,
+    ) -> Result<Arc<ActiveModel>, Refusal> {
+        if let Some(model) = site.active_model() {
+            return Ok(model);
+        }
+        if let Some(cold) = self.cold_start() {
+            let waited = Instant::now();
+            let load = cold.load(key_site);
+            let r = match deadline.at {
+                Some(d) => tokio::time::timeout_at(d.into(), load).await.ok(),
+                None => Some(load.await),
+            };
+            // Reported also when the deadline cut the wait short.
+            answer.timings.cold_start = waited.elapsed();
+            let r = r.ok_or_else(|| {
+                reject(
+                    Status::DeadlineExceeded,
+                    format!(
+                        "deadline of {} ms passed while site {key_site:?}'s model was loading",
+                        deadline.budget_ms
+                    ),
+                )
+            })?;
+            match r {
+                Ok(_) => {}
+                Err(ColdStartError::NoModel(m)) => return Err(reject(Status::NoActiveModel, m)),
+                Err(ColdStartError::Busy(m)) => return Err(reject(Status::Overloaded, m)),
+            }
+        }
+        site.active_model().ok_or_else(|| {
+            reject(
+                Status::NoActiveModel,
+                format!("site {key_site:?} has no active model"),
+            )
+        })
+    }
+
+    /// Decodes and preprocesses on the pool, off the async runtime; the pool
+    /// takes the sites' jobs in turn (one site's big images queue behind each
+    /// other, not in front of another site's requests). The pool thread hands
+    /// the prepared sample to the site's batcher itself: the request's path
+    /// has no wake-up of this task between preprocessing and inference.
+    #[allow(clippy::too_many_arguments)]
+    async fn prepare_and_enqueue(
+        &self,
+        site: &Arc<Site>,
+        key_site: &str,
+        model: Arc<ActiveModel>,
+        image: Option<Result<EncodedImage, Refusal>>,
+        scan: Option<Result<LaserScan, Refusal>>,
+        deadline: Deadline,
+        answer: &mut Answer,
+    ) -> Result<oneshot::Receiver<Outcome>, Refusal> {
         // An optional hard cap on the site's share of the pool.
         let _slot = match self.preprocess_slots(key_site) {
             None => None,
             Some(slots) => {
-                let slot = match deadline {
+                let slot = match deadline.at {
                     Some(d) => tokio::time::timeout_at(d.into(), slots.acquire_owned())
                         .await
                         .map_err(|_| {
                             reject(
                                 Status::DeadlineExceeded,
                                 format!(
-                                    "deadline of {budget_ms} ms passed waiting to be preprocessed"
+                                    "deadline of {} ms passed waiting to be preprocessed",
+                                    deadline.budget_ms
                                 ),
                             )
                         })?,
@@ -493,12 +474,6 @@ impl Service {
                 Some(slot.map_err(|_| reject(Status::Internal, "preprocessing closed"))?)
             }
         };
-        // Decode and preprocess on the pool, off the async runtime; the
-        // pool takes the sites' jobs in turn (one site's big images queue
-        // behind each other, not in front of another site's requests). The
-        // pool thread hands the prepared sample to the site's batcher
-        // itself: the request's path has no wake-up of this task between
-        // preprocessing and inference.
         let (tx, rx) = oneshot::channel();
         let limits = ImageLimits {
             max_bytes: self.limits.max_image_bytes,
@@ -508,44 +483,16 @@ impl Service {
         let site_handle = site.clone();
         self.pool.spawn(key_site, move || {
             let t0 = Instant::now();
-            let r = prepare(&model, image.as_ref(), scan.as_ref(), &limits);
+            let r = prepare(&model, image, scan, &limits);
             let took = t0.elapsed();
-            let queued =
-                r.and_then(|sample| enqueue(&site_handle, sample, model, deadline, budget_ms));
+            let queued = r.and_then(|sample| enqueue(&site_handle, sample, model, deadline));
             let _ = tx.send((queued, took));
         });
         let (queued, preprocess_time) = rx
             .await
             .map_err(|_| reject(Status::Internal, "preprocessing task failed"))?;
-        let timings = response.timings.get_or_insert_with(Timings::default);
-        timings.preprocess_us = preprocess_time.as_micros() as u64;
-        let rx = queued?;
-        let out = rx
-            .await
-            .map_err(|_| reject(Status::Internal, "inference thread failed"))?;
-        let timings = response.timings.get_or_insert_with(Timings::default);
-        timings.queue_us = out.queue.as_micros() as u64;
-        timings.inference_us = out.inference.as_micros() as u64;
-        timings.batch_size = out.batch_size as u32;
-        timings.batch_id = out.batch_id;
-        response.model_version = out.model_version.map(|v| v.to_string()).unwrap_or_default();
-        let answer = out.result.map_err(|e| batch_rejection(&e))?;
-        response.pose = Some(answer.prediction.pose.into());
-        let mut status = Status::Ok;
-        if let Some(u) = &answer.prediction.uncertainty {
-            response.covariance = u.covariance.iter().flatten().copied().collect();
-            response.uncertainty_score = Some(u.score);
-            response.score_percentile = u.percentile;
-            if answer.score_threshold.is_some_and(|t| u.score > t) {
-                status = Status::LowConfidence;
-                response.message = format!(
-                    "uncertainty score {:.4} is above the site's reject_above_percentile ({:.4})",
-                    u.score,
-                    answer.score_threshold.unwrap_or_default()
-                );
-            }
-        }
-        Ok(status)
+        answer.timings.preprocess = preprocess_time;
+        queued
     }
 
     /// Graceful shutdown: new requests get SHUTTING_DOWN; waits (at most
@@ -572,19 +519,48 @@ impl Service {
     }
 }
 
+/// A request's deadline: when it passes (`None`: never) and the budget it
+/// came from, milliseconds (for the messages).
+#[derive(Debug, Clone, Copy)]
+struct Deadline {
+    at: Option<Instant>,
+    budget_ms: u32,
+}
+
+impl Deadline {
+    /// The request's own budget, or the server's default when it has none
+    /// (0: no deadline).
+    fn new(requested_ms: Option<u32>, default_ms: u32, received: Instant) -> Self {
+        let budget_ms = match requested_ms {
+            Some(ms) if ms > 0 => ms,
+            _ => default_ms,
+        };
+        Self {
+            at: (budget_ms > 0).then(|| received + Duration::from_millis(budget_ms as u64)),
+            budget_ms,
+        }
+    }
+}
+
+fn reject(status: Status, message: impl Into<String>) -> Refusal {
+    Refusal::new(status, message)
+}
+
 /// Hands a prepared sample to `site`'s batcher (unless the deadline passed
 /// while it was prepared); the receiver gets the batcher's one outcome.
 fn enqueue(
     site: &Site,
     sample: PreparedSample,
     model: Arc<ActiveModel>,
-    deadline: Option<Instant>,
-    budget_ms: u32,
-) -> Result<oneshot::Receiver<Outcome>, Rejection> {
-    if deadline.is_some_and(|d| Instant::now() >= d) {
+    deadline: Deadline,
+) -> Result<oneshot::Receiver<Outcome>, Refusal> {
+    if deadline.at.is_some_and(|d| Instant::now() >= d) {
         return Err(reject(
             Status::DeadlineExceeded,
-            format!("deadline of {budget_ms} ms passed during preprocessing"),
+            format!(
+                "deadline of {} ms passed during preprocessing",
+                deadline.budget_ms
+            ),
         ));
     }
     let (tx, rx) = oneshot::channel();
@@ -592,7 +568,7 @@ fn enqueue(
         sample,
         prepared_for: model,
         enqueued: Instant::now(),
-        deadline,
+        deadline: deadline.at,
         reply: tx,
     };
     if site.submit(job).is_err() {
@@ -601,8 +577,43 @@ fn enqueue(
     Ok(rx)
 }
 
-/// The wire status of a batcher error.
-fn batch_rejection(e: &BatchError) -> Rejection {
+/// The batch's outcome as the answer: pose, spread, timings, and
+/// LOW_CONFIDENCE above the site's score threshold.
+async fn await_answer(
+    batched: oneshot::Receiver<Outcome>,
+    answer: &mut Answer,
+) -> Result<Status, Refusal> {
+    let out = batched
+        .await
+        .map_err(|_| reject(Status::Internal, "inference thread failed"))?;
+    let t = &mut answer.timings;
+    t.queue = out.queue;
+    t.inference = out.inference;
+    t.batch_size = out.batch_size as u32;
+    t.batch_id = out.batch_id;
+    answer.model_version = out.model_version;
+    let inferred = out.result.map_err(|e| batch_rejection(&e))?;
+    answer.pose = Some(inferred.prediction.pose);
+    let mut status = Status::Ok;
+    if let Some(u) = &inferred.prediction.uncertainty {
+        answer.spread = Some(AnswerSpread {
+            covariance: u.covariance,
+            score: u.score,
+            percentile: u.percentile,
+        });
+        if let Some(t) = inferred.score_threshold.filter(|&t| u.score > t) {
+            status = Status::LowConfidence;
+            answer.message = format!(
+                "uncertainty score {:.4} is above the site's reject_above_percentile ({t:.4})",
+                u.score
+            );
+        }
+    }
+    Ok(status)
+}
+
+/// The status of a batcher error.
+fn batch_rejection(e: &BatchError) -> Refusal {
     let status = match e {
         BatchError::NoActiveModel { .. } => Status::NoActiveModel,
         BatchError::DeadlineExceeded { .. } => Status::DeadlineExceeded,
@@ -611,8 +622,8 @@ fn batch_rejection(e: &BatchError) -> Rejection {
     reject(status, e.to_string())
 }
 
-/// The wire status of a preparation error.
-fn prepare_rejection(e: &PrepareError) -> Rejection {
+/// The status of a preparation error.
+fn prepare_rejection(e: &PrepareError) -> Refusal {
     match e {
         PrepareError::Missing(i) => reject(Status::MalformedMessage, format!("request has no {i}")),
         PrepareError::Scan(e) => reject(Status::InvalidScan, e.to_string()),
@@ -622,19 +633,16 @@ fn prepare_rejection(e: &PrepareError) -> Rejection {
 
 /// Scan first (cheap), then the image, through the model's input spec; only
 /// the inputs the model reads are decoded (the caller has checked those are
-/// present). Errors map to their wire status.
+/// present), and only their wire errors count.
 fn prepare(
     model: &ActiveModel,
-    image: Option<&proto::Image>,
-    scan: Option<&proto::LaserScan>,
+    image: Option<Result<EncodedImage, Refusal>>,
+    scan: Option<Result<LaserScan, Refusal>>,
     limits: &ImageLimits,
-) -> Result<PreparedSample, Rejection> {
+) -> Result<PreparedSample, Refusal> {
     let inputs = model.backend.inputs();
     let scan = match scan {
-        Some(scan) if inputs.uses(Input::Scan) => Some(
-            scan.to_sensor()
-                .map_err(|e| reject(Status::InvalidScan, e.to_string()))?,
-        ),
+        Some(scan) if inputs.uses(Input::Scan) => Some(scan?),
         _ => None,
     };
     let points = inputs
@@ -642,14 +650,9 @@ fn prepare(
         .map_err(|e| prepare_rejection(&e))?;
     let image = match image {
         Some(image) if inputs.uses(Input::Image) => {
-            let format = proto::ImageFormat::try_from(image.format).map_err(|_| {
-                reject(
-                    Status::MalformedMessage,
-                    format!("unknown image format {}", image.format),
-                )
-            })?;
+            let image = image?;
             Some(
-                decode_image(&image.data, format.to_sensor(), limits)
+                decode_image(&image.data, image.format, limits)
                     .map_err(|e| reject(Status::UndecodableImage, e.to_string()))?,
             )
         }

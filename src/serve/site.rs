@@ -4,9 +4,9 @@
 use super::backend::ActiveModel;
 use super::batcher::{self, Job, SiteShared};
 use super::config::{validate_reject_above_percentile, BatchConfig, PolicyError};
+use super::request::ReplyStatus as Status;
 use super::slot::ModelSlot;
 use super::stats::{SiteStats, SiteStatsSnapshot};
-use crate::proto::Status;
 use parking_lot::Mutex;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;

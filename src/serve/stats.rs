@@ -1,7 +1,7 @@
 //! Per-site counters and histograms, kept where the admin API can read them.
 
 use super::backend::ModelVersion;
-use crate::proto::Status;
+use super::request::ReplyStatus as Status;
 use parking_lot::Mutex;
 use serde::Serialize;
 use std::collections::BTreeMap;

@@ -324,3 +324,28 @@ impl Child {
         err
     }
 }
+
+/// A protobuf response and the service's reply it came from (hold it as the
+/// endpoint does, until the response is "sent").
+pub struct ProtoReply {
+    pub response: fusionloc::proto::RelocalizeResponse,
+    _reply: fusionloc::serve::Reply,
+}
+
+/// Hands protobuf request bytes to the service core as the Zenoh endpoint
+/// does, and encodes its answer as the endpoint would.
+pub async fn relocalize_bytes(
+    service: &fusionloc::serve::Service,
+    payload: &[u8],
+    site: &str,
+    robot: &str,
+) -> ProtoReply {
+    use fusionloc::serve::wire;
+    let reply = service
+        .relocalize(wire::ProtoRequest(payload), site, robot)
+        .await;
+    ProtoReply {
+        response: wire::response(&reply.answer, site, robot),
+        _reply: reply,
+    }
+}

@@ -145,7 +145,10 @@ impl Models for FakeModels {
             return Err(ModelsError::UnknownSite(site.into()));
         }
         let live = LiveStats::default();
-        live.record_reply(crate::proto::Status::Overloaded, std::time::Duration::ZERO);
+        live.record_reply(
+            crate::serve::ReplyStatus::Overloaded,
+            std::time::Duration::ZERO,
+        );
         Ok(live.snapshot(site, self.active.lock().map(ModelVersion::Stored), 0))
     }
 

@@ -10,8 +10,8 @@
 //!   and keeps the latest pairs ([`pairing`]);
 //! - serves `std_srvs/srv/Trigger` on `<ns>/fusionloc/relocalize` (a
 //!   complete queryable): the latest pair enters the same
-//!   [`Service`] as protobuf requests ([`Service::relocalize_request`]:
-//!   limits, batching, per-site model, stats), and the answer goes out as
+//!   [`Service`] as a decoded request ([`Decoded`] into
+//!   [`Service::relocalize`]: limits, batching, per-site model, stats), and the answer goes out as
 //!   `geometry_msgs/PoseWithCovarianceStamped` on `<ns>/initialpose` (OK
 //!   only) and `<ns>/fusionloc/pose` (OK and LOW_CONFIDENCE), then as the
 //!   Trigger response;
@@ -31,13 +31,13 @@ mod settings;
 pub use settings::{AttachmentChoice, AutoRelocalize, Ros2Robot, Ros2Settings};
 
 use super::outbox::Outbox;
+use super::request::{Decoded, EncodedImage, LocalizeRequest, ReplyStatus as Status};
 use super::service::{Reply, Service};
 use super::warn_limit::{truncate_for_log, WarnLimiter};
-use crate::proto::{self, RangeEncoding, RelocalizeRequest, Status};
 use crate::ros::msg::{self, RosMessage};
 use crate::ros::rmw::{self, Attachment, AttachmentLayout, EntityKind, NodeIdentity};
 use crate::ros::{cdr, convert, typehash};
-use crate::sensor::Pose2;
+use crate::sensor::ImageFormat;
 use pairing::{PairBuffer, Stamped};
 use parking_lot::Mutex;
 use std::collections::BTreeMap;
@@ -756,12 +756,12 @@ impl Outcome {
 
 /// The 6x6 ROS covariance (x, y, z, roll, pitch, yaw) of a 3x3 (x, y, θ)
 /// one; z, roll and pitch rows stay 0.
-fn covariance6(c3: &[f64]) -> msg::Covariance {
+fn covariance6(c3: &[[f64; 3]; 3]) -> msg::Covariance {
     let idx = [0usize, 1, 5];
     let mut c = [0.0; 36];
     for (i, ri) in idx.iter().enumerate() {
         for (j, cj) in idx.iter().enumerate() {
-            c[ri * 6 + cj] = c3[i * 3 + j];
+            c[ri * 6 + cj] = c3[i][j];
         }
     }
     msg::Covariance(c)
@@ -775,12 +775,12 @@ fn two_sigma_m(c: &msg::Covariance) -> f64 {
 }
 
 /// Image format of a CompressedImage: its `format` field, else the bytes' signature.
-fn image_format(m: &msg::CompressedImage) -> Option<proto::ImageFormat> {
+fn image_format(m: &msg::CompressedImage) -> Option<ImageFormat> {
     let f = m.format.to_ascii_lowercase();
     if f.contains("png") || m.data.starts_with(b"\x89PNG\r\n\x1a\n") {
-        Some(proto::ImageFormat::Png)
+        Some(ImageFormat::Png)
     } else if f.contains("jpeg") || f.contains("jpg") || m.data.starts_with(&[0xFF, 0xD8, 0xFF]) {
-        Some(proto::ImageFormat::Jpeg)
+        Some(ImageFormat::Jpeg)
     } else {
         None
     }
@@ -824,19 +824,16 @@ async fn relocalize(ctx: &Ctx, link: &Arc<RobotLink>) -> Outcome {
             truncate_for_log(&image_msg.format, 64)
         ));
     };
-    let request = RelocalizeRequest {
+    let request = LocalizeRequest {
         request_id: link.next_request_id.fetch_add(1, Ordering::Relaxed),
         site_id: cfg.site.clone(),
         robot_id: link.robot_id.clone(),
         stamp_ns: image.stamp_ns.max(0) as u64,
-        image: Some(proto::Image {
-            format: format as i32,
+        image: Some(Ok(EncodedImage {
+            format: Some(format),
             data: image_msg.data,
-        }),
-        scan: Some(proto::LaserScan::from_sensor(
-            &convert::scan_from_ros(&scan_msg),
-            RangeEncoding::Metres,
-        )),
+        })),
+        scan: Some(Ok(convert::scan_from_ros(&scan_msg))),
         // Within the robot's query timeout (settings: reply_within_ms).
         deadline_ms: Some(cfg.reply_within_ms.min(u32::MAX as u64) as u32),
     };
@@ -847,9 +844,11 @@ async fn relocalize(ctx: &Ctx, link: &Arc<RobotLink>) -> Outcome {
     let budget = Duration::from_millis(cfg.reply_within_ms);
     let reply = match tokio::time::timeout(
         budget,
-        ctx.service.relocalize_request(
-            request,
-            image.wire_bytes + scan.wire_bytes,
+        ctx.service.relocalize(
+            Decoded {
+                request,
+                wire_bytes: image.wire_bytes + scan.wire_bytes,
+            },
             &cfg.site,
             &link.robot_id,
         ),
@@ -866,11 +865,11 @@ async fn relocalize(ctx: &Ctx, link: &Arc<RobotLink>) -> Outcome {
             ));
         }
     };
-    let r = &reply.response;
-    let status = r.status();
+    let r = &reply.answer;
+    let status = r.status;
     let low = status == Status::LowConfidence;
-    let pose = match (status, &r.pose) {
-        (Status::Ok | Status::LowConfidence, Some(p)) => Pose2::new(p.x, p.y, p.theta),
+    let pose = match r.pose {
+        Some(p) if status.has_pose() => p,
         _ => {
             ctx.counters.add("relocalize_failed");
             return Outcome {
@@ -881,11 +880,12 @@ async fn relocalize(ctx: &Ctx, link: &Arc<RobotLink>) -> Outcome {
             };
         }
     };
-    let covariance = if r.covariance.len() == 9 {
-        covariance6(&r.covariance)
-    } else {
-        let [vx, vy, vt] = cfg.default_covariance;
-        covariance6(&[vx, 0.0, 0.0, 0.0, vy, 0.0, 0.0, 0.0, vt])
+    let covariance = match &r.spread {
+        Some(s) => covariance6(&s.covariance),
+        None => {
+            let [vx, vy, vt] = cfg.default_covariance;
+            covariance6(&[[vx, 0.0, 0.0], [0.0, vy, 0.0], [0.0, 0.0, vt]])
+        }
     };
     let m = msg::PoseWithCovarianceStamped {
         header: msg::Header {
@@ -928,6 +928,9 @@ async fn relocalize(ctx: &Ctx, link: &Arc<RobotLink>) -> Outcome {
         pose.theta,
         two_sigma_m(&covariance),
         r.model_version
+            .as_ref()
+            .map(|v| v.to_string())
+            .unwrap_or_default()
     );
     if low {
         ctx.counters.add("low_confidence");
@@ -1051,7 +1054,11 @@ mod tests {
 
     #[test]
     fn covariance_lands_where_amcl_reads_it() {
-        let c = covariance6(&[0.04, 0.01, 0.002, 0.01, 0.09, 0.003, 0.002, 0.003, 0.25]);
+        let c = covariance6(&[
+            [0.04, 0.01, 0.002],
+            [0.01, 0.09, 0.003],
+            [0.002, 0.003, 0.25],
+        ]);
         assert_eq!((c.0[0], c.0[1], c.0[6], c.0[7]), (0.04, 0.01, 0.01, 0.09));
         assert_eq!(c.0[35], 0.25);
         assert_eq!(
@@ -1059,7 +1066,7 @@ mod tests {
             (0.002, 0.002, 0.003, 0.003)
         );
         assert_eq!(c.0[14], 0.0);
-        let d = covariance6(&[0.25, 0.0, 0.0, 0.0, 0.25, 0.0, 0.0, 0.0, 0.1]);
+        let d = covariance6(&[[0.25, 0.0, 0.0], [0.0, 0.25, 0.0], [0.0, 0.0, 0.1]]);
         assert!((two_sigma_m(&d) - 1.0).abs() < 1e-12);
     }
 
@@ -1072,12 +1079,12 @@ mod tests {
         };
         assert_eq!(
             image_format(&m("bgr8; jpeg compressed bgr8", b"")),
-            Some(proto::ImageFormat::Jpeg)
+            Some(ImageFormat::Jpeg)
         );
-        assert_eq!(image_format(&m("png", b"")), Some(proto::ImageFormat::Png));
+        assert_eq!(image_format(&m("png", b"")), Some(ImageFormat::Png));
         assert_eq!(
             image_format(&m("", &[0xFF, 0xD8, 0xFF, 0])),
-            Some(proto::ImageFormat::Jpeg)
+            Some(ImageFormat::Jpeg)
         );
         assert_eq!(image_format(&m("rgb8", b"raw")), None);
     }

@@ -1,8 +1,11 @@
 //! The Zenoh side of the service: the request subscriber, the relocalize
 //! queryable, the pose publications and the server's liveliness token.
 
+pub mod wire;
+
 use super::config::{Limits, ZenohSettings};
 use super::outbox::{Outbox, OutboxCounters};
+use super::request::ReplyStatus;
 use super::service::Service;
 use super::warn_limit::{truncate_for_log, WarnLimiter};
 use crate::proto::keys;
@@ -441,7 +444,7 @@ async fn on_sample(ctx: Ctx, sample: Sample) {
         Ok(v) => v,
         Err(e) => {
             // No robot-specific key to answer on: count and drop.
-            ctx.service.record_unrouted(Status::MalformedMessage);
+            ctx.service.record_unrouted(ReplyStatus::MalformedMessage);
             if let Some(suppressed) = ctx.warn.allow("bad-request-key") {
                 tracing::warn!(
                     key = %truncate_for_log(key, LOG_KEY_CHARS),
@@ -454,8 +457,11 @@ async fn on_sample(ctx: Ctx, sample: Sample) {
         }
     };
     let payload = sample.payload().to_bytes();
-    let reply = ctx.service.relocalize(&payload, site, robot).await;
-    let bytes = reply.response.encode_to_vec();
+    let reply = ctx
+        .service
+        .relocalize(wire::ProtoRequest(&payload), site, robot)
+        .await;
+    let bytes = wire::response(&reply.answer, site, robot).encode_to_vec();
     let (session, pose_key) = (ctx.session.clone(), keys::pose_key(site, robot));
     let (s, r) = (site.to_string(), robot.to_string());
     let warn = ctx.warn.clone();
@@ -483,7 +489,7 @@ async fn on_query(ctx: Ctx, query: Query) {
     let (site, robot) = match keys::parse_robot_key(&key, "relocalize") {
         Ok(v) => v,
         Err(e) => {
-            ctx.service.record_unrouted(Status::MalformedMessage);
+            ctx.service.record_unrouted(ReplyStatus::MalformedMessage);
             if let Some(suppressed) = ctx.warn.allow("bad-query-key") {
                 tracing::warn!(
                     key = %truncate_for_log(&key, LOG_KEY_CHARS),
@@ -506,8 +512,11 @@ async fn on_query(ctx: Ctx, query: Query) {
         }
     };
     let payload = query.payload().map(|p| p.to_bytes()).unwrap_or_default();
-    let reply = ctx.service.relocalize(&payload, site, robot).await;
-    let bytes = reply.response.encode_to_vec();
+    let reply = ctx
+        .service
+        .relocalize(wire::ProtoRequest(&payload), site, robot)
+        .await;
+    let bytes = wire::response(&reply.answer, site, robot).encode_to_vec();
     let (s, r) = (site.to_string(), robot.to_string());
     let warn = ctx.warn.clone();
     ctx.outbox.submit(
