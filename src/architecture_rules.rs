@@ -141,8 +141,11 @@ fn admin_is_http_only() {
         &["serve/admin/tests.rs", "serve/admin/http.rs"],
         &[
             "crate::model",
+            "crate::registry",
+            "registry::",
             "Registry::",
-            "registry::Registry;",
+            "RegistryError",
+            "VersionMeta",
             "Registry,",
             ".lock()",
             "service::",

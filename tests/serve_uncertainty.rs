@@ -307,7 +307,14 @@ async fn policy_is_settable_over_the_admin_api_and_counted() {
             activate: true,
             force: true,
         };
-        manager.upload("cafe", &bytes, "test", opts).unwrap();
+        manager
+            .upload(
+                "cafe",
+                fusionloc::serve::ReceivedModel::from_bytes(bytes.clone()),
+                "test",
+                opts,
+            )
+            .unwrap();
         let state = AdminState::new(manager, AdminConfig::default());
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();

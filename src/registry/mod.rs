@@ -179,6 +179,8 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), RegistryError> {
 
 /// Hex sha256 of a byte string.
 pub fn sha256_hex(bytes: &[u8]) -> String {
+    #[cfg(test)]
+    crate::fsutil::passes::record("hash", bytes.len());
     hex::encode(Sha256::digest(bytes))
 }
 
@@ -398,6 +400,8 @@ async fn read_verified(
             meta.size
         )));
     }
+    #[cfg(test)]
+    crate::fsutil::passes::record("read", bytes.len());
     let sum = sha256_hex(&bytes);
     if sum != meta.sha256 {
         return Err(corrupt(format!("sha256 {sum}, recorded {}", meta.sha256)));
@@ -756,17 +760,38 @@ impl Registry {
         config: serde_json::Value,
         training: Option<serde_json::Value>,
     ) -> Result<VersionMeta, RegistryError> {
+        self.put_hashed(
+            site,
+            Bytes::copy_from_slice(bytes),
+            sha256_hex(bytes),
+            uploaded_by,
+            config,
+            training,
+        )
+    }
+
+    /// [`Self::put`] of bytes the caller owns and has hashed already
+    /// (`sha256`: their hex sha256, recorded as it is): no copy, no second
+    /// pass over them.
+    pub fn put_hashed(
+        &mut self,
+        site: &str,
+        payload: Bytes,
+        sha256: String,
+        uploaded_by: &str,
+        config: serde_json::Value,
+        training: Option<serde_json::Value>,
+    ) -> Result<VersionMeta, RegistryError> {
         validate_site_id(site)?;
         let floor = self
             .sites
             .get(site)
             .map_or(1, |e| e.state.next_version.max(1));
-        let payload = Bytes::copy_from_slice(bytes);
         let mut meta = VersionMeta {
             site: site.to_string(),
             version: 0,
-            sha256: sha256_hex(bytes),
-            size: bytes.len() as u64,
+            sha256,
+            size: payload.len() as u64,
             uploaded_at: now_secs(),
             uploaded_by: uploaded_by.to_string(),
             config,
@@ -846,12 +871,35 @@ impl Registry {
     /// Makes `version` the site's active model (also how to roll back). The
     /// version's bytes are verified first. Blocking.
     pub fn activate(&mut self, site: &str, version: u64) -> Result<VersionMeta, RegistryError> {
+        self.activate_checked(site, version, true)
+    }
+
+    /// [`Self::activate`] without reading the version's bytes back, for a
+    /// caller that has just verified them: it stored them with the sha256
+    /// it computed as they arrived ([`Self::put_hashed`]), or read them
+    /// through a [`ModelReader`] (which checks size and sha256). Blocking.
+    pub fn activate_verified(
+        &mut self,
+        site: &str,
+        version: u64,
+    ) -> Result<VersionMeta, RegistryError> {
+        self.activate_checked(site, version, false)
+    }
+
+    fn activate_checked(
+        &mut self,
+        site: &str,
+        version: u64,
+        read_back: bool,
+    ) -> Result<VersionMeta, RegistryError> {
         if self.version(site, version).is_err() && validate_site_id(site).is_ok() {
             // Perhaps another server stored it.
             self.refresh_site(site)?;
         }
         let meta = self.version(site, version)?;
-        self.read_model(site, version)?;
+        if read_back {
+            self.read_model(site, version)?;
+        }
         let state = self.update_state(site, move |st| {
             st.active = Some(version);
             st.next_version = st.next_version.max(version + 1);

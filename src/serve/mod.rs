@@ -48,8 +48,9 @@ pub use endpoint::{
 };
 pub use fusionloc::{FusionLocBackend, PrecisionPolicy, PredictorLoader};
 pub use models::{
-    Activation, LoadOutcome, LoadedStats, ModelManager, Models, ModelsError, Readiness, SiteChange,
-    SiteChangeKind, SiteModels, SitePolicy, UploadOptions, Uploaded,
+    Activation, LoadOutcome, LoadedStats, ModelManager, Models, ModelsError, Readiness,
+    ReceivedModel, SiteChange, SiteChangeKind, SiteModels, SitePolicy, UploadOptions, Uploaded,
+    VersionInfo,
 };
 pub use outbox::OutboxCounters;
 pub use request::{

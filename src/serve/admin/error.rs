@@ -5,7 +5,6 @@ use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 use utoipa::ToSchema;
 
-use crate::registry::RegistryError;
 use crate::serve::models::ModelsError;
 
 /// A problem document: what went wrong, for a person and for a program.
@@ -90,27 +89,13 @@ impl ApiError {
     }
 }
 
-impl From<RegistryError> for ApiError {
-    fn from(e: RegistryError) -> Self {
-        match e {
-            RegistryError::UnknownSite(_) | RegistryError::UnknownVersion { .. } => {
-                ApiError::NotFound(e.to_string())
-            }
-            RegistryError::VersionActive { .. } => ApiError::Conflict(e.to_string()),
-            RegistryError::InvalidSiteId(_) => ApiError::BadRequest(e.to_string()),
-            RegistryError::Corrupt { .. }
-            | RegistryError::Io { .. }
-            | RegistryError::Store { .. }
-            | RegistryError::NoConditionalWrites(_)
-            | RegistryError::BadMetadata { .. } => ApiError::Internal(e.to_string()),
-        }
-    }
-}
-
 impl From<ModelsError> for ApiError {
     fn from(e: ModelsError) -> Self {
         match e {
-            ModelsError::Registry(e) => e.into(),
+            ModelsError::UnknownVersion { .. } => ApiError::NotFound(e.to_string()),
+            ModelsError::VersionActive { .. } => ApiError::Conflict(e.to_string()),
+            ModelsError::InvalidSiteId(_) => ApiError::BadRequest(e.to_string()),
+            ModelsError::Store(_) => ApiError::Internal(e.to_string()),
             ModelsError::EmptyUpload | ModelsError::InvalidModel(_) => {
                 ApiError::InvalidModel(e.to_string())
             }

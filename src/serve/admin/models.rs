@@ -10,9 +10,10 @@ use utoipa::{IntoParams, ToSchema};
 use super::error::{ApiError, Problem};
 use super::upload_body::{body_to_file, BodyError, BodyLimits, ReceivedFile, SafetensorsPrefix};
 use super::{AdminState, SiteStats};
-use crate::registry::VersionMeta;
 use crate::serve::backend::ModelVersion;
-use crate::serve::models::{Activation, SiteModels, SitePolicy, UploadOptions};
+use crate::serve::models::{
+    check_site_id, Activation, SiteModels, SitePolicy, UploadOptions, VersionInfo,
+};
 
 /// A site as the registry and the service see it.
 #[derive(Debug, Serialize, ToSchema)]
@@ -68,7 +69,7 @@ pub struct VersionView {
 }
 
 impl VersionView {
-    fn new(m: VersionMeta, active: Option<u64>) -> Self {
+    fn new(m: VersionInfo, active: Option<u64>) -> Self {
         Self {
             active: active == Some(m.version),
             site: m.site,
@@ -209,7 +210,7 @@ pub async fn upload(
     req: Request,
 ) -> Result<(StatusCode, Json<VersionView>), ApiError> {
     let who = state.config.tokens.authorize(req.headers())?;
-    crate::registry::validate_site_id(&site)?;
+    check_site_id(&site)?;
     // Bounds the memory and CPU of uploads: each holds its file's bytes and
     // loaded tensors while it is validated.
     let Ok(_permit) = state.uploads.clone().try_acquire_owned() else {
@@ -218,17 +219,17 @@ pub async fn upload(
             state.config.max_concurrent_uploads
         )));
     };
-    let file = read_upload(req, &state).await?;
-    let bytes = tokio::fs::read(&file.path)
+    let model = read_upload(req, &state)
+        .await?
+        .into_model()
         .await
         .map_err(|e| ApiError::Internal(format!("cannot read the received upload: {e}")))?;
-    drop(file);
     let options = UploadOptions {
         activate: params.activate,
         force: params.force,
     };
     let models = state.models.clone();
-    let up = blocking(move || Ok(models.upload(&site, &bytes, &who, options)?)).await?;
+    let up = blocking(move || Ok(models.upload(&site, model, &who, options)?)).await?;
     // The same bytes as a stored version: nothing new was stored (a retry).
     let code = if up.repeated {
         StatusCode::OK

@@ -2,10 +2,10 @@
 //! auth, status codes and problem documents, with no registry or model code.
 
 use super::*;
-use crate::registry::{RegistryError, VersionMeta};
 use crate::serve::backend::{BackendError, ModelVersion};
 use crate::serve::models::{
-    Activation, ModelsError, Readiness, SiteModels, SitePolicy, UploadOptions, Uploaded,
+    Activation, ModelsError, Readiness, ReceivedModel, SiteModels, SitePolicy, UploadOptions,
+    Uploaded, VersionInfo,
 };
 use crate::serve::stats::SiteStats as LiveStats;
 use axum::body::Body;
@@ -17,7 +17,7 @@ use tower::ServiceExt;
 /// calls it got.
 #[derive(Default)]
 struct FakeModels {
-    versions: Mutex<Vec<VersionMeta>>,
+    versions: Mutex<Vec<VersionInfo>>,
     active: Mutex<Option<u64>>,
     calls: Mutex<Vec<String>>,
     policy: Mutex<Option<f64>>,
@@ -55,23 +55,20 @@ impl Models for FakeModels {
         }]
     }
 
-    fn versions(&self, site: &str) -> Result<Vec<VersionMeta>, ModelsError> {
+    fn versions(&self, site: &str) -> Result<Vec<VersionInfo>, ModelsError> {
         if site != "cafe" {
-            return Err(RegistryError::UnknownSite(site.into()).into());
+            return Err(ModelsError::UnknownSite(site.into()));
         }
         Ok(self.versions.lock().clone())
     }
 
-    fn version(&self, site: &str, version: u64) -> Result<VersionMeta, ModelsError> {
+    fn version(&self, site: &str, version: u64) -> Result<VersionInfo, ModelsError> {
         self.versions(site)?
             .into_iter()
             .find(|m| m.version == version)
-            .ok_or_else(|| {
-                RegistryError::UnknownVersion {
-                    site: site.into(),
-                    version,
-                }
-                .into()
+            .ok_or_else(|| ModelsError::UnknownVersion {
+                site: site.into(),
+                version,
             })
     }
 
@@ -82,10 +79,11 @@ impl Models for FakeModels {
     fn upload(
         &self,
         site: &str,
-        bytes: &[u8],
+        model: ReceivedModel,
         uploaded_by: &str,
         options: UploadOptions,
     ) -> Result<Uploaded, ModelsError> {
+        let bytes = model.bytes().as_ref();
         let bytes = bytes.strip_prefix(ST_PREFIX).unwrap_or(bytes);
         self.calls
             .lock()
@@ -96,7 +94,7 @@ impl Models for FakeModels {
             )));
         }
         let mut v = self.versions.lock();
-        let meta = VersionMeta {
+        let meta = VersionInfo {
             site: site.into(),
             version: v.len() as u64 + 1,
             sha256: String::new(),
@@ -129,11 +127,10 @@ impl Models for FakeModels {
 
     fn delete(&self, site: &str, version: u64) -> Result<(), ModelsError> {
         if *self.active.lock() == Some(version) {
-            return Err(RegistryError::VersionActive {
+            return Err(ModelsError::VersionActive {
                 site: site.into(),
                 version,
-            }
-            .into());
+            });
         }
         self.version(site, version)?;
         self.versions.lock().retain(|m| m.version != version);

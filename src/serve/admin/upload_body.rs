@@ -32,6 +32,20 @@ pub struct ReceivedFile {
     pub sha256: String,
 }
 
+impl ReceivedFile {
+    /// The file's bytes, read once, with the sha256 computed while it was
+    /// received (the temporary file is removed).
+    pub async fn into_model(self) -> std::io::Result<crate::serve::models::ReceivedModel> {
+        let bytes = tokio::fs::read(&self.path).await?;
+        #[cfg(test)]
+        crate::fsutil::passes::record("read", bytes.len());
+        Ok(crate::serve::models::ReceivedModel::hashed(
+            bytes.into(),
+            self.sha256,
+        ))
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum BodyError {
     #[error("the body is larger than the {0} bytes allowed")]
@@ -176,6 +190,8 @@ where
     }
     file.flush().await?;
     drop(file);
+    #[cfg(test)]
+    crate::fsutil::passes::record("hash", size as usize);
     Ok(ReceivedFile {
         path,
         size,
