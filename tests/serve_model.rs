@@ -10,9 +10,8 @@ use fusionloc::model::preprocess::PreparedSample;
 use fusionloc::model::{build_model, model_to_bytes, ModelConfig, Predictor, Variant};
 use fusionloc::registry::Registry;
 use fusionloc::sensor::{decode_image, ImageFormat, LaserScan, Pose2};
-use fusionloc::serve::server_zenoh_config;
 use fusionloc::serve::{
-    BatchConfig, Limits, ModelManager, PredictorLoader, Server, Service, ZenohSettings,
+    AdminSettings, App, BatchConfig, PredictorLoader, ServeConfig, ZenohSettings,
 };
 use serve_common::*;
 use std::sync::Arc;
@@ -63,27 +62,28 @@ async fn robots_get_predictor_poses_from_the_registry_model() {
             compute_threads: 1,
             ..Default::default()
         };
-        let service = Service::new(batching.clone(), Limits::default(), 2).unwrap();
-        let manager = ModelManager::new(
-            reg,
-            service.clone(),
-            Arc::new(PredictorLoader::cpu()),
-            Box::new(move |_: &str| batching.clone()),
-        );
-        let failures = manager.load_active();
-        assert!(failures.is_empty(), "{failures:?}");
+        drop(reg);
+        // Started as `fusionloc serve` starts it (the library's composition
+        // root), without the admin API.
         let endpoint = free_endpoint();
-        let settings = ZenohSettings {
-            listen: vec![endpoint.clone()],
+        let cfg = ServeConfig {
+            registry: fusionloc::registry::Location::Local(dir.path().to_path_buf()),
+            preprocess_threads: 2,
+            batching,
+            zenoh: ZenohSettings {
+                listen: vec![endpoint.clone()],
+                ..Default::default()
+            },
+            admin: AdminSettings {
+                listen: String::new(),
+                ..Default::default()
+            },
             ..Default::default()
         };
-        let server = Server::start(
-            service.clone(),
-            server_zenoh_config(&settings, service.limits()).unwrap(),
-            None,
-        )
-        .await
-        .unwrap();
+        let app = App::start(&cfg, Arc::new(PredictorLoader::cpu()), &[])
+            .await
+            .unwrap();
+        let service = app.service().clone();
 
         let reference = Arc::new(Predictor::from_bytes(&bytes, &Device::Cpu).unwrap());
         let mut tasks = Vec::new();
@@ -124,7 +124,7 @@ async fn robots_get_predictor_poses_from_the_registry_model() {
         }
         let st = service.site("cafe").unwrap().stats();
         assert_eq!(st.ok, 6);
-        assert!(server.shutdown(T).await);
+        assert!(app.shutdown(T).await);
     })
     .await;
 }

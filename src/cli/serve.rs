@@ -2,20 +2,10 @@
 
 use anyhow::{bail, Context};
 use clap::Args;
-use fusionloc::registry::Registry;
-use fusionloc::serve::admin;
-use fusionloc::serve::{open_session_retrying, server_zenoh_config};
-use fusionloc::serve::{
-    ModelManager, PredictorLoader, ServeConfig, Server, ServerOptions, Service, Shard,
-    ShardOptions, Token,
-};
+use fusionloc::serve::{App, ModelFile, PredictorLoader, ServeConfig, Service, Token};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
-
-/// A ROS 2 robot from which nothing has arrived this long after start is
-/// reported (with what to check).
-const SILENT_ROBOT_WARNING_AFTER: Duration = Duration::from_secs(5);
 
 #[derive(Debug, Args)]
 pub struct ServeArgs {
@@ -247,135 +237,39 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
 }
 
 async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyhow::Result<()> {
-    let service = Service::new(
-        cfg.batching.clone(),
-        cfg.limits.clone(),
-        cfg.preprocess_threads,
-    )?;
-    for (name, settings) in &cfg.sites {
-        service
-            .add_site(name, Some(cfg.batching_for(name)))?
-            .set_reject_above_percentile(settings.reject_above_percentile)?;
-    }
-    let registry = Registry::open_at(&cfg.registry)
-        .with_context(|| format!("opening registry {}", cfg.registry))?;
-    for p in registry.problems() {
-        tracing::error!(site = %p.site, version = ?p.version, detail = %p.detail, "registry problem");
-    }
-    let batching = cfg.clone();
-    let manager = Arc::new(ModelManager::new(
-        registry,
-        service.clone(),
-        Arc::new(loader),
-        Box::new(move |s: &str| batching.batching_for(s)),
-    ));
-    manager.set_load_policy(cfg.loading.clone());
-    manager.attach();
-    let sharded = cfg.shard.enabled;
-    if sharded && !a.models.is_empty() {
-        bail!("--model cannot be sharded: upload the model to the shared registry (fusionloc models upload)");
-    }
-    // Sharded, the shard controller loads the sites this server owns.
-    if !sharded {
-        for (site, e) in manager.load_active() {
-            tracing::error!(site = %site, error = %e, "site served without a model");
-        }
-    }
-    for spec in &a.models {
-        let (site, path) = spec
-            .split_once('=')
-            .with_context(|| format!("--model {spec:?}: expected SITE=PATH"))?;
-        let bytes = std::fs::read(path).with_context(|| format!("reading model file {path}"))?;
-        manager
-            .serve_file(site, &bytes)
-            .with_context(|| format!("loading {path}"))?;
-    }
-    let admin_enabled = !cfg.admin.listen.is_empty();
-    if service.site_names().is_empty() && !admin_enabled && !sharded {
-        bail!("no site to serve: give --registry with sites, --model SITE=PATH or --site SITE");
-    }
-    let zcfg = server_zenoh_config(&cfg.zenoh, &cfg.limits)?;
-    let opts = ServerOptions {
-        server_id: cfg.server_id.clone(),
-        only_own_sites: !cfg.zenoh.answer_unknown_sites,
-        sharded,
-    };
+    let files = a
+        .models
+        .iter()
+        .map(|spec| {
+            let (site, path) = spec
+                .split_once('=')
+                .with_context(|| format!("--model {spec:?}: expected SITE=PATH"))?;
+            Ok(ModelFile {
+                site: site.to_string(),
+                path: PathBuf::from(path),
+            })
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
     if cfg.zenoh.mode == "client" {
         eprintln!(
             "fusionloc serve: connecting to the Zenoh router {:?} (client mode; waiting for it if it is not up)",
             cfg.zenoh.connect
         );
     }
-    let session = tokio::select! {
-        s = open_session_retrying(zcfg, &cfg.zenoh) => s?,
+    let app = tokio::select! {
+        app = App::start(&cfg, Arc::new(loader), &files) => app?,
         _ = wait_for_signal() => {
-            eprintln!("fusionloc serve: stopped before the Zenoh router was reached");
+            eprintln!("fusionloc serve: stopped before the server was up (the Zenoh router was not reached)");
             return Ok(());
         }
     };
-    let server = Arc::new(Server::start_on(service.clone(), session, opts).await?);
-    let shard = if sharded {
-        let opts = ShardOptions {
-            replicas: cfg.shard.replicas,
-            extra_sites: cfg.sites.keys().cloned().collect(),
-            rescan_interval: Duration::from_secs(cfg.shard.rescan_interval_s),
-            ..Default::default()
-        };
-        Some(Shard::start(server.clone(), manager.clone(), opts).await?)
-    } else {
-        // Sites the manager adds from now on get their key declarations.
-        let (srv, rt) = (server.clone(), tokio::runtime::Handle::current());
-        manager.on_new_site(move |site: &str| {
-            let (server, site) = (srv.clone(), site.to_string());
-            rt.spawn(async move {
-                if let Err(e) = server.serve_site(&site).await {
-                    tracing::error!(site = %site, error = %e, "cannot declare the new site's keys");
-                }
-            });
-        });
-        None
-    };
-    let ros2 = if cfg.ros2.robots.is_empty() {
-        None
-    } else {
-        let b = fusionloc::serve::ros2::Ros2Bridge::start(
-            service.clone(),
-            server.session().clone(),
-            &cfg.ros2,
-        )
-        .await?;
+    if let Some(b) = app.ros2() {
         eprintln!("fusionloc serve: ROS 2 (rmw_zenoh) robots {:?}", b.robots());
-        let network = fusionloc::serve::ros2::Ros2Network {
-            mode: cfg.zenoh.mode.clone(),
-            connect: cfg.zenoh.connect.clone(),
-        };
-        if let Some(w) = network.misconfiguration() {
-            tracing::warn!("{w}");
-        }
-        b.warn_if_silent(SILENT_ROBOT_WARNING_AFTER, network);
-        Some(b)
-    };
-    let (admin_stop, admin_task) = if admin_enabled {
-        let (stop, task) = start_admin(&cfg, manager.clone()).await?;
-        (Some(stop), Some(task))
-    } else {
-        (None, None)
-    };
-    for s in service.site_names() {
-        let site = service.site(&s).context("site vanished")?;
-        let b = site.batch_config();
-        tracing::info!(
-            site = %s,
-            version = %site.active_model().map_or("none".to_string(), |m| m.version.to_string()),
-            max_batch = b.max_batch_size,
-            max_queue_delay_ms = b.max_queue_delay_ms,
-            queue_capacity = b.queue_capacity,
-            inference_threads = b.inference_threads,
-            compute_threads = b.compute_threads,
-            "site ready"
-        );
     }
-    if let Some(s) = &shard {
+    if let Some(addr) = app.admin_addr() {
+        eprintln!("fusionloc serve: admin API on http://{addr}");
+    }
+    if let Some(s) = app.shard() {
         eprintln!(
             "fusionloc serve: sharding with {} replicas per site; live servers {:?}; serving {} sites",
             cfg.shard.replicas,
@@ -385,7 +279,7 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
     }
     eprintln!(
         "fusionloc serve: server {} listening on {:?}{}; Ctrl-C to stop",
-        server.server_id(),
+        app.server().server_id(),
         cfg.zenoh.listen,
         if cfg.zenoh.connect.is_empty() {
             String::new()
@@ -393,8 +287,8 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
             format!(", joined {:?}", cfg.zenoh.connect)
         }
     );
-    let stats_service = service.clone();
-    let ros2_counts = ros2.as_ref().map(|b| b.counters().clone());
+    let stats_service = app.service().clone();
+    let ros2_counts = app.ros2().map(|b| b.counters().clone());
     let interval = a.stats_interval;
     let stats_task = tokio::spawn(async move {
         if interval == 0 {
@@ -413,18 +307,8 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
     wait_for_signal().await;
     eprintln!("fusionloc serve: stopping, answering accepted requests...");
     stats_task.abort();
-    if let Some(stop) = admin_stop {
-        let _ = stop.send(());
-    }
-    if let Some(t) = admin_task {
-        let _ = t.await;
-    }
-    if let Some(b) = &ros2 {
-        b.shutdown().await;
-        tracing::info!(counts = ?b.counters().snapshot(), "ROS 2 side stopped");
-    }
-    drop(shard);
-    let drained = server.shutdown(Duration::from_secs(a.drain_timeout)).await;
+    let service = app.service().clone();
+    let drained = app.shutdown(Duration::from_secs(a.drain_timeout)).await;
     log_stats(&service);
     if !drained {
         bail!(
@@ -433,44 +317,6 @@ async fn serve(a: ServeArgs, cfg: ServeConfig, loader: PredictorLoader) -> anyho
         );
     }
     Ok(())
-}
-
-/// Binds the admin API (refusing a non-loopback address without a token) and
-/// serves it until the returned sender fires.
-async fn start_admin(
-    cfg: &ServeConfig,
-    manager: Arc<ModelManager>,
-) -> anyhow::Result<(
-    tokio::sync::oneshot::Sender<()>,
-    tokio::task::JoinHandle<()>,
-)> {
-    let tokens = admin::Tokens::new(&cfg.admin.tokens)?;
-    let addr: std::net::SocketAddr = tokio::net::lookup_host(&cfg.admin.listen)
-        .await
-        .with_context(|| format!("admin address {}", cfg.admin.listen))?
-        .next()
-        .with_context(|| format!("admin address {} resolves to nothing", cfg.admin.listen))?;
-    tokens.check_bind(addr)?;
-    let listener = tokio::net::TcpListener::bind(addr)
-        .await
-        .with_context(|| format!("binding the admin API to {addr}"))?;
-    let bound = listener.local_addr()?;
-    let state = admin::AdminState::new(
-        manager,
-        admin::AdminConfig::from_settings(&cfg.admin, tokens),
-    );
-    let counters = state.http.clone();
-    let app = admin::router(state);
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let limits = admin::HttpLimits::from_settings(&cfg.admin);
-    let task = tokio::spawn(async move {
-        admin::http::serve(listener, app, limits, counters, async {
-            let _ = rx.await;
-        })
-        .await;
-    });
-    eprintln!("fusionloc serve: admin API on http://{bound}");
-    Ok((tx, task))
 }
 
 fn log_stats(service: &Arc<Service>) {

@@ -14,6 +14,7 @@
 //! enters only through the adapter [`PredictorLoader`] / [`FusionLocBackend`].
 
 pub mod admin;
+mod app;
 mod backend;
 mod batcher;
 mod config;
@@ -33,6 +34,7 @@ mod slot;
 mod stats;
 mod warn_limit;
 
+pub use app::{App, AppError, AppHandle, ModelFile, SILENT_ROBOT_WARNING_AFTER};
 pub use backend::{
     ActiveModel, BackendError, Inferred, LoadedModel, ModelCodeError, ModelLoader, ModelSummary,
     ModelVersion, PoseBackend, PoseSpread,
