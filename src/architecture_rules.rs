@@ -1,11 +1,18 @@
-//! The dependency rules of docs/ARCHITECTURE.md, checked on the source text:
-//! each rule names the files it covers and the paths they must not use. A
-//! rule broken in a new change fails `cargo test --lib architecture_rules`.
+//! The dependency rules of docs/ARCHITECTURE.md that the compiler does not
+//! enforce by itself. Between crates, Cargo does: `fusionloc-sensor`,
+//! `fusionloc-wire` and `fusionloc-model` cannot name what they do not
+//! depend on, and [`the_layer_crates_depend_only_downwards`] keeps their
+//! manifests from growing an upward or transport dependency. Within the
+//! `fusionloc` crate, the rules below are checked on the source text: each
+//! names the files it covers and the paths they must not use. A rule broken
+//! in a new change fails `cargo test --lib architecture_rules`.
 
 use std::path::{Path, PathBuf};
 
+/// The workspace root; rules name files relative to it (`src/serve`,
+/// `crates/model/src`).
 fn src() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("src")
+    Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()
 }
 
 /// Every `.rs` file under `src/<dir>` (or the one file `src/<dir>`).
@@ -26,7 +33,7 @@ fn files(dir: &str) -> Vec<PathBuf> {
     }
     let mut out = Vec::new();
     walk(&src().join(dir), &mut out);
-    assert!(!out.is_empty(), "no sources under src/{dir}");
+    assert!(!out.is_empty(), "no sources under {dir}");
     out
 }
 
@@ -63,7 +70,7 @@ fn forbid(rule: &str, dir: &str, except: &[&str], forbidden: &[&str]) {
         for (n, line) in code_lines(&f) {
             for bad in forbidden {
                 if line.contains(bad) {
-                    hits.push(format!("src/{rel}:{n}: {bad}"));
+                    hits.push(format!("{rel}:{n}: {bad}"));
                 }
             }
         }
@@ -72,29 +79,10 @@ fn forbid(rule: &str, dir: &str, except: &[&str], forbidden: &[&str]) {
 }
 
 #[test]
-fn model_knows_nothing_of_transport_files_on_a_site_or_the_service() {
-    forbid(
-        "model knows nothing of Zenoh, HTTP, the registry, the service or the client",
-        "model",
-        &[],
-        &[
-            "zenoh",
-            "axum",
-            "reqwest",
-            "crate::serve",
-            "crate::registry",
-            "crate::client",
-            "crate::proto",
-            "crate::ros",
-        ],
-    );
-}
-
-#[test]
 fn the_ros2_transport_enters_through_the_service() {
     forbid(
         "serve::ros2 is a transport: it reaches models only through Service (no model, batcher or site internals)",
-        "serve/ros2",
+        "src/serve/ros2",
         &[],
         &[
             "crate::model",
@@ -107,7 +95,7 @@ fn the_ros2_transport_enters_through_the_service() {
     );
     forbid(
         "the ROS 2 settings are plain data",
-        "serve/ros2/settings.rs",
+        "src/serve/ros2/settings.rs",
         &[],
         &["zenoh", "super::super::service", "tokio"],
     );
@@ -117,8 +105,8 @@ fn the_ros2_transport_enters_through_the_service() {
 fn serve_sees_the_model_only_through_its_adapter() {
     forbid(
         "nothing in serve but serve/fusionloc.rs imports model beyond preprocess",
-        "serve",
-        &["serve/fusionloc.rs"],
+        "src/serve",
+        &["src/serve/fusionloc.rs"],
         &[
             "crate::model::{",
             "crate::model::Predictor",
@@ -135,10 +123,10 @@ fn serve_sees_the_model_only_through_its_adapter() {
 fn admin_is_http_only() {
     forbid(
         "serve::admin reaches the lifecycle only through the Models trait",
-        "serve/admin",
+        "src/serve/admin",
         // http.rs: the accept loop's hyper/tower `Service` adapter (the word,
         // not the relocalization service); it touches no lifecycle state.
-        &["serve/admin/tests.rs", "serve/admin/http.rs"],
+        &["src/serve/admin/tests.rs", "src/serve/admin/http.rs"],
         &[
             "crate::model",
             "crate::registry",
@@ -175,13 +163,13 @@ fn the_service_core_knows_no_wire_format() {
         "endpoint::wire",
     ];
     for core in [
-        "serve/service.rs",
-        "serve/request.rs",
-        "serve/site.rs",
-        "serve/stats.rs",
-        "serve/batcher.rs",
-        "serve/fair.rs",
-        "serve/outbox.rs",
+        "src/serve/service.rs",
+        "src/serve/request.rs",
+        "src/serve/site.rs",
+        "src/serve/stats.rs",
+        "src/serve/batcher.rs",
+        "src/serve/fair.rs",
+        "src/serve/outbox.rs",
     ] {
         forbid(
             "the service core takes and answers domain types; each transport converts its own wire format",
@@ -192,7 +180,7 @@ fn the_service_core_knows_no_wire_format() {
     }
     forbid(
         "the ROS 2 bridge converts CDR into the core's request, never into protobuf",
-        "serve/ros2",
+        "src/serve/ros2",
         &[],
         &wire[..8],
     );
@@ -202,13 +190,13 @@ fn the_service_core_knows_no_wire_format() {
 fn config_and_batcher_depend_on_nothing_above_them() {
     forbid(
         "serve::config imports neither admin nor anything that runs",
-        "serve/config.rs",
+        "src/serve/config.rs",
         &[],
         &["admin::", "super::service", "super::site"],
     );
     forbid(
         "the batcher knows no wire status and no site (no site <-> batcher cycle)",
-        "serve/batcher.rs",
+        "src/serve/batcher.rs",
         &[],
         &["crate::proto", "super::site", "Status::"],
     );
@@ -218,31 +206,19 @@ fn config_and_batcher_depend_on_nothing_above_them() {
 fn the_protocol_owns_keys_and_ids() {
     forbid(
         "client uses proto (keys, ids), never serve",
-        "client",
+        "src/client",
         &[],
         &["crate::serve"],
     );
     forbid(
-        "proto depends on sensor only",
-        "proto",
-        &[],
-        &[
-            "crate::serve",
-            "crate::client",
-            "crate::model",
-            "crate::registry",
-            "zenoh",
-        ],
-    );
-    forbid(
         "one id validator: nobody else spells the id rule",
-        "registry",
+        "src/registry",
         &[],
         &["is_ascii_alphanumeric"],
     );
     forbid(
         "one id validator: nobody else spells the id rule",
-        "serve",
+        "src/serve",
         &[],
         &["is_ascii_alphanumeric"],
     );
@@ -251,50 +227,20 @@ fn the_protocol_owns_keys_and_ids() {
 #[test]
 fn the_lower_layers_stay_lower() {
     forbid(
-        "sensor is the bottom of the data path",
-        "sensor",
-        &[],
-        &[
-            "crate::model",
-            "crate::serve",
-            "crate::data",
-            "crate::sim",
-            "crate::train",
-            "crate::proto",
-            "crate::client",
-            "crate::registry",
-        ],
-    );
-    forbid(
         "registry knows no model, service or transport",
-        "registry",
+        "src/registry",
         &[],
         &["crate::model", "crate::serve", "zenoh", "axum"],
     );
     forbid(
         "sim is a library below training and serving",
-        "sim",
+        "src/sim",
         &[],
         &["crate::serve", "crate::train", "crate::client", "zenoh"],
     );
     forbid(
-        "ros (ROS 2 messages, CDR, bags) sits on sensor only, shared by data, sim and transport",
-        "ros",
-        &[],
-        &[
-            "crate::model",
-            "crate::serve",
-            "crate::data",
-            "crate::sim",
-            "crate::train",
-            "crate::client",
-            "crate::registry",
-            "zenoh",
-        ],
-    );
-    forbid(
         "data knows no training, serving or transport",
-        "data",
+        "src/data",
         &[],
         &["crate::train", "crate::serve", "crate::client", "zenoh"],
     );
@@ -304,19 +250,19 @@ fn the_lower_layers_stay_lower() {
 fn the_named_module_cycles_stay_broken() {
     forbid(
         "sim::site does not call back into sim::builtin",
-        "sim/site.rs",
+        "src/sim/site.rs",
         &[],
         &["builtin::"],
     );
     forbid(
         "train::optim does not call back into train::checkpoint",
-        "train/optim.rs",
+        "src/train/optim.rs",
         &[],
         &["checkpoint::"],
     );
     forbid(
         "serve::site is above serve::batcher",
-        "serve/batcher.rs",
+        "src/serve/batcher.rs",
         &[],
         &["site::"],
     );
@@ -324,17 +270,25 @@ fn the_named_module_cycles_stay_broken() {
 
 #[test]
 fn which_inputs_a_model_reads_is_asked_of_its_config() {
-    for dir in ["model", "serve", "train", "data", "cli", "sim", "client"] {
+    for dir in [
+        "crates/model/src",
+        "src/serve",
+        "src/train",
+        "src/data",
+        "src/cli",
+        "src/sim",
+        "src/client",
+    ] {
         forbid(
             "which inputs a model reads is answered by ModelConfig::inputs() alone",
             dir,
-            &["model/config.rs"],
+            &["crates/model/src/config.rs"],
             &["uses_image(", "uses_scan("],
         );
     }
     forbid(
         "uses_image / uses_scan stay private to the config",
-        "model/config.rs",
+        "crates/model/src/config.rs",
         &[],
         &["pub fn uses_image", "pub fn uses_scan"],
     );
@@ -342,7 +296,14 @@ fn which_inputs_a_model_reads_is_asked_of_its_config() {
 
 #[test]
 fn samples_are_prepared_only_through_the_input_spec() {
-    for dir in ["serve", "train", "data", "cli", "sim", "client"] {
+    for dir in [
+        "src/serve",
+        "src/train",
+        "src/data",
+        "src/cli",
+        "src/sim",
+        "src/client",
+    ] {
         forbid(
             "preparing a sample is InputSpec's (model::preprocess); nobody resizes, crops or normalises itself",
             dir,
@@ -358,7 +319,7 @@ fn samples_are_prepared_only_through_the_input_spec() {
     }
     forbid(
         "a dataset sample is read and decoded once, by data::read_raw_sample (which data::read_sample prepares)",
-        "train",
+        "src/train",
         &[],
         &["decode_image", "LaserScan::read_file"],
     );
@@ -384,15 +345,15 @@ fn every_public_item_has_one_path() {
     // Known exception: `data::format` (the on-disk constants) also has its
     // row and metadata types re-exported at `data::`; the MCAP importer in
     // flight uses both paths, so it is closed after that lands.
-    let known = [("data/mod.rs", "format")];
+    let known = [("src/data/mod.rs", "format")];
     for m in [
-        "model/mod.rs",
-        "data/mod.rs",
-        "train/mod.rs",
-        "sim/mod.rs",
-        "client/mod.rs",
-        "serve/mod.rs",
-        "sensor/mod.rs",
+        "crates/model/src/lib.rs",
+        "src/data/mod.rs",
+        "src/train/mod.rs",
+        "src/sim/mod.rs",
+        "src/client/mod.rs",
+        "src/serve/mod.rs",
+        "crates/sensor/src/sensor/mod.rs",
     ] {
         let path = src().join(m);
         let mut hits = Vec::new();
@@ -405,7 +366,7 @@ fn every_public_item_has_one_path() {
                 if l.starts_with(&format!("pub use {name}::"))
                     || l.starts_with(&format!("pub use self::{name}::"))
                 {
-                    hits.push(format!("src/{m}:{n}: {l}"));
+                    hits.push(format!("{m}:{n}: {l}"));
                 }
             }
         }
@@ -415,4 +376,64 @@ fn every_public_item_has_one_path() {
             hits.join("\n")
         );
     }
+}
+
+/// The dependencies a layer crate's manifest lists (normal ones; dev- and
+/// build-dependencies may be anything).
+fn crate_dependencies(manifest: &str) -> Vec<String> {
+    let path = src().join(manifest);
+    let text = std::fs::read_to_string(&path).unwrap();
+    let doc: toml::Table = text.parse().unwrap();
+    doc.get("dependencies")
+        .and_then(|d| d.as_table())
+        .map(|t| t.keys().cloned().collect())
+        .unwrap_or_default()
+}
+
+#[test]
+fn the_layer_crates_depend_only_downwards() {
+    // What the compiler cannot see: a manifest that grows an upward or a
+    // transport dependency. Each layer may use the FusionLoc crates below
+    // it and nothing that opens a socket, runs an async runtime or talks to
+    // a store.
+    let transport = [
+        "zenoh",
+        "tokio",
+        "axum",
+        "hyper",
+        "hyper-util",
+        "tower",
+        "reqwest",
+        "object_store",
+        "fusionloc",
+    ];
+    for (manifest, allowed) in [
+        ("crates/sensor/Cargo.toml", &[][..]),
+        ("crates/wire/Cargo.toml", &["fusionloc-sensor"][..]),
+        ("crates/model/Cargo.toml", &["fusionloc-sensor"][..]),
+    ] {
+        let deps = crate_dependencies(manifest);
+        let bad: Vec<_> = deps
+            .iter()
+            .filter(|d| {
+                (d.starts_with("fusionloc") && !allowed.contains(&d.as_str()))
+                    || transport.contains(&d.as_str())
+            })
+            .collect();
+        assert!(
+            bad.is_empty(),
+            "rule broken: {manifest} depends on {bad:?} (allowed FusionLoc crates: {allowed:?}; no transport, runtime or store)"
+        );
+    }
+    // And the workspace is what the docs say it is.
+    let root: toml::Table = std::fs::read_to_string(src().join("Cargo.toml"))
+        .unwrap()
+        .parse()
+        .unwrap();
+    let members = root["workspace"]["members"].as_array().unwrap();
+    assert_eq!(
+        members.len(),
+        3,
+        "{members:?}: update docs/ARCHITECTURE.md and this rule"
+    );
 }

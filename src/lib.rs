@@ -41,17 +41,20 @@
 //! and wire types, and `data::format`'s types are also at [`data`] (see
 //! docs/ARCHITECTURE.md; `src/architecture_rules.rs` checks the rest).
 
+// The lower layers are crates of their own (crates/): each is re-exported
+// once here, under the name the rest of the stack uses.
+pub use fusionloc_model as model;
+pub use fusionloc_sensor::{fsutil, sensor};
+pub use fusionloc_wire::{proto, ros};
+
 pub mod client;
 pub mod data;
-pub mod fsutil;
-pub mod model;
-pub mod proto;
 pub mod registry;
-pub mod ros;
-pub mod sensor;
 pub mod serve;
 pub mod sim;
 pub mod train;
 
 #[cfg(test)]
 mod architecture_rules;
+#[cfg(test)]
+mod passes;

@@ -2,12 +2,12 @@
 """PyTorch eager peer of `fusionloc train`'s training step (issue 16).
 
 An independent PyTorch implementation of the FusionLoc model family
-(docs/MODEL.md, src/model/*.rs), built to time one training step
+(docs/MODEL.md, crates/model/src/*.rs), built to time one training step
 (forward + loss + backward + Adam step) like for like with our Rust
 trainer on the same CPU. fp32, eager mode, NCHW images in torch's default
 memory format, no torch.compile, no autocast.
 
-What it builds (same tensors and shapes as src/model/):
+What it builds (same tensors and shapes as crates/model/src/):
   * image branch (atloc, concat, fusionloc): torchvision ResNet-18/34 with
     the classifier dropped (GAP output, C = 512), or our `small` backbone
     (the same BasicBlock ResNet, widths 8-16-32-64, one block per stage,

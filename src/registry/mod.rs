@@ -180,7 +180,7 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), RegistryError> {
 /// Hex sha256 of a byte string.
 pub fn sha256_hex(bytes: &[u8]) -> String {
     #[cfg(test)]
-    crate::fsutil::passes::record("hash", bytes.len());
+    crate::passes::record("hash", bytes.len());
     hex::encode(Sha256::digest(bytes))
 }
 
@@ -401,7 +401,7 @@ async fn read_verified(
         )));
     }
     #[cfg(test)]
-    crate::fsutil::passes::record("read", bytes.len());
+    crate::passes::record("read", bytes.len());
     let sum = sha256_hex(&bytes);
     if sum != meta.sha256 {
         return Err(corrupt(format!("sha256 {sum}, recorded {}", meta.sha256)));

@@ -38,7 +38,7 @@ impl ReceivedFile {
     pub async fn into_model(self) -> std::io::Result<crate::serve::models::ReceivedModel> {
         let bytes = tokio::fs::read(&self.path).await?;
         #[cfg(test)]
-        crate::fsutil::passes::record("read", bytes.len());
+        crate::passes::record("read", bytes.len());
         Ok(crate::serve::models::ReceivedModel::hashed(
             bytes.into(),
             self.sha256,
@@ -191,7 +191,7 @@ where
     file.flush().await?;
     drop(file);
     #[cfg(test)]
-    crate::fsutil::passes::record("hash", size as usize);
+    crate::passes::record("hash", size as usize);
     Ok(ReceivedFile {
         path,
         size,

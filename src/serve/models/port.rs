@@ -100,7 +100,7 @@ impl ReceivedModel {
         use sha2::Digest;
         let bytes = bytes.into();
         #[cfg(test)]
-        crate::fsutil::passes::record("hash", bytes.len());
+        crate::passes::record("hash", bytes.len());
         let sha256 = hex::encode(sha2::Sha256::digest(&bytes));
         Self { bytes, sha256 }
     }

@@ -463,7 +463,7 @@ async fn an_upload_through_the_admin_api_reads_its_file_once_and_hashes_it_once(
         .unwrap();
     let r = app.oneshot(req).await.unwrap();
     assert_eq!(r.status(), StatusCode::CREATED);
-    use crate::fsutil::passes::count;
+    use crate::passes::count;
     assert_eq!(count("hash", len), 1, "hashed while received, not again");
     assert_eq!(count("read", len), 1, "read once from the received file");
     // What was stored is the file, under the hash computed on the way in.

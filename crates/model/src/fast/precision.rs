@@ -110,7 +110,7 @@ mod tests {
             let mut cmd = std::process::Command::new(&exe);
             cmd.args([
                 "--exact",
-                "model::fast::precision::tests::child_reports_resolved_precision",
+                "fast::precision::tests::child_reports_resolved_precision",
                 "--ignored",
                 "--nocapture",
                 "--test-threads",

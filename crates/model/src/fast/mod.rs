@@ -884,8 +884,8 @@ impl FusedResNet {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::backbone::{conv_layers, ConvLayerShape};
-    use crate::model::Backbone;
+    use crate::backbone::{conv_layers, ConvLayerShape};
+    use crate::Backbone;
     use candle_core::{DType, Device};
     use candle_nn::{Conv2dConfig, Module, VarBuilder, VarMap};
 
@@ -1111,7 +1111,7 @@ mod tests {
         }
         let dev = Device::Cpu;
         let vm = VarMap::new();
-        let net = crate::model::backbone::ResNet::new(
+        let net = crate::backbone::ResNet::new(
             Backbone::Resnet18,
             VarBuilder::from_varmap(&vm, DType::F32, &dev),
         )

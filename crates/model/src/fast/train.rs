@@ -27,7 +27,7 @@
 //!
 //! Every sum runs in a fixed order over fixed chunks, so results do not
 //! depend on the number of threads. Gradients equal candle's autograd path
-//! ([`super::conv2d_nhwc`] and [`crate::model::layers::BatchNorm`]'s
+//! ([`super::conv2d_nhwc`] and [`crate::layers::BatchNorm`]'s
 //! tensor-op form) within float summation order (tests below).
 
 use super::gemm::{self, AlignedBuf, Epilogue, ImageColumns, ImageRows, PackedB, StridedRows, NR};
@@ -1026,8 +1026,8 @@ pub fn max_pool_3x3_s2_train(x: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::backbone::{conv_layers, ConvLayerShape};
-    use crate::model::config::Backbone;
+    use crate::backbone::{conv_layers, ConvLayerShape};
+    use crate::config::Backbone;
     use candle_core::{Device, Var};
 
     fn rand(shape: &[usize], seed: u64) -> Tensor {
@@ -1265,7 +1265,7 @@ mod tests {
                 .unwrap()
                 .pad_with_zeros(2, 1, 1)
                 .unwrap();
-            let y_ref = crate::model::backbone::max_pool_3x3_s2_dims(&padded, 1, 2).unwrap();
+            let y_ref = crate::backbone::max_pool_3x3_s2_dims(&padded, 1, 2).unwrap();
             assert_eq!(y.dims(), y_ref.dims());
             assert!(rel(&y, &y_ref) < 1e-7);
             let r = rand(y.dims(), 5);

@@ -28,8 +28,8 @@ fn fmt_shape(s: &[usize]) -> String {
 fn expected_desc(cfg: &ModelConfig, name: &str, shape: &[usize]) -> String {
     if name.starts_with("scan.attention.out.") {
         let per = match cfg.scan_attention {
-            crate::model::ScanAttention::Point => "one weight per point",
-            crate::model::ScanAttention::Channel => "one per point and channel",
+            crate::ScanAttention::Point => "one weight per point",
+            crate::ScanAttention::Channel => "one per point and channel",
         };
         format!(
             "{} (the config's scan_attention = \"{}\": {per})",

@@ -5,6 +5,9 @@
 // re-exports below. `preprocess` (what a sample becomes before the network)
 // and `fast` (the eval-only CPU path, its engines and kernels) are public
 // namespaces whose items are not re-exported here.
+// `crate::sensor::...` and `crate::fsutil::...` inside this crate.
+use fusionloc_sensor::{fsutil, sensor};
+
 mod attention;
 mod backbone;
 mod config;

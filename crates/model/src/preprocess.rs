@@ -350,7 +350,7 @@ impl PrepareError {
 
 /// Which inputs a model reads and how it prepares them: the one answer to
 /// "does this model use the image / the scan", owned by the model config
-/// ([`crate::model::ModelConfig::inputs`]) and used by the trainer, the
+/// ([`crate::ModelConfig::inputs`]) and used by the trainer, the
 /// server and `fusionloc predict` alike. Inputs the model does not read are
 /// left empty in the [`PreparedSample`] and never looked at.
 #[derive(Debug, Clone, PartialEq)]
