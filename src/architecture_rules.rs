@@ -95,7 +95,7 @@ fn the_ros2_transport_enters_through_the_service() {
     );
     forbid(
         "the ROS 2 settings are plain data",
-        "src/serve/ros2/settings.rs",
+        "src/serve/ros2_settings.rs",
         &[],
         &["zenoh", "super::super::service", "tokio"],
     );
@@ -265,6 +265,42 @@ fn the_named_module_cycles_stay_broken() {
         "src/serve/batcher.rs",
         &[],
         &["site::"],
+    );
+    forbid(
+        "the config reads the [ros2] settings beside it, not the bridge (config -> ros2 -> service -> site -> batcher -> config)",
+        "src/serve/config.rs",
+        &[],
+        &["super::ros2::", "ros2::Ros2"],
+    );
+    forbid(
+        "cli::robots_ros2 takes a Ros2Run, it does not call back into cli::robots",
+        "src/cli/robots_ros2.rs",
+        &[],
+        &["robots::", "RobotsArgs"],
+    );
+    forbid(
+        "the loss reads PoseOutput from model::output, not from the network (heads -> loss -> net -> heads)",
+        "crates/model/src/loss.rs",
+        &[],
+        &["super::net", "crate::net"],
+    );
+    forbid(
+        "the heads take the loss constants from model::output, not from the loss",
+        "crates/model/src/heads.rs",
+        &[],
+        &["super::loss", "crate::loss"],
+    );
+    forbid(
+        "layer shapes are model::shapes': the config does not call the backbone (backbone <-> config)",
+        "crates/model/src/config.rs",
+        &[],
+        &["super::backbone", "crate::backbone"],
+    );
+    forbid(
+        "the backbone takes its Backbone from model::shapes, not from the config",
+        "crates/model/src/backbone.rs",
+        &[],
+        &["super::config", "crate::config"],
     );
 }
 

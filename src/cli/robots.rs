@@ -169,7 +169,16 @@ pub fn run(a: RobotsArgs) -> anyhow::Result<()> {
     let sequences = load_frames(&a, &ds)?;
     if a.ros2.ros2 {
         let verdict = |requests, ok| run_verdict(requests, ok, a.max_error_rate);
-        return super::robots_ros2::run(&a, &sequences, verdict);
+        let run = super::robots_ros2::Ros2Run {
+            ros2: &a.ros2,
+            zenoh_connect: &a.zenoh_connect,
+            count: a.count,
+            rate: a.rate,
+            duration: a.duration,
+            timeout_ms: a.timeout_ms,
+            json: a.json,
+        };
+        return super::robots_ros2::run(&run, &sequences, verdict);
     }
     let cfg = FleetConfig {
         endpoints: a.zenoh_connect.clone(),

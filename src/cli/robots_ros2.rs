@@ -1,6 +1,5 @@
 //! `fusionloc robots --ros2`: the simulated fleet as ROS 2 robots on rmw_zenoh.
 
-use super::robots::RobotsArgs;
 use anyhow::bail;
 use clap::{Args, ValueEnum};
 use fusionloc::client::fleet::FleetFrame;
@@ -56,13 +55,27 @@ pub struct Ros2FleetArgs {
     pub ros2_release: Option<RmwRelease>,
 }
 
+/// What a ROS 2 fleet run takes from `fusionloc robots`' arguments (the
+/// common ones; `robots` builds it, so this file does not import it).
+pub struct Ros2Run<'a> {
+    pub ros2: &'a Ros2FleetArgs,
+    pub zenoh_connect: &'a [String],
+    pub count: usize,
+    /// Requests per robot per second.
+    pub rate: f64,
+    /// Seconds.
+    pub duration: f64,
+    pub timeout_ms: u64,
+    pub json: bool,
+}
+
 pub fn run(
-    a: &RobotsArgs,
+    a: &Ros2Run<'_>,
     sequences: &[Vec<FleetFrame>],
     verdict: impl Fn(usize, usize) -> Result<(), String>,
 ) -> anyhow::Result<()> {
     let mut cfg = Ros2FleetConfig {
-        endpoints: a.zenoh_connect.clone(),
+        endpoints: a.zenoh_connect.to_vec(),
         domain: a.ros2.ros2_domain,
         namespace_prefix: a.ros2.ros2_namespace_prefix.clone(),
         count: a.count,

@@ -1,7 +1,7 @@
 //! `fusionloc.toml`: the service's configuration (every field has a default).
 
 pub use super::fusionloc::{Precision, PrecisionPolicy};
-use super::ros2::Ros2Settings;
+use super::ros2_settings::Ros2Settings;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;

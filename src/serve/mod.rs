@@ -27,6 +27,9 @@ mod outbox;
 mod rate;
 mod request;
 pub mod ros2;
+/// The `[ros2]` settings: plain data beside the config (the bridge and the
+/// config both read them; `serve::ros2` re-exports them).
+mod ros2_settings;
 mod service;
 mod shard;
 mod site;

@@ -5,10 +5,10 @@
 //! Input `(B, 3, S, S)`, output the global-average-pooled `(B, C)` with
 //! `C = widths[3]` (512 for ResNet-18/34, 64 for `small`).
 
-use super::config::Backbone;
 use super::fast::train as fast_train;
 use super::fast::{conv2d_nhwc, ConvEngine, FusedBlock, FusedConv, FusedResNet};
 use super::layers::BatchNorm;
+use super::shapes::Backbone;
 use candle_core::{Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Module, VarBuilder};
 
@@ -255,93 +255,10 @@ pub(crate) fn max_pool_3x3_s2_dims(x: &Tensor, dh: usize, dw: usize) -> Result<T
     pool(&pool(x, dh)?, dw)
 }
 
-/// One convolution of the backbone as it runs on an `s x s` image.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub struct ConvLayerShape {
-    pub cin: usize,
-    pub cout: usize,
-    pub k: usize,
-    pub stride: usize,
-    pub pad: usize,
-    /// Input height = width, pixels.
-    pub size_in: usize,
-}
-
-impl ConvLayerShape {
-    /// Output height = width, pixels.
-    pub fn size_out(&self) -> usize {
-        (self.size_in + 2 * self.pad - self.k) / self.stride + 1
-    }
-
-    /// Multiply-accumulates per image.
-    pub fn macs(&self) -> u64 {
-        let o = self.size_out();
-        (o * o * self.cout * self.cin * self.k * self.k) as u64
-    }
-}
-
-/// Every convolution of the backbone in execution order (stem, then per
-/// block conv1, conv2 and the downsample if any) for an `s x s` image.
-pub fn conv_layers(kind: Backbone, s: usize) -> Vec<ConvLayerShape> {
-    let widths = kind.widths();
-    let stem = ConvLayerShape {
-        cin: 3,
-        cout: widths[0],
-        k: 7,
-        stride: 2,
-        pad: 3,
-        size_in: s,
-    };
-    let mut out = vec![stem];
-    // after the stem and the 3x3/2 max pool
-    let mut h = (stem.size_out() + 2 - 3) / 2 + 1;
-    let mut cin = widths[0];
-    for (i, (&w, &n)) in widths.iter().zip(kind.blocks().iter()).enumerate() {
-        for j in 0..n {
-            let stride = if i > 0 && j == 0 { 2 } else { 1 };
-            let c1 = ConvLayerShape {
-                cin,
-                cout: w,
-                k: 3,
-                stride,
-                pad: 1,
-                size_in: h,
-            };
-            let ho = c1.size_out();
-            out.push(c1);
-            out.push(ConvLayerShape {
-                cin: w,
-                cout: w,
-                k: 3,
-                stride: 1,
-                pad: 1,
-                size_in: ho,
-            });
-            if stride != 1 || cin != w {
-                out.push(ConvLayerShape {
-                    cin,
-                    cout: w,
-                    k: 1,
-                    stride,
-                    pad: 0,
-                    size_in: h,
-                });
-            }
-            h = ho;
-            cin = w;
-        }
-    }
-    out
-}
-
-/// Multiply-accumulates of the backbone for one `s x s` image.
-pub fn backbone_macs(kind: Backbone, s: usize) -> u64 {
-    conv_layers(kind, s).iter().map(ConvLayerShape::macs).sum()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::shapes::backbone_macs;
 
     #[test]
     fn nhwc_path_matches_candle_conv_values_and_gradients() {

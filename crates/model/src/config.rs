@@ -3,6 +3,7 @@
 
 use super::error::ModelError;
 use super::preprocess::PreprocessConfig;
+use super::shapes::Backbone;
 use super::uncertainty::{Calibration, UncertaintyConfig};
 use serde::{Deserialize, Serialize};
 
@@ -184,54 +185,6 @@ impl std::str::FromStr for ScanAttention {
                 "unknown scan attention `{s}` (point|channel)"
             ))),
         }
-    }
-}
-
-/// The image branch's CNN.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Backbone {
-    Resnet18,
-    Resnet34,
-    /// ResNet-shaped, widths 8-16-32-64, one BasicBlock per stage (tests, CPU experiments).
-    Small,
-}
-
-impl std::str::FromStr for Backbone {
-    type Err = ModelError;
-    fn from_str(s: &str) -> Result<Self, ModelError> {
-        match s.to_ascii_lowercase().as_str() {
-            "resnet18" => Ok(Backbone::Resnet18),
-            "resnet34" => Ok(Backbone::Resnet34),
-            "small" => Ok(Backbone::Small),
-            _ => Err(ModelError::Config(format!(
-                "unknown backbone `{s}` (resnet18|resnet34|small)"
-            ))),
-        }
-    }
-}
-
-impl Backbone {
-    /// Output channels of stem and the four stages.
-    pub fn widths(&self) -> [usize; 4] {
-        match self {
-            Backbone::Resnet18 | Backbone::Resnet34 => [64, 128, 256, 512],
-            Backbone::Small => [8, 16, 32, 64],
-        }
-    }
-
-    /// BasicBlocks per stage.
-    pub fn blocks(&self) -> [usize; 4] {
-        match self {
-            Backbone::Resnet18 => [2, 2, 2, 2],
-            Backbone::Resnet34 => [3, 4, 6, 3],
-            Backbone::Small => [1, 1, 1, 1],
-        }
-    }
-
-    /// Channels of the final feature map (input of the GAP).
-    pub fn out_channels(&self) -> usize {
-        self.widths()[3]
     }
 }
 
@@ -626,7 +579,7 @@ impl ModelConfig {
             let s = self.preprocess.image_size.max(32);
             floats = floats.saturating_add(mul(3, s).saturating_mul(s as u64));
             let mut max_cols = 0u64;
-            for l in super::backbone::conv_layers(self.backbone, s) {
+            for l in super::shapes::conv_layers(self.backbone, s) {
                 let o = l.size_out();
                 let oo = mul(o, o);
                 floats = floats.saturating_add(oo.saturating_mul(l.cout as u64));

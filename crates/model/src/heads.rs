@@ -11,9 +11,9 @@ use candle_nn::{Linear, Module, VarBuilder};
 /// beta (positions x, y) and gamma (orientation), so that a fresh head
 /// starts from the paper's loss.
 pub const LOG_SCALE_OFFSETS: [f32; 3] = [
-    super::loss::BETA0 as f32,
-    super::loss::BETA0 as f32,
-    super::loss::GAMMA0 as f32,
+    super::output::BETA0 as f32,
+    super::output::BETA0 as f32,
+    super::output::GAMMA0 as f32,
 ];
 
 /// One branch; tensors `{i}.weight`, `{i}.bias` for i = 0..=hidden.len().

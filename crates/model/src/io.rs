@@ -5,8 +5,8 @@
 
 use super::config::ModelConfig;
 use super::error::ModelError;
-use super::loss::{BETA0, GAMMA0};
 use super::net::BACKBONE_PREFIX;
+use super::output::{BETA0, GAMMA0};
 use super::spec::expected_tensors;
 use candle_core::safetensors::Load;
 use candle_core::{DType, Device, Tensor};

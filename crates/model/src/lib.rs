@@ -19,24 +19,25 @@ mod io;
 mod layers;
 mod loss;
 mod net;
+mod output;
 mod predictor;
 pub mod preprocess;
 mod scan;
 mod set_abstraction;
+mod shapes;
 mod spec;
 mod uncertainty;
 mod validate;
 
-pub use config::{
-    Backbone, LossReduction, ModelConfig, Norm, PoseStats, SaConfig, ScanAttention, Variant,
-};
+pub use config::{LossReduction, ModelConfig, Norm, PoseStats, SaConfig, ScanAttention, Variant};
 pub use error::ModelError;
 pub use io::{
     fill_varmap, import_torchvision, load_model_bytes, load_model_file, model_to_bytes,
     read_config, save_model, varmap_tensors, with_calibration, write_atomic, ImportReport,
 };
 pub use loss::{LossParts, PoseLoss};
-pub use net::{count_macs, MacCount, PoseNet, PoseOutput, UncertainOutput, BACKBONE_PREFIX};
+pub use net::{count_macs, MacCount, PoseNet, UncertainOutput, BACKBONE_PREFIX};
+pub use output::PoseOutput;
 pub use predictor::{synthetic_sample, Prediction, Predictor};
 pub use spec::{
     build_model, expected_tensors, init_varmap, named_trainable_vars, parameter_count,
@@ -49,7 +50,8 @@ pub use uncertainty::{
 pub use validate::validate_model_bytes;
 
 /// Building blocks of the networks, for benchmarks and tests of single layers.
-pub use backbone::{backbone_macs, conv_layers, ConvLayerShape, ResNet};
+pub use backbone::ResNet;
 pub use fusion::FusionBlock;
 pub use heads::PoseHeads;
 pub use layers::BatchNorm;
+pub use shapes::{backbone_macs, conv_layers, Backbone, ConvLayerShape};

@@ -30,14 +30,12 @@
 //! the scale branch learns the same optimum.
 
 use super::config::LossReduction;
-use super::net::PoseOutput;
+use super::output::PoseOutput;
 use super::uncertainty::UncertaintyLoss;
 use candle_core::{Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-/// Initial values (beta0, gamma0) of the paper.
-pub const BETA0: f64 = 0.0;
-pub const GAMMA0: f64 = -3.0;
+pub use super::output::{BETA0, GAMMA0};
 
 /// The loss terms (scalar tensors); `total` is what is minimised.
 #[derive(Debug, Clone)]

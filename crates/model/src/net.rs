@@ -4,30 +4,20 @@
 //! `image.fc.`, `image.attention.`, `scan.`, `fusion.{i}.`, `heads.`.
 
 use super::attention::SelfAttention;
-use super::backbone::{backbone_macs, ResNet};
+use super::backbone::ResNet;
 use super::config::{ModelConfig, Variant};
 use super::fast::{ConvEngine, FusedResNet, Precision};
 use super::fusion::FusionBlock;
 use super::heads::{Branch, PoseHeads, LOG_SCALE_OFFSETS};
 use super::layers::{dropout, linear};
+use super::output::PoseOutput;
 use super::scan::ScanBranch;
+use super::shapes::backbone_macs;
 use candle_core::{DType, Result, Tensor, D};
 use candle_nn::{Linear, Module, VarBuilder};
 
 /// Prefix of the image backbone's tensors in a model file.
 pub const BACKBONE_PREFIX: &str = "image.backbone.";
-
-/// Network output (both `(B, 2)`): normalised position `(p - mean) / std`
-/// and orientation `(cos theta, sin theta)` (not unit-normalised).
-#[derive(Debug, Clone)]
-pub struct PoseOutput {
-    pub position: Tensor,
-    pub orientation: Tensor,
-    /// With the uncertainty head: `(B, 3)` Laplace log-scales
-    /// `(s_x, s_y, s_q)` of the normalised position residuals and of the
-    /// per-sample mean `|q - q^|` (see [`super::loss`]).
-    pub log_scale: Option<Tensor>,
-}
 
 /// [`PoseNet::forward_uncertain`]: the deterministic output (with
 /// `log_scale`) and the T MC-dropout passes of the heads.

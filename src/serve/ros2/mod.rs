@@ -26,9 +26,8 @@
 //! the model or the batcher.
 
 pub mod pairing;
-mod settings;
 
-pub use settings::{AttachmentChoice, AutoRelocalize, Ros2Robot, Ros2Settings};
+pub use super::ros2_settings::{AttachmentChoice, AutoRelocalize, Ros2Robot, Ros2Settings};
 
 use super::outbox::Outbox;
 use super::request::{Decoded, EncodedImage, LocalizeRequest, ReplyStatus as Status};

@@ -884,8 +884,7 @@ impl FusedResNet {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::backbone::{conv_layers, ConvLayerShape};
-    use crate::Backbone;
+    use crate::shapes::{conv_layers, Backbone, ConvLayerShape};
     use candle_core::{DType, Device};
     use candle_nn::{Conv2dConfig, Module, VarBuilder, VarMap};
 

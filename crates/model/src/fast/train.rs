@@ -1026,8 +1026,8 @@ pub fn max_pool_3x3_s2_train(x: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::backbone::{conv_layers, ConvLayerShape};
-    use crate::config::Backbone;
+    use crate::shapes::Backbone;
+    use crate::shapes::{conv_layers, ConvLayerShape};
     use candle_core::{Device, Var};
 
     fn rand(shape: &[usize], seed: u64) -> Tensor {

@@ -225,7 +225,7 @@ mod tests {
         struct File {
             ros2: Ros2Settings,
         }
-        let doc = include_str!("../../../docs/ROS2.md");
+        let doc = include_str!("../../docs/ROS2.md");
         let sample = doc
             .split("```toml\n")
             .nth(1)
