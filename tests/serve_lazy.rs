@@ -14,7 +14,7 @@ use fusionloc::sensor::ImageFormat;
 use fusionloc::serve::server_zenoh_config;
 use fusionloc::serve::{
     wire, BackendError, BatchConfig, Limits, LoadMode, LoadPolicy, LoadedModel, ModelLoader,
-    ModelManager, ModelSummary, Models, PoseBackend, PredictorLoader, Server, Service,
+    ModelManager, ModelSummary, PoseBackend, PredictorLoader, Server, ServerState, Service,
     ZenohSettings,
 };
 use prost::Message;

@@ -54,8 +54,8 @@ pub use endpoint::{
 pub use fusionloc::{FusionLocBackend, PrecisionPolicy, PredictorLoader};
 pub use models::{
     Activation, LoadOutcome, LoadedStats, ModelManager, Models, ModelsError, Readiness,
-    ReceivedModel, SiteChange, SiteChangeKind, SiteModels, SitePolicy, UploadOptions, Uploaded,
-    VersionInfo,
+    ReceivedModel, ServerState, SiteChange, SiteChangeKind, SiteModels, SitePolicy, UploadOptions,
+    Uploaded, VersionInfo,
 };
 pub use outbox::OutboxCounters;
 pub use request::{

@@ -31,7 +31,7 @@ pub async fn healthz() -> &'static str {
 #[utoipa::path(get, path = "/readyz", tag = "health",
     responses((status = 200, body = Readiness), (status = 503, body = Readiness)))]
 pub async fn readyz(State(state): State<AdminState>) -> impl IntoResponse {
-    let r = state.models.readiness();
+    let r = state.server.readiness();
     let ready = r.not_ready.is_empty();
     let code = if ready {
         StatusCode::OK
@@ -54,7 +54,7 @@ pub async fn readyz(State(state): State<AdminState>) -> impl IntoResponse {
 pub async fn metrics(State(state): State<AdminState>) -> impl IntoResponse {
     (
         [(header::CONTENT_TYPE, crate::serve::metrics::CONTENT_TYPE)],
-        state.models.metrics(),
+        state.server.metrics(),
     )
 }
 

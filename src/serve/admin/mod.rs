@@ -27,7 +27,7 @@ use std::sync::Arc;
 use utoipa::{OpenApi, ToSchema};
 
 use super::metrics::status_label;
-use super::models::Models;
+use super::models::{Models, ServerState};
 use super::stats::SiteStatsSnapshot;
 
 /// One bucket of a cumulative histogram.
@@ -141,7 +141,10 @@ impl HttpLimits {
 /// Shared state of the admin handlers.
 #[derive(Clone)]
 pub struct AdminState {
+    /// The model lifecycle (the admin API's port).
     pub models: Arc<dyn Models>,
+    /// Readiness, metrics and the upload folder.
+    pub server: Arc<dyn ServerState>,
     pub config: Arc<AdminConfig>,
     /// One permit per upload being received or validated.
     pub uploads: Arc<tokio::sync::Semaphore>,
@@ -151,8 +154,11 @@ pub struct AdminState {
 }
 
 impl AdminState {
-    pub fn new(models: Arc<dyn Models>, config: AdminConfig) -> Self {
+    /// The state over one implementation of both traits (the
+    /// [`crate::serve::ModelManager`], or a test's fake).
+    pub fn new<M: Models + ServerState>(models: Arc<M>, config: AdminConfig) -> Self {
         Self {
+            server: models.clone(),
             models,
             uploads: Arc::new(tokio::sync::Semaphore::new(
                 config.max_concurrent_uploads.max(1),

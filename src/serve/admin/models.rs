@@ -147,7 +147,7 @@ async fn read_upload(req: Request, state: &AdminState) -> Result<ReceivedFile, A
     if declared.is_some_and(|n| n > limits.max_bytes) {
         return Err(body_error(BodyError::TooLarge(limits.max_bytes)));
     }
-    let dir = state.models.incoming_dir();
+    let dir = state.server.incoming_dir();
     let is_multipart = req
         .headers()
         .get(header::CONTENT_TYPE)

@@ -4,8 +4,8 @@
 use super::*;
 use crate::serve::backend::{BackendError, ModelVersion};
 use crate::serve::models::{
-    Activation, ModelsError, Readiness, ReceivedModel, SiteModels, SitePolicy, UploadOptions,
-    Uploaded, VersionInfo,
+    Activation, ModelsError, Readiness, ReceivedModel, ServerState, SiteModels, SitePolicy,
+    UploadOptions, Uploaded, VersionInfo,
 };
 use crate::serve::stats::SiteStats as LiveStats;
 use axum::body::Body;
@@ -149,18 +149,6 @@ impl Models for FakeModels {
         Ok(live.snapshot(site, self.active.lock().map(ModelVersion::Stored), 0))
     }
 
-    fn readiness(&self) -> Readiness {
-        Readiness::default()
-    }
-
-    fn incoming_dir(&self) -> std::path::PathBuf {
-        std::env::temp_dir().join("fusionloc-admin-tests")
-    }
-
-    fn metrics(&self) -> String {
-        "fake_metric 1\n# EOF\n".into()
-    }
-
     fn policy(&self, site: &str) -> Result<SitePolicy, ModelsError> {
         if site != "cafe" {
             return Err(ModelsError::UnknownSite(site.into()));
@@ -182,6 +170,20 @@ impl Models for FakeModels {
         *self.policy.lock() = p;
         self.calls.lock().push(format!("policy {site} {p:?}"));
         self.policy(site)
+    }
+}
+
+impl ServerState for FakeModels {
+    fn readiness(&self) -> Readiness {
+        Readiness::default()
+    }
+
+    fn incoming_dir(&self) -> std::path::PathBuf {
+        std::env::temp_dir().join("fusionloc-admin-tests")
+    }
+
+    fn metrics(&self) -> String {
+        "fake_metric 1\n# EOF\n".into()
     }
 }
 

@@ -411,7 +411,9 @@ impl Models for ModelManager {
         }
         Err(ModelsError::UnknownSite(site.to_string()))
     }
+}
 
+impl ServerState for ModelManager {
     fn readiness(&self) -> Readiness {
         let lazy = self.self_ref.get().is_some();
         let reg = self.registry.lock();

@@ -33,8 +33,8 @@ pub use loading::{LoadOutcome, LoadedStats};
 pub use placement::{SiteChange, SiteChangeKind};
 pub use port::{
     check_site_id, Activation, Models, ModelsError, ProblemState, Readiness, ReceivedModel,
-    SiteModels, SitePolicy, StoreProblem, StoredVersion, UploadOptions, Uploaded, VersionInfo,
-    VersionState,
+    ServerState, SiteModels, SitePolicy, StoreProblem, StoredVersion, UploadOptions, Uploaded,
+    VersionInfo, VersionState,
 };
 
 use super::backend::{ModelLoader, ModelVersion};

@@ -276,12 +276,6 @@ pub trait Models: Send + Sync + 'static {
     fn delete(&self, site: &str, version: u64) -> Result<(), ModelsError>;
     /// A site's serving statistics (empty for a stored site not served yet).
     fn site_stats(&self, site: &str) -> Result<SiteStatsSnapshot, ModelsError>;
-    fn readiness(&self) -> Readiness;
-    /// Where uploads are received before [`Models::upload`] (on the
-    /// registry's file system; emptied at start-up).
-    fn incoming_dir(&self) -> std::path::PathBuf;
-    /// Service and registry metrics in the Prometheus text format.
-    fn metrics(&self) -> String;
     /// A served site's uncertainty policy.
     fn policy(&self, site: &str) -> Result<SitePolicy, ModelsError>;
     /// Sets a served site's `reject_above_percentile` (`None`: off); batches
@@ -291,4 +285,16 @@ pub trait Models: Send + Sync + 'static {
         site: &str,
         reject_above_percentile: Option<f64>,
     ) -> Result<SitePolicy, ModelsError>;
+}
+
+/// What the admin API reads of the server beside the lifecycle: readiness,
+/// metrics, and where upload bodies are received. Non-blocking.
+pub trait ServerState: Send + Sync + 'static {
+    /// Whether every site serves its active version, and the store's problems.
+    fn readiness(&self) -> Readiness;
+    /// Service and registry metrics in the Prometheus text format.
+    fn metrics(&self) -> String;
+    /// Where uploads are received before [`Models::upload`] (on the
+    /// registry's file system, so that start-up removes what a crash left).
+    fn incoming_dir(&self) -> std::path::PathBuf;
 }
