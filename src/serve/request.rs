@@ -40,6 +40,22 @@ pub enum ReplyStatus {
 }
 
 impl ReplyStatus {
+    /// Every status.
+    pub const ALL: [ReplyStatus; 12] = [
+        Self::Ok,
+        Self::LowConfidence,
+        Self::MalformedMessage,
+        Self::UndecodableImage,
+        Self::InvalidScan,
+        Self::UnknownSite,
+        Self::NoActiveModel,
+        Self::Overloaded,
+        Self::DeadlineExceeded,
+        Self::Internal,
+        Self::ShuttingDown,
+        Self::PayloadTooLarge,
+    ];
+
     /// A stable lower-case name (`ok`, `overloaded`, ...); the same names as
     /// the protobuf `Status::code_name`.
     pub fn code_name(self) -> &'static str {

@@ -128,21 +128,7 @@ mod tests {
 
     #[test]
     fn every_status_maps_to_its_protobuf_code_name() {
-        use ReplyStatus::*;
-        for s in [
-            Ok,
-            LowConfidence,
-            MalformedMessage,
-            UndecodableImage,
-            InvalidScan,
-            UnknownSite,
-            NoActiveModel,
-            Overloaded,
-            DeadlineExceeded,
-            Internal,
-            ShuttingDown,
-            PayloadTooLarge,
-        ] {
+        for s in ReplyStatus::ALL {
             assert_eq!(status(s).code_name(), s.code_name());
         }
     }
