@@ -11,11 +11,10 @@ use fusionloc::model::{build_model, model_to_bytes, ModelConfig, Variant};
 use fusionloc::proto::{self, Status};
 use fusionloc::registry::Registry;
 use fusionloc::sensor::ImageFormat;
-use fusionloc::serve::server_zenoh_config;
 use fusionloc::serve::{
-    wire, BackendError, BatchConfig, Limits, LoadMode, LoadPolicy, LoadedModel, ModelLoader,
-    ModelManager, ModelSummary, PoseBackend, PredictorLoader, Server, ServerState, Service,
-    ZenohSettings,
+    wire, AdminSettings, App, BackendError, BatchConfig, Limits, LoadMode, LoadPolicy, LoadedModel,
+    ModelLoader, ModelManager, ModelSummary, PoseBackend, PredictorLoader, ServeConfig,
+    ServerState, Service, ZenohSettings,
 };
 use prost::Message;
 use serve_common::*;
@@ -50,20 +49,32 @@ async fn a_budget_of_three_models_serves_ten_sites() {
                 .unwrap();
             reg.activate(site, meta.version).unwrap();
         }
-        let service = Service::new(BatchConfig::default(), Limits::default(), 2).unwrap();
-        let manager = Arc::new(ModelManager::new(
-            reg,
-            service.clone(),
-            Arc::new(PredictorLoader::cpu()),
-            Box::new(|_: &str| BatchConfig::default()),
-        ));
-        manager.set_load_policy(LoadPolicy {
-            mode: LoadMode::Lazy,
-            max_loaded_models: Some(BUDGET),
+        drop(reg);
+        // Started as `fusionloc serve --registry DIR` starts it, with lazy
+        // loading and a budget of three models (no admin API).
+        let endpoint = free_endpoint();
+        let cfg = ServeConfig {
+            registry: fusionloc::registry::Location::Local(dir.path().to_path_buf()),
+            preprocess_threads: 2,
+            zenoh: ZenohSettings {
+                listen: vec![endpoint.clone()],
+                ..Default::default()
+            },
+            admin: AdminSettings {
+                listen: String::new(),
+                ..Default::default()
+            },
+            loading: LoadPolicy {
+                mode: LoadMode::Lazy,
+                max_loaded_models: Some(BUDGET),
+                ..Default::default()
+            },
             ..Default::default()
-        });
-        manager.attach();
-        assert!(manager.load_active().is_empty());
+        };
+        let app = App::start(&cfg, Arc::new(PredictorLoader::cpu()), &[])
+            .await
+            .unwrap();
+        let (service, manager) = (app.service().clone(), app.manager().clone());
         assert_eq!(service.site_names().len(), SITES, "every site is served");
         assert_eq!(
             manager.loaded_stats().loaded_models,
@@ -75,18 +86,6 @@ async fn a_budget_of_three_models_serves_ten_sites() {
             "unloaded sites are ready"
         );
 
-        let endpoint = free_endpoint();
-        let settings = ZenohSettings {
-            listen: vec![endpoint.clone()],
-            ..Default::default()
-        };
-        let server = Server::start(
-            service.clone(),
-            server_zenoh_config(&settings, service.limits()).unwrap(),
-            None,
-        )
-        .await
-        .unwrap();
         let mut robots = Vec::new();
         for site in &sites {
             robots.push(Arc::new(robot(&endpoint, site, "r0").await));
@@ -171,7 +170,7 @@ async fn a_budget_of_three_models_serves_ten_sites() {
                 c.close().await.unwrap();
             }
         }
-        server.shutdown(Duration::from_secs(10)).await;
+        app.shutdown(Duration::from_secs(10)).await;
     })
     .await;
 }
