@@ -16,4 +16,5 @@ pub mod cdr;
 pub mod convert;
 pub mod msg;
 pub mod rmw;
+pub mod tf;
 pub mod typehash;
