@@ -22,6 +22,7 @@ fn people() -> Vec<Person> {
             trousers: [0.1, 0.1, 0.3],
             skin: [0.9, 0.7, 0.6],
             size: 1.0,
+            posture: Default::default(),
         })
         .collect()
 }

@@ -79,6 +79,7 @@ fn lidar_and_camera_see_people() {
         trousers: [0.1, 0.1, 0.8],
         skin: [0.9, 0.7, 0.6],
         size: 1.0,
+        posture: Default::default(),
     };
     let empty = sim.scan_with(&pose, &[], None);
     let with = sim.scan_with(&pose, std::slice::from_ref(&person), None);

@@ -20,7 +20,9 @@ pub struct EvalArgs {
     /// Model file. May be left out with `--baselines` (baselines only).
     #[arg(long, required_unless_present = "baselines")]
     pub model: Option<PathBuf>,
-    /// Split to evaluate: train | eval.
+    /// Split to evaluate: eval (= same-day) | same-day | next-day | anywhere
+    /// | train. next-day and anywhere exist in datasets made with
+    /// `sim generate --days 2+` (and `--anywhere N`).
     #[arg(long, default_value = "eval")]
     pub split: String,
     /// Write error maps per sequence (and the training curves when
@@ -61,7 +63,7 @@ pub struct EvalArgs {
 /// The baselines' reports, as JSON (name → report) and as printed tables.
 fn run_baselines(dataset: &Dataset, split: &str) -> anyhow::Result<(serde_json::Value, String)> {
     if split == "train" {
-        anyhow::bail!("the baselines remember the train split; evaluate them on 'eval'");
+        anyhow::bail!("the baselines remember the train split; evaluate them on 'eval', 'next-day' or 'anywhere'");
     }
     let mut json = serde_json::Map::new();
     let mut text = String::new();

@@ -31,6 +31,25 @@ pub struct SiteOpts {
     /// Turn off camera and LiDAR noise.
     #[arg(long)]
     pub no_noise: bool,
+    /// Days the run spans: 1 = the reference day only (as before); with N > 1
+    /// days 1..N-1 train, day N gives the next-day (and anywhere) splits.
+    #[arg(long, default_value_t = 1)]
+    pub days: usize,
+    /// How much the furniture moves from day to day (0 = not at all, 1 = the
+    /// site's settings, docs/SIMULATOR.md).
+    #[arg(long, default_value_t = 1.0)]
+    pub changes: f64,
+    /// How busy the room is on days after the first (0 = nobody but
+    /// --people, 1 = the site's lunch/dinner crowd).
+    #[arg(long, default_value_t = 1.0)]
+    pub busy: f64,
+    /// How much the light changes on days after the first (0 = as on day 1,
+    /// 1 = the site's daylight, dimming and lamps out).
+    #[arg(long, default_value_t = 1.0)]
+    pub light: f64,
+    /// Kidnapped poses on the last day (the anywhere split); needs --days 2+.
+    #[arg(long, default_value_t = 0)]
+    pub anywhere: usize,
 }
 
 impl SiteOpts {
@@ -40,6 +59,11 @@ impl SiteOpts {
             scale: self.scale,
             stride: self.stride,
             people: self.people,
+            days: self.days,
+            changes: self.changes,
+            busy: self.busy,
+            light: self.light,
+            anywhere: self.anywhere,
             ..Default::default()
         };
         if self.no_noise {
@@ -75,6 +99,10 @@ pub enum SimCommand {
         /// Sample frames shown under the map.
         #[arg(long, default_value_t = 4)]
         samples: usize,
+        /// Two days side by side, e.g. `1,3`: each day's map (moved
+        /// furniture, people) over frames from the same poses on both days.
+        #[arg(long, value_delimiter = ',')]
+        compare_days: Option<Vec<u32>>,
     },
     /// Render one camera frame (PNG) and LiDAR scan (CSV) from a map pose.
     Render {
@@ -136,9 +164,18 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        SimCommand::Preview { site, out, samples } => {
+        SimCommand::Preview {
+            site,
+            out,
+            samples,
+            compare_days,
+        } => {
             let s = Site::load(&site.site)?;
-            let img = sim::preview::preview(&s, &site.options(), samples)?;
+            let img = match compare_days.as_deref() {
+                Some(&[a, b]) => sim::preview::preview_days(&s, &site.options(), [a, b], samples)?,
+                Some(_) => anyhow::bail!("--compare-days takes two days, e.g. 1,3"),
+                None => sim::preview::preview(&s, &site.options(), samples)?,
+            };
             img.save(&out)?;
             outln!("wrote {}", out.display());
             Ok(())

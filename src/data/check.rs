@@ -102,6 +102,20 @@ pub struct CheckReport {
     pub errors: Vec<String>,
     pub sequences: Vec<SequenceReport>,
     pub totals: Counts,
+    /// Each split in `splits.toml`: its sequences and good samples and, for
+    /// a simulated multi-day dataset, its conditions (changed furniture,
+    /// people, light).
+    pub splits: Vec<SplitSummary>,
+}
+
+/// One split of a dataset as `data check` reports it.
+#[derive(Debug, Clone, Serialize)]
+pub struct SplitSummary {
+    /// `train`, `same-day` (the `eval` key), `next-day` or `anywhere`.
+    pub name: String,
+    pub sequences: usize,
+    pub samples: usize,
+    pub conditions: Option<super::format::SplitConditions>,
 }
 
 impl CheckReport {
@@ -161,16 +175,36 @@ pub fn check(root: &Path, opts: &CheckOptions) -> CheckReport {
     if names.is_empty() && errors.is_empty() {
         errors.push("sequences/ holds no sequence".into());
     }
+    let mut split_names: Vec<(String, Vec<String>)> = Vec::new();
+    let mut conditions = std::collections::BTreeMap::new();
     match Splits::read(root) {
         Ok(s) => {
-            for n in s.train.iter().chain(&s.eval) {
+            for (name, list) in [
+                ("train", &s.train),
+                ("same-day", &s.eval),
+                ("next-day", &s.next_day),
+                ("anywhere", &s.anywhere),
+            ] {
+                if !list.is_empty() {
+                    split_names.push((name.to_string(), list.clone()));
+                }
+            }
+            conditions = s.conditions.clone();
+            for n in s.all() {
                 if !names.contains(n) {
                     errors.push(format!("splits.toml: sequence '{n}' does not exist"));
                 }
             }
             for n in s.overlap() {
+                let other = if s.eval.iter().any(|e| e == n) {
+                    "eval"
+                } else if s.next_day.iter().any(|e| e == n) {
+                    "next-day"
+                } else {
+                    "anywhere"
+                };
                 errors.push(format!(
-                    "splits.toml: sequence '{n}' is in both train and eval"
+                    "splits.toml: sequence '{n}' is in both train and {other}"
                 ));
             }
         }
@@ -183,12 +217,26 @@ pub fn check(root: &Path, opts: &CheckOptions) -> CheckReport {
         totals.add(&rep.counts);
         sequences.push(rep);
     }
+    let splits = split_names
+        .into_iter()
+        .map(|(name, list)| SplitSummary {
+            sequences: list.len(),
+            samples: sequences
+                .iter()
+                .filter(|r| list.contains(&r.name))
+                .map(|r| r.counts.samples)
+                .sum(),
+            conditions: conditions.get(&name).cloned(),
+            name,
+        })
+        .collect();
     CheckReport {
         root: root.display().to_string(),
         site: meta.map(|m| m.name),
         errors,
         sequences,
         totals,
+        splits,
     }
 }
 
@@ -368,6 +416,26 @@ impl fmt::Display for CheckReport {
             if n > 0 {
                 writeln!(f, "  {label}: {n}")?;
             }
+        }
+        for sp in &self.splits {
+            write!(
+                f,
+                "split {:<9} {:>3} sequences {:>6} good samples",
+                sp.name, sp.sequences, sp.samples
+            )?;
+            if let Some(c) = &sp.conditions {
+                let days: Vec<String> = c.days.iter().map(|d| d.to_string()).collect();
+                write!(
+                    f,
+                    "  day {}: furniture changed {:.1} %, people {:.1} per sample ({:.0} % with people), light changed {:.0} %",
+                    days.join(","),
+                    100.0 * c.changed_furniture,
+                    c.people,
+                    100.0 * c.with_people,
+                    100.0 * c.changed_light
+                )?;
+            }
+            writeln!(f)?;
         }
         if self.is_ok() {
             writeln!(f, "OK")

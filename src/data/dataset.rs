@@ -315,7 +315,7 @@ impl Dataset {
         let meta = SiteMeta::read(&root)?;
         let splits = Splits::read(&root)?;
         let names = list_sequences(&root)?;
-        for s in splits.train.iter().chain(&splits.eval) {
+        for s in splits.all() {
             if !names.contains(s) {
                 return Err(DataError::UnknownSequence(s.clone()));
             }

@@ -4,6 +4,7 @@
 use super::DataError;
 use crate::sensor::{yaw_from_quaternion, LaserScan, Pose2};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 pub const SITE_FILE: &str = "site.toml";
@@ -122,14 +123,53 @@ impl SiteMeta {
     }
 }
 
-/// `splits.toml`: `train = [...]` and `eval = [...]` sequence names.
+/// `splits.toml`: `train = [...]` and `eval = [...]` sequence names, and
+/// for datasets spanning several days (`sim generate --days`) the
+/// `next-day` and `anywhere` evaluation splits, the day of every sequence
+/// and each split's conditions. The extra keys are optional: a dataset
+/// without them has `train` and `eval` (= `same-day`) only.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct Splits {
     #[serde(default)]
     pub train: Vec<String>,
     #[serde(default)]
     pub eval: Vec<String>,
+    /// A later day's routes, with that day's changes.
+    #[serde(default, rename = "next-day", skip_serializing_if = "Vec::is_empty")]
+    pub next_day: Vec<String>,
+    /// A later day's kidnapped poses (anywhere on the floor, any heading).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub anywhere: Vec<String>,
+    /// Day of each sequence (1 = the reference day), when known.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub days: BTreeMap<String, u32>,
+    /// What each split saw, by split name (`train`, `same-day`, ...).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub conditions: BTreeMap<String, SplitConditions>,
 }
+
+/// The conditions of one split of a simulated dataset: how much of the
+/// world differed from the reference day (day 1) in its samples.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct SplitConditions {
+    /// Days the split's sequences come from.
+    pub days: Vec<u32>,
+    pub samples: usize,
+    /// Mean over the samples of the share of movable furniture pieces
+    /// (tables, chairs, plants, added objects) not as on day 1.
+    pub changed_furniture: f64,
+    /// Mean number of people in the room per sample.
+    pub people: f64,
+    /// Share of samples with at least one person in the room.
+    pub with_people: f64,
+    /// Share of samples lit otherwise than day 1 (daylight, dimmed or
+    /// switched-off lights).
+    pub changed_light: f64,
+}
+
+/// The evaluation split names `eval`'s `--split` takes besides `train` and
+/// `eval`: `same-day` is `eval`.
+pub const EVAL_SPLITS: [&str; 3] = ["same-day", "next-day", "anywhere"];
 
 impl Splits {
     pub fn read(root: &Path) -> Result<Self, DataError> {
@@ -146,23 +186,48 @@ impl Splits {
         write_file(&root.join(SPLITS_FILE), text.as_bytes())
     }
 
-    /// Sequences named in both `train` and `eval`, in `train` order. A model
-    /// evaluated on sequences it trained on reports errors that mean nothing,
-    /// so [`super::Dataset::open`] refuses such splits and `data check`
+    /// Every evaluation sequence: `eval`, `next-day` and `anywhere`.
+    pub fn evaluation(&self) -> impl Iterator<Item = &String> {
+        self.eval.iter().chain(&self.next_day).chain(&self.anywhere)
+    }
+
+    /// Every named sequence of every split.
+    pub fn all(&self) -> impl Iterator<Item = &String> {
+        self.train.iter().chain(self.evaluation())
+    }
+
+    /// Sequences named in `train` and in an evaluation split (`eval`,
+    /// `next-day`, `anywhere`), in `train` order. A model evaluated on
+    /// sequences it trained on reports errors that mean nothing, so
+    /// [`super::Dataset::open`] refuses such splits and `data check`
     /// reports them.
     pub fn overlap(&self) -> Vec<&str> {
         self.train
             .iter()
-            .filter(|n| self.eval.contains(n))
+            .filter(|n| self.evaluation().any(|e| e == *n))
             .map(String::as_str)
             .collect()
     }
 
-    /// Sequence names of a split (`train` or `eval`).
+    /// Sequence names of a split: `train`, `eval` (or its other name
+    /// `same-day`), `next-day` or `anywhere`. A dataset without a
+    /// `next-day` or `anywhere` split says so.
     pub fn get(&self, split: &str) -> Result<&[String], DataError> {
         match split {
             "train" => Ok(&self.train),
-            "eval" => Ok(&self.eval),
+            "eval" | "same-day" => Ok(&self.eval),
+            "next-day" | "anywhere" => {
+                let v = if split == "next-day" {
+                    &self.next_day
+                } else {
+                    &self.anywhere
+                };
+                if v.is_empty() {
+                    Err(DataError::MissingSplit(split.into()))
+                } else {
+                    Ok(v)
+                }
+            }
             other => Err(DataError::UnknownSplit(other.into())),
         }
     }

@@ -15,7 +15,8 @@ pub use self::dataset::{
     index_sequence, list_sequences, Dataset, MatchIssue, Sample, Sequence, SequenceIndex,
 };
 pub use self::format::{
-    parse_stamp, CameraInfo, LidarInfo, PoseRow, SequencePaths, SiteMeta, Splits,
+    parse_stamp, CameraInfo, LidarInfo, PoseRow, SequencePaths, SiteMeta, SplitConditions, Splits,
+    EVAL_SPLITS,
 };
 pub use self::loader::{
     color_jitter, hsv_to_rgb, read_raw_sample, read_sample, rgb_to_hsv, Batch, ColorJitter,
@@ -36,8 +37,10 @@ pub enum DataError {
     Parse { path: PathBuf, message: String },
     #[error("cannot encode: {0}")]
     Encode(String),
-    #[error("unknown split '{0}' (expected 'train' or 'eval')")]
+    #[error("unknown split '{0}' (expected train, eval, same-day, next-day or anywhere)")]
     UnknownSplit(String),
+    #[error("this dataset has no '{0}' split (make one with `fusionloc sim generate --days 2 --anywhere N`)")]
+    MissingSplit(String),
     #[error("splits.toml names sequence '{0}', which is not in sequences/")]
     UnknownSequence(String),
     #[error("splits.toml puts sequence(s) {0} in both train and eval: an evaluation on training data means nothing (run `fusionloc data check`)")]

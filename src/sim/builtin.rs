@@ -219,6 +219,9 @@ pub fn set01() -> SiteSpec {
             z: [0.0, 1.8],
             material: Material::new(Texture::Wood, [0.42, 0.3, 0.2]),
         }],
+        extras: vec![],
+        days: Some(super::day::DaySettings::set01()),
+        glazing: vec![],
         route: route([2.0, 5.0]),
         sequences: seqs(
             &[394, 374, 389, 359, 429, 401, 390, 404, 408, 416],
@@ -383,6 +386,9 @@ pub fn set02() -> SiteSpec {
             plant(43.5, 16.5),
         ],
         boxes,
+        extras: vec![],
+        days: Some(super::day::DaySettings::set02()),
+        glazing: vec![],
         route: RouteSpec {
             tables_per_trip: [1, 4],
             ..route([2.0, 7.0])

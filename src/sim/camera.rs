@@ -2,9 +2,10 @@
 //! pitched upwards (as on the paper's serving robot), rendered by ray casting
 //! with simple Lambert shading from ceiling lights.
 
+use super::light::Lighting;
 use super::people::Person;
 use super::texture::surface;
-use super::world::{intersect_prism, Hit, Prism, World};
+use super::world::{intersect_prism, Hit, Prism, Texture, World};
 use crate::sensor::Pose2;
 use image::RgbImage;
 use rand::Rng;
@@ -141,13 +142,26 @@ impl Camera {
         [x as f32, y as f32, self.spec.mount_z]
     }
 
-    /// Renders the view from `pose` with the given people, then applies
-    /// `noise` with `rng` (pass `None` for a clean, deterministic image).
+    /// Renders the view from `pose` with the given people in the reference
+    /// light, then applies `noise` with `rng` (pass `None` for a clean,
+    /// deterministic image).
     pub fn render<R: Rng>(
         &self,
         world: &World,
         pose: &Pose2,
         people: &[Person],
+        noise: Option<(&CameraNoise, &mut R)>,
+    ) -> RgbImage {
+        self.render_lit(world, pose, people, &Lighting::reference(), noise)
+    }
+
+    /// [`Camera::render`] in the given light.
+    pub fn render_lit<R: Rng>(
+        &self,
+        world: &World,
+        pose: &Pose2,
+        people: &[Person],
+        light: &Lighting,
         noise: Option<(&CameraNoise, &mut R)>,
     ) -> RgbImage {
         let o = self.origin(pose);
@@ -198,7 +212,11 @@ impl Camera {
                             }
                         }
                     }
-                    let rgb = shade(world, &hit, o, d);
+                    let rgb = if light.is_reference() {
+                        shade(world, &hit, o, d)
+                    } else {
+                        shade_lit(world, &hit, o, d, light)
+                    };
                     let v = self.vignette[i];
                     out[col * 3] = rgb[0] * v;
                     out[col * 3 + 1] = rgb[1] * v;
@@ -265,6 +283,94 @@ pub fn shade(world: &World, hit: &Hit, o: [f32; 3], d: [f32; 3]) -> [f32; 3] {
     let haze = 1.0 / (1.0 + 0.015 * dist);
     let k = light * haze;
     [surf.albedo[0] * k, surf.albedo[1] * k, surf.albedo[2] * k]
+}
+
+/// [`shade`] in a day's light: ceiling lights with their own power (dimmed,
+/// off), the ambient terms scaled with the lights' mean power, daylight
+/// through the open windows, and the windows' glass showing the sky.
+#[inline]
+pub fn shade_lit(world: &World, hit: &Hit, o: [f32; 3], d: [f32; 3], light: &Lighting) -> [f32; 3] {
+    let p = [
+        o[0] + d[0] * hit.t,
+        o[1] + d[1] * hit.t,
+        o[2] + d[2] * hit.t,
+    ];
+    let dist = hit.t * (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    let haze = 1.0 / (1.0 + 0.015 * dist);
+    let [sx, sy] = world.light_spacing;
+    let [ox, oy] = world.light_offset;
+    if hit.material.texture == Texture::Window {
+        let open = light
+            .windows
+            .get(hit.material.seed as usize)
+            .is_some_and(|w| w.open);
+        if open {
+            let k = haze;
+            return [
+                light.sky_rgb[0] * k,
+                light.sky_rgb[1] * k,
+                light.sky_rgb[2] * k,
+            ];
+        }
+    }
+    let surf = surface(
+        &hit.material,
+        hit.u,
+        hit.v,
+        world.light_spacing,
+        world.light_offset,
+    );
+    if surf.emissive {
+        if hit.material.texture == Texture::Ceiling {
+            let ix = ((hit.u - ox) / sx).round();
+            let iy = ((hit.v - oy) / sy).round();
+            let pw = light.lamp_power(ix as i32, iy as i32, ox + ix * sx, oy + iy * sy);
+            let k = 0.25 + 0.75 * pw.min(1.0);
+            return [surf.albedo[0] * k, surf.albedo[1] * k, surf.albedo[2] * k];
+        }
+        return surf.albedo;
+    }
+    let mut n = hit.normal;
+    if n[0] * d[0] + n[1] * d[1] + n[2] * d[2] > 0.0 {
+        n = [-n[0], -n[1], -n[2]];
+    }
+    let fill = [0.38f32, 0.62, 0.68];
+    let bx = ((p[0] - ox) / sx).floor();
+    let by = ((p[1] - oy) / sy).floor();
+    let lz = world.ceiling_height - 0.02;
+    let mut lamps = 0.0f32;
+    let mut power_sum = 0.0f32;
+    for (ix, iy) in [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)] {
+        let lx = ox + (bx + ix) * sx;
+        let ly = oy + (by + iy) * sy;
+        let pw = light.lamp_power((bx + ix) as i32, (by + iy) as i32, lx, ly);
+        power_sum += pw;
+        if pw <= 0.0 {
+            continue;
+        }
+        let l = [lx - p[0], ly - p[1], lz - p[2]];
+        let d2 = l[0] * l[0] + l[1] * l[1] + l[2] * l[2];
+        let inv = 1.0 / d2.sqrt().max(1e-3);
+        let cos = (n[0] * l[0] + n[1] * l[1] + n[2] * l[2]) * inv;
+        if cos > 0.0 {
+            lamps += pw * 1.5 * cos / (1.0 + 0.45 * d2);
+        }
+    }
+    // The ambient, fill and bounce terms come from the lights too: they
+    // follow the mean power of the four nearest, with a floor for the rest
+    // of the room.
+    let amb = 0.3 + 0.7 * (power_sum / 4.0);
+    let base = amb
+        * (0.34
+            + 0.22 * (n[0] * fill[0] + n[1] * fill[1] + n[2] * fill[2]).max(0.0)
+            + 0.3 * (-n[2]).max(0.0))
+        + lamps;
+    let day = light.daylight(p, n);
+    [
+        surf.albedo[0] * (base + day[0]) * haze,
+        surf.albedo[1] * (base + day[1]) * haze,
+        surf.albedo[2] * (base + day[2]) * haze,
+    ]
 }
 
 fn apply_noise<R: Rng>(buf: &mut [f32], w: usize, h: usize, cfg: &CameraNoise, rng: &mut R) {

@@ -13,8 +13,10 @@
 pub mod bag;
 mod builtin;
 mod camera;
+mod day;
 mod generate;
 mod lidar;
+mod light;
 mod motion;
 pub mod nav;
 mod people;
@@ -24,14 +26,21 @@ pub mod texture;
 pub mod world;
 
 pub use self::camera::{Camera, CameraNoise, CameraSpec};
+pub use self::day::{
+    sun_direction, BusySettings, Day, DaySettings, FurnitureSettings, Levels, LightDraws,
+    LightSettings,
+};
 pub use self::generate::{
     encode_jpeg, generate, generate_planned, generate_planned_with_bags, plan, site_meta,
     GenerateOptions, GenerateSummary, PlannedSample, PlannedSequence,
 };
 pub use self::lidar::{LidarNoise, LidarSpec};
+pub use self::light::{Lighting, WindowLight};
 pub use self::motion::Trajectory;
-pub use self::people::Person;
-pub use self::site::{Site, SiteSpec};
+pub use self::people::{Person, Posture};
+pub use self::site::{
+    ChairSpec, CounterSpec, ExtraKind, ExtraSpec, Site, SiteSpec, TableSpec, WindowSpec,
+};
 
 use crate::sensor::{LaserScan, Pose2};
 use image::RgbImage;
@@ -120,6 +129,19 @@ impl Simulator {
     ) -> RgbImage {
         let noise = rng.map(|r| (&self.camera_noise, r));
         self.camera.render(&self.site.world, pose, people, noise)
+    }
+
+    /// [`Simulator::render_camera_with`] in the given light (a day's, see [`day`]).
+    pub fn render_camera_lit(
+        &self,
+        pose: &Pose2,
+        people: &[Person],
+        light: &Lighting,
+        rng: Option<&mut ChaCha8Rng>,
+    ) -> RgbImage {
+        let noise = rng.map(|r| (&self.camera_noise, r));
+        self.camera
+            .render_lit(&self.site.world, pose, people, light, noise)
     }
 
     /// LiDAR scan with people and, when `rng` is given, this simulator's noise.

@@ -22,11 +22,85 @@ pub struct Person {
     pub skin: [f32; 3],
     /// Body height scale (1.0 = 1.75 m).
     pub size: f32,
+    pub posture: Posture,
+}
+
+/// Standing (walking, queueing) or seated on a chair.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Posture {
+    #[default]
+    Standing,
+    /// Sitting on a chair whose seat centre is `(x, y)`, facing `heading`:
+    /// the lower legs stand on the floor 0.3 m ahead of the seat centre, the
+    /// thighs and body are above the seat (0.46 m), so a 0.2 m scan plane
+    /// sees only the two lower legs.
+    Seated,
 }
 
 impl Person {
-    /// The person as prisms: two legs, torso, arms-less shoulders and a head.
-    pub fn prisms(&self) -> [Prism; 4] {
+    /// The person as prisms: standing, two legs, torso and a head; seated,
+    /// two lower legs, the thighs, torso and head (see [`Posture`]).
+    pub fn prisms(&self) -> Vec<Prism> {
+        match self.posture {
+            Posture::Standing => self.standing_prisms().to_vec(),
+            Posture::Seated => self.seated_prisms().to_vec(),
+        }
+    }
+
+    fn seated_prisms(&self) -> [Prism; 5] {
+        let (s, c) = self.heading.sin_cos();
+        let k = self.size;
+        let at = |fwd: f32, side: f32| (self.x + c * fwd - s * side, self.y + s * fwd + c * side);
+        let circle = |fwd: f32, side: f32, r: f32| {
+            let (cx, cy) = at(fwd, side);
+            Shape::Circle { cx, cy, r }
+        };
+        let trousers = Material::new(Texture::Fabric, self.trousers);
+        let shirt = Material::new(Texture::Fabric, self.shirt);
+        let shin = |side: f32| Prism {
+            shape: circle(0.3, side, 0.055),
+            z0: 0.0,
+            z1: 0.46,
+            side: trousers,
+            cap: Material::new(Texture::Plain, [0.1, 0.1, 0.1]),
+        };
+        let (tx, ty) = at(0.13, 0.0);
+        let torso_top = 0.6 + 0.58 * k;
+        [
+            shin(0.1),
+            shin(-0.1),
+            Prism {
+                shape: Shape::Rect {
+                    cx: tx,
+                    cy: ty,
+                    hx: 0.18,
+                    hy: 0.16,
+                    cos: c,
+                    sin: s,
+                },
+                z0: 0.46,
+                z1: 0.6,
+                side: trousers,
+                cap: trousers,
+            },
+            Prism {
+                shape: circle(-0.04, 0.0, 0.19),
+                z0: 0.6,
+                z1: torso_top,
+                side: shirt,
+                cap: shirt,
+            },
+            Prism {
+                shape: circle(-0.02, 0.0, 0.1),
+                z0: torso_top + 0.02,
+                z1: torso_top + 0.02 + 0.25 * k,
+                side: Material::new(Texture::Plain, self.skin),
+                cap: Material::new(Texture::Plain, [0.15, 0.1, 0.07]),
+            },
+        ]
+    }
+
+    fn standing_prisms(&self) -> [Prism; 4] {
         let (s, c) = self.heading.sin_cos();
         let swing = 0.14 * self.phase.sin();
         let k = self.size;
@@ -74,7 +148,7 @@ impl Person {
     }
 }
 
-const SHIRTS: [[f32; 3]; 8] = [
+pub(crate) const SHIRTS: [[f32; 3]; 8] = [
     [0.8, 0.15, 0.15],
     [0.15, 0.3, 0.7],
     [0.9, 0.9, 0.88],
@@ -84,13 +158,13 @@ const SHIRTS: [[f32; 3]; 8] = [
     [0.5, 0.3, 0.6],
     [0.4, 0.4, 0.45],
 ];
-const TROUSERS: [[f32; 3]; 4] = [
+pub(crate) const TROUSERS: [[f32; 3]; 4] = [
     [0.12, 0.15, 0.3],
     [0.1, 0.1, 0.1],
     [0.45, 0.38, 0.3],
     [0.3, 0.3, 0.32],
 ];
-const SKIN: [[f32; 3]; 4] = [
+pub(crate) const SKIN: [[f32; 3]; 4] = [
     [0.93, 0.78, 0.65],
     [0.78, 0.6, 0.45],
     [0.55, 0.38, 0.26],
@@ -142,6 +216,7 @@ impl Crowd {
                         trousers: TROUSERS[rng.random_range(0..TROUSERS.len())],
                         skin: SKIN[rng.random_range(0..SKIN.len())],
                         size: rng.random_range(0.9..1.08),
+                        posture: Posture::Standing,
                     },
                     speed: rng.random_range(0.6..1.3),
                     path: VecDeque::new(),

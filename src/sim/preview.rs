@@ -4,7 +4,7 @@
 //! tiny built-in 3x5 bitmap font.
 
 use super::generate::{plan, GenerateOptions};
-use super::world::{Shape, Texture};
+use super::world::Texture;
 use super::{mix_seed, SimError, Simulator, Site};
 use image::{Rgb, RgbImage};
 use rand::SeedableRng;
@@ -136,6 +136,15 @@ fn footprint_color(p: &super::world::Prism) -> [u8; 3] {
     [to(c[0]), to(c[1]), to(c[2])]
 }
 
+/// One frame of the strip under the map: where, who is around, in what light.
+struct StripFrame {
+    pose: crate::sensor::Pose2,
+    people: Vec<super::people::Person>,
+    light: super::light::Lighting,
+    color: usize,
+    noise_stream: u64,
+}
+
 /// Renders the preview image.
 pub fn preview(
     site: &Site,
@@ -143,6 +152,148 @@ pub fn preview(
     samples_in_strip: usize,
 ) -> Result<RgbImage, SimError> {
     let planned = plan(site, opts)?;
+    let n_strip = samples_in_strip.clamp(1, 8);
+    let all: Vec<(usize, &super::generate::PlannedSample)> = planned
+        .iter()
+        .enumerate()
+        .flat_map(|(si, s)| s.samples.iter().map(move |x| (si, x)))
+        .collect();
+    let strip: Vec<StripFrame> = (0..n_strip)
+        .filter(|_| !all.is_empty())
+        .map(|k| {
+            let idx = ((k * 2 + 1) * all.len()) / (2 * n_strip);
+            let (si, s) = all[idx.min(all.len() - 1)];
+            StripFrame {
+                pose: s.pose,
+                people: s.people.clone(),
+                light: s.light.clone(),
+                color: si,
+                noise_stream: idx as u64,
+            }
+        })
+        .collect();
+    let seqs: Vec<(usize, &super::generate::PlannedSequence)> =
+        planned.iter().enumerate().collect();
+    let title = format!(
+        "SITE {}  SEED {}  PEOPLE {}",
+        site.spec.name, opts.seed, opts.people
+    );
+    Ok(panel(site, opts, &seqs, &strip, &[], &title))
+}
+
+/// The same site on two days side by side (`sim preview --days A,B`): each
+/// half is that day's map (its furniture, the trajectories of its
+/// sequences, the people of one moment: seated orange, standing blue) over
+/// camera frames and scans from the same poses on both days (taken from
+/// day `a`'s samples), each in its own day's light and crowd.
+pub fn preview_days(
+    site: &Site,
+    opts: &GenerateOptions,
+    days: [u32; 2],
+    samples_in_strip: usize,
+) -> Result<RgbImage, SimError> {
+    let last = days[0].max(days[1]) as usize;
+    if days[0] == 0 || days[1] == 0 || days[0] == days[1] {
+        return Err(SimError::Options(format!(
+            "preview days {days:?} must be two different days from 1"
+        )));
+    }
+    let o = GenerateOptions {
+        days: opts.days.max(last),
+        anywhere: 0,
+        ..opts.clone()
+    };
+    let planned = plan(site, &o)?;
+    let n_strip = samples_in_strip.clamp(1, 8);
+    let of_day = |d: u32| -> Vec<(usize, &super::generate::PlannedSequence)> {
+        planned
+            .iter()
+            .enumerate()
+            .filter(|(_, p)| p.day == d && !p.samples.is_empty())
+            .collect()
+    };
+    let (da, db) = (of_day(days[0]), of_day(days[1]));
+    let samples = |v: &[(usize, &super::generate::PlannedSequence)]| -> Vec<(usize, super::generate::PlannedSample)> {
+        v.iter()
+            .flat_map(|(si, p)| p.samples.iter().map(move |s| (*si, s.clone())))
+            .collect()
+    };
+    let (sa, sb) = (samples(&da), samples(&db));
+    if sa.is_empty() || sb.is_empty() {
+        return Err(SimError::Options(format!(
+            "no samples on day {} or {} (train sequences run on days 1..N-1, eval ones on day N)",
+            days[0], days[1]
+        )));
+    }
+    let pick = |v: &[(usize, super::generate::PlannedSample)], k: usize| {
+        let idx = ((k * 2 + 1) * v.len()) / (2 * n_strip);
+        v[idx.min(v.len() - 1)].clone()
+    };
+    let mut strips: [Vec<StripFrame>; 2] = [Vec::new(), Vec::new()];
+    for k in 0..n_strip {
+        let (si, a) = pick(&sa, k);
+        let (_, b) = pick(&sb, k);
+        let near = |ps: &[super::people::Person]| {
+            ps.iter()
+                .filter(|p| (p.x as f64 - a.pose.x).hypot(p.y as f64 - a.pose.y) > 0.6)
+                .cloned()
+                .collect::<Vec<_>>()
+        };
+        strips[0].push(StripFrame {
+            pose: a.pose,
+            people: a.people.clone(),
+            light: a.light.clone(),
+            color: si,
+            noise_stream: k as u64,
+        });
+        strips[1].push(StripFrame {
+            pose: a.pose,
+            people: near(&b.people),
+            light: b.light.clone(),
+            color: si,
+            noise_stream: k as u64,
+        });
+    }
+    let site_of = |v: &[(usize, &super::generate::PlannedSequence)]| -> Site {
+        v.first()
+            .and_then(|(_, p)| p.site.as_ref().map(|s| (**s).clone()))
+            .unwrap_or_else(|| site.clone())
+    };
+    let moment = |v: &[(usize, super::generate::PlannedSample)]| v[v.len() / 2].1.people.clone();
+    let pa = panel(
+        &site_of(&da),
+        &o,
+        &da,
+        &strips[0],
+        &moment(&sa),
+        &format!("{} DAY {}", site.spec.name, days[0]),
+    );
+    let pb = panel(
+        &site_of(&db),
+        &o,
+        &db,
+        &strips[1],
+        &moment(&sb),
+        &format!("{} DAY {}  SAME POSES", site.spec.name, days[1]),
+    );
+    let mut img = RgbImage::from_pixel(
+        pa.width() + pb.width() + 4,
+        pa.height().max(pb.height()),
+        Rgb([120, 120, 120]),
+    );
+    image::imageops::overlay(&mut img, &pa, 0, 0);
+    image::imageops::overlay(&mut img, &pb, pa.width() as i64 + 4, 0);
+    Ok(img)
+}
+
+fn panel(
+    site: &Site,
+    opts: &GenerateOptions,
+    planned: &[(usize, &super::generate::PlannedSequence)],
+    strip: &[StripFrame],
+    people: &[super::people::Person],
+    title: &str,
+) -> RgbImage {
     let b = site.world.bounds;
     let (mw, mh) = ((b[2] - b[0]) as f64, (b[3] - b[1]) as f64);
     let ppm = (1100.0 / mw).min(700.0 / mh).clamp(4.0, 80.0);
@@ -151,12 +302,12 @@ pub fn preview(
     let map_h = (mh * ppm).ceil() as i64;
     let thumb_w = 210i64;
     let thumb_h = 120i64;
-    let n_strip = samples_in_strip.clamp(1, 8) as i64;
+    let n_strip = strip.len().max(1) as i64;
     let strip_w = n_strip * (thumb_w + 10);
     let legend_rows = {
         let mut rows = 1i64;
         let mut lx = margin;
-        for seq in &planned {
+        for (_, seq) in planned {
             let w = 16 + (seq.name.len() as i64 + 12) * 8 + 14;
             if lx + w > map_w.max(strip_w) + margin {
                 rows += 1;
@@ -170,11 +321,7 @@ pub fn preview(
     let width = (map_w.max(strip_w) + 2 * margin).max(300);
     let height = margin + 16 + map_h + 10 + legend_h + thumb_h * 2 + 40 + margin;
     let mut img = RgbImage::from_pixel(width as u32, height as u32, Rgb([250, 250, 248]));
-    let title = format!(
-        "SITE {}  SEED {}  PEOPLE {}",
-        site.spec.name, opts.seed, opts.people
-    );
-    text(&mut img, margin, 6, &title, 2, [20, 20, 20]);
+    text(&mut img, margin, 6, title, 2, [20, 20, 20]);
     let top = margin + 16;
     // Map pixel of a world point (y up in the world, down in the image).
     let to_px = |x: f64, y: f64| -> (f64, f64) {
@@ -197,24 +344,35 @@ pub fn preview(
             for px in x0.floor() as i64..=x1.ceil() as i64 {
                 let wx = b[0] as f64 + (px as f64 + 0.5 - margin as f64) / ppm;
                 let wy = b[1] as f64 + ((top + map_h) as f64 - py as f64 - 0.5) / ppm;
-                let inside = match p.shape {
-                    Shape::Circle { .. } | Shape::Rect { .. } => {
-                        p.shape.contains(wx as f32, wy as f32, 0.0)
-                    }
-                };
-                if inside {
+                if p.shape.contains(wx as f32, wy as f32, 0.0) {
                     put(&mut img, px, py, col);
                 }
             }
         }
     }
     // Trajectories.
-    for (si, seq) in planned.iter().enumerate() {
-        let c = sequence_color(si);
+    for (si, seq) in planned {
+        let c = sequence_color(*si);
         for w in seq.samples.windows(2) {
             let a = to_px(w[0].pose.x, w[0].pose.y);
             let bpt = to_px(w[1].pose.x, w[1].pose.y);
             line(&mut img, a, bpt, c, 2);
+        }
+    }
+    // People of one moment.
+    for p in people {
+        let c = match p.posture {
+            super::people::Posture::Seated => [240, 140, 20],
+            super::people::Posture::Standing => [30, 90, 220],
+        };
+        let m = to_px(p.x as f64, p.y as f64);
+        let r = (0.2 * ppm).max(2.0) as i64;
+        for dy in -r..=r {
+            for dx in -r..=r {
+                if dx * dx + dy * dy <= r * r {
+                    put(&mut img, m.0 as i64 + dx, m.1 as i64 + dy, c);
+                }
+            }
         }
     }
     // Home.
@@ -224,12 +382,12 @@ pub fn preview(
     let ly = top + map_h + 8;
     let mut lx = margin;
     let mut row_y = ly;
-    for (si, seq) in planned.iter().enumerate() {
-        let c = sequence_color(si);
+    for (si, seq) in planned {
+        let c = sequence_color(*si);
         let label = format!(
             "{} {} {}",
             seq.name,
-            if seq.split == "eval" { "EVAL" } else { "TRAIN" },
+            seq.split.to_uppercase(),
             seq.samples.len()
         );
         let w = 16 + (seq.name.len() as i64 + 12) * 8 + 14;
@@ -241,25 +399,15 @@ pub fn preview(
         text(&mut img, lx + 16, row_y, &label, 2, [30, 30, 30]);
         lx += w;
     }
-    // Strip of samples spread over all sequences.
-    let all: Vec<(usize, &super::generate::PlannedSample)> = planned
-        .iter()
-        .enumerate()
-        .flat_map(|(si, s)| s.samples.iter().map(move |x| (si, x)))
-        .collect();
     let mut sim = Simulator::with_sensors(site.clone(), opts.camera.clone(), opts.lidar.clone());
     sim.camera_noise = opts.camera_noise.clone();
     sim.lidar_noise = opts.lidar_noise.clone();
     let sy = ly + legend_h;
-    for k in 0..n_strip {
-        if all.is_empty() {
-            break;
-        }
-        let idx = ((k as usize * 2 + 1) * all.len()) / (2 * n_strip as usize);
-        let (si, s) = all[idx.min(all.len() - 1)];
-        let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(opts.seed, 7, idx as u64));
-        let frame = sim.render_camera_with(&s.pose, &s.people, Some(&mut rng));
-        let scan = sim.scan_with(&s.pose, &s.people, Some(&mut rng));
+    for (k, f) in strip.iter().enumerate() {
+        let k = k as i64;
+        let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(opts.seed, 7, f.noise_stream));
+        let frame = sim.render_camera_lit(&f.pose, &f.people, &f.light, Some(&mut rng));
+        let scan = sim.scan_with(&f.pose, &f.people, Some(&mut rng));
         let thumb = image::imageops::resize(
             &frame,
             thumb_w as u32,
@@ -268,7 +416,7 @@ pub fn preview(
         );
         let x0 = margin + k * (thumb_w + 10);
         image::imageops::overlay(&mut img, &thumb, x0, sy);
-        let c = sequence_color(si);
+        let c = sequence_color(f.color);
         fill_rect(&mut img, x0, sy + thumb_h, thumb_w, 3, c);
         // Scan, robot frame: forward up, 6 m across the half width.
         let sy2 = sy + thumb_h + 6;
@@ -304,10 +452,10 @@ pub fn preview(
             [255, 255, 255],
         );
         // Mark the sample on the map.
-        let m = to_px(s.pose.x, s.pose.y);
+        let m = to_px(f.pose.x, f.pose.y);
         let (dx, dy) = (
-            s.pose.theta.cos() * 0.6 * ppm,
-            -s.pose.theta.sin() * 0.6 * ppm,
+            f.pose.theta.cos() * 0.6 * ppm,
+            -f.pose.theta.sin() * 0.6 * ppm,
         );
         line(&mut img, m, (m.0 + dx, m.1 + dy), [0, 0, 0], 2);
         fill_rect(&mut img, m.0 as i64 - 3, m.1 as i64 - 3, 7, 7, [0, 0, 0]);
@@ -320,5 +468,5 @@ pub fn preview(
             [0, 0, 0],
         );
     }
-    Ok(img)
+    img
 }

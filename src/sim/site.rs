@@ -184,6 +184,48 @@ pub struct BoxSpec {
     pub material: Material,
 }
 
+/// A movable object the day model adds (or a TOML site places): a high
+/// chair, a service cart, a sign stand or a stack of chairs. `at` metres,
+/// `yaw_deg` the object's facing in the map frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExtraSpec {
+    pub kind: ExtraKind,
+    pub at: [f64; 2],
+    #[serde(default)]
+    pub yaw_deg: f64,
+    /// Chairs in a stack (`chair_stack` only).
+    #[serde(default)]
+    pub count: usize,
+}
+
+/// The kinds of [`ExtraSpec`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ExtraKind {
+    /// A child's high chair: 0.5 x 0.5 m, seat at 0.75 m, four splayed legs.
+    HighChair,
+    /// A service cart: 0.9 x 0.5 m, two shelves, four corner posts on castors.
+    Cart,
+    /// A free-standing A-frame sign (menu, wet floor): 0.55 x 0.45 m, 0.95 m high.
+    SignStand,
+    /// Chairs stacked on each other against a wall.
+    ChairStack,
+}
+
+/// A window on a wall: `at` on the wall face, `yaw_deg` facing into the
+/// room, `width` metres, glass from `z[0]` to `z[1]` metres above the floor.
+/// Only the day model builds windows (days after the first, see
+/// docs/SIMULATOR.md): the reference day is the site as described.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WindowSpec {
+    pub at: [f64; 2],
+    pub yaw_deg: f64,
+    pub width: f64,
+    pub z: [f64; 2],
+}
+
 /// Where the robot drives: it waits at `home`, then serves 1-3 tables
 /// (`tables_per_trip`), dwelling at each, and returns.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -256,8 +298,19 @@ pub struct SiteSpec {
     pub plants: Vec<PlantSpec>,
     #[serde(default)]
     pub boxes: Vec<BoxSpec>,
+    /// High chairs, carts, sign stands, chair stacks.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub extras: Vec<ExtraSpec>,
     pub route: RouteSpec,
     pub sequences: Vec<SequenceSpec>,
+    /// How the site changes from day to day (`[days]`; built-in defaults
+    /// when left out, see [`super::day::DaySettings`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub days: Option<super::day::DaySettings>,
+    /// Windows built into this world (set by the day model for days after
+    /// the first; never read from TOML).
+    #[serde(skip)]
+    pub glazing: Vec<WindowSpec>,
 }
 
 /// A serving stop: where the robot halts and the point it turns to face.
@@ -583,6 +636,151 @@ fn push_chair(out: &mut Vec<Prism>, iso: &Isometry2<f64>, mat: Material) {
     }
 }
 
+/// The world of a description at the default LiDAR height (no checks).
+pub(crate) fn build_world_for(spec: &SiteSpec) -> World {
+    build_world(spec, super::lidar::LidarSpec::default().height)
+}
+
+/// Where a table's automatic chairs stand: one isometry per chair (origin
+/// at the seat centre, local +x the direction the sitter faces), map frame.
+/// Rectangular tables get them along the long sides, round ones evenly around.
+pub fn table_chairs(t: &TableSpec) -> Vec<Isometry2<f64>> {
+    let is = iso(t.at, t.yaw_deg);
+    let mut out = Vec::with_capacity(t.chairs);
+    if let Some([w, d]) = t.size {
+        let (long, short, swap) = if w >= d { (w, d, false) } else { (d, w, true) };
+        let per_side = t.chairs.div_ceil(2);
+        for k in 0..t.chairs {
+            let side = if k % 2 == 0 { 1.0 } else { -1.0 };
+            let slot = k / 2;
+            let along = if per_side <= 1 {
+                0.0
+            } else {
+                -long / 2.0 + long * (slot as f64 + 0.5) / per_side as f64
+            };
+            let off = short / 2.0 + 0.28;
+            let (lx, ly, yaw) = if swap {
+                (side * off, along, if side > 0.0 { 180.0 } else { 0.0 })
+            } else {
+                (along, side * off, if side > 0.0 { -90.0 } else { 90.0 })
+            };
+            let p = is * Point2::new(lx, ly);
+            out.push(Isometry2::new(
+                Vector2::new(p.x, p.y),
+                is.rotation.angle() + f64::to_radians(yaw),
+            ));
+        }
+    } else if let Some(r) = t.radius {
+        for k in 0..t.chairs {
+            let a = is.rotation.angle() + std::f64::consts::TAU * k as f64 / t.chairs as f64;
+            let dist = r + 0.3;
+            let p = Vector2::new(t.at[0] + dist * a.cos(), t.at[1] + dist * a.sin());
+            out.push(Isometry2::new(p, a + std::f64::consts::PI));
+        }
+    }
+    out
+}
+
+/// A movable extra ([`ExtraSpec`]) as prisms.
+fn push_extra(out: &mut Vec<Prism>, e: &ExtraSpec) {
+    let is = iso(e.at, e.yaw_deg);
+    match e.kind {
+        ExtraKind::HighChair => {
+            let m = Material::new(Texture::Wood, [0.78, 0.62, 0.42]);
+            out.push(prism(
+                rect_at(&is, [0.0, 0.0], 0.36, 0.36, 0.0),
+                0.72,
+                0.77,
+                m,
+                m,
+            ));
+            out.push(prism(
+                rect_at(&is, [-0.17, 0.0], 0.04, 0.34, 0.0),
+                0.77,
+                1.12,
+                m,
+                m,
+            ));
+            out.push(prism(
+                rect_at(&is, [0.2, 0.0], 0.12, 0.4, 0.0),
+                0.95,
+                0.98,
+                m,
+                m,
+            ));
+            for (lx, ly) in [(0.22, 0.22), (0.22, -0.22), (-0.22, 0.22), (-0.22, -0.22)] {
+                out.push(prism(circle_at(&is, [lx, ly], 0.02), 0.0, 0.72, m, m));
+            }
+        }
+        ExtraKind::Cart => {
+            let m = Material::new(Texture::Metal, [0.7, 0.7, 0.72]);
+            let shelf = Material::new(Texture::Plain, [0.2, 0.22, 0.25]);
+            for z in [0.28, 0.82] {
+                out.push(prism(
+                    rect_at(&is, [0.0, 0.0], 0.9, 0.5, 0.0),
+                    z,
+                    z + 0.04,
+                    shelf,
+                    shelf,
+                ));
+            }
+            for (lx, ly) in [(0.42, 0.22), (0.42, -0.22), (-0.42, 0.22), (-0.42, -0.22)] {
+                out.push(prism(circle_at(&is, [lx, ly], 0.015), 0.1, 0.9, m, m));
+                out.push(prism(circle_at(&is, [lx, ly], 0.04), 0.0, 0.1, LEG, LEG));
+            }
+            out.push(prism(
+                rect_at(&is, [-0.47, 0.0], 0.03, 0.5, 0.0),
+                0.9,
+                0.95,
+                m,
+                m,
+            ));
+        }
+        ExtraKind::SignStand => {
+            let board = Material::seeded(Texture::Sign, [1.0; 3], 77);
+            let frame = Material::new(Texture::Plain, [0.15, 0.15, 0.16]);
+            // Two boards leaning together: modelled as two thin slabs.
+            for side in [0.1, -0.1] {
+                out.push(prism(
+                    rect_at(&is, [side, 0.0], 0.04, 0.55, 0.0),
+                    0.05,
+                    0.95,
+                    board,
+                    frame,
+                ));
+            }
+            out.push(prism(
+                rect_at(&is, [0.0, 0.0], 0.25, 0.55, 0.0),
+                0.0,
+                0.05,
+                frame,
+                frame,
+            ));
+        }
+        ExtraKind::ChairStack => {
+            let n = e.count.clamp(1, 12);
+            push_chair(out, &is, CHAIR);
+            for k in 1..n {
+                let z = 0.05 * k as f64;
+                out.push(prism(
+                    rect_at(&is, [0.0, 0.0], 0.44, 0.44, 0.0),
+                    0.42 + z,
+                    0.47 + z,
+                    CHAIR,
+                    CHAIR,
+                ));
+                out.push(prism(
+                    rect_at(&is, [-0.2 - 0.012 * k as f64, 0.0], 0.04, 0.42, 0.0),
+                    0.47 + z,
+                    0.92 + z,
+                    CHAIR,
+                    CHAIR,
+                ));
+            }
+        }
+    }
+}
+
 fn build_world(spec: &SiteSpec, lidar_height: f32) -> World {
     let mut out: Vec<Prism> = Vec::new();
     let ceiling = spec.ceiling_height;
@@ -616,28 +814,7 @@ fn build_world(spec: &SiteSpec, lidar_height: f32) -> World {
                 let l = [sx * (w / 2.0 - 0.07), sy * (d / 2.0 - 0.07)];
                 out.push(prism(circle_at(&is, l, 0.028), 0.0, h - 0.04, LEG, LEG));
             }
-            // Chairs along the long sides, facing the table.
-            let (long, short, swap) = if w >= d { (w, d, false) } else { (d, w, true) };
-            let per_side = t.chairs.div_ceil(2);
-            for k in 0..t.chairs {
-                let side = if k % 2 == 0 { 1.0 } else { -1.0 };
-                let slot = k / 2;
-                let along = if per_side <= 1 {
-                    0.0
-                } else {
-                    -long / 2.0 + long * (slot as f64 + 0.5) / per_side as f64
-                };
-                let off = short / 2.0 + 0.28;
-                let (lx, ly, yaw) = if swap {
-                    (side * off, along, if side > 0.0 { 180.0 } else { 0.0 })
-                } else {
-                    (along, side * off, if side > 0.0 { -90.0 } else { 90.0 })
-                };
-                let p = is * Point2::new(lx, ly);
-                let ci = Isometry2::new(
-                    Vector2::new(p.x, p.y),
-                    is.rotation.angle() + f64::to_radians(yaw),
-                );
+            for ci in table_chairs(t) {
                 push_chair(&mut out, &ci, CHAIR);
             }
         } else if let Some(r) = t.radius {
@@ -650,11 +827,7 @@ fn build_world(spec: &SiteSpec, lidar_height: f32) -> World {
                 LEG,
             ));
             out.push(prism(circle_at(&is, [0.0, 0.0], 0.24), 0.0, 0.03, LEG, LEG));
-            for k in 0..t.chairs {
-                let a = is.rotation.angle() + std::f64::consts::TAU * k as f64 / t.chairs as f64;
-                let dist = r + 0.3;
-                let p = Vector2::new(t.at[0] + dist * a.cos(), t.at[1] + dist * a.sin());
-                let ci = Isometry2::new(p, a + std::f64::consts::PI);
+            for ci in table_chairs(t) {
                 push_chair(&mut out, &ci, CHAIR);
             }
         }
@@ -763,6 +936,30 @@ fn build_world(spec: &SiteSpec, lidar_height: f32) -> World {
         );
         out.push(prism(shape, b.z[0], b.z[1], b.material, b.material));
     }
+    for e in &spec.extras {
+        push_extra(&mut out, e);
+    }
+    for (i, w) in spec.glazing.iter().enumerate() {
+        let is = iso(w.at, w.yaw_deg);
+        let frame = Material::new(Texture::Plain, [0.85, 0.85, 0.83]);
+        out.push(prism(
+            rect_at(&is, [0.0, 0.0], 0.03, w.width + 0.1, 0.0),
+            w.z[0] - 0.05,
+            w.z[1] + 0.05,
+            frame,
+            frame,
+        ));
+        // The glass (or the blind) in front of the frame; what it shows is
+        // decided per frame by the day's light (`camera::shade`).
+        let glass = Material::seeded(Texture::Window, [0.82, 0.78, 0.68], i as u32);
+        out.push(prism(
+            rect_at(&is, [0.02, 0.0], 0.02, w.width, 0.0),
+            w.z[0],
+            w.z[1],
+            glass,
+            glass,
+        ));
+    }
     World::new(
         out,
         spec.floor.unwrap_or(FLOOR),
@@ -836,6 +1033,9 @@ impl SiteSpec {
             signs: vec![],
             plants: vec![],
             boxes: vec![],
+            extras: vec![],
+            days: None,
+            glazing: vec![],
             route: RouteSpec {
                 home: [width * 0.25, depth * 0.5],
                 stops: vec![[width * 0.75, depth * 0.5], [width * 0.5, depth * 0.25]],

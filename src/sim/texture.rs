@@ -142,6 +142,8 @@ pub fn surface(
             }
         }
         Texture::Poster => poster(m, u, v),
+        // A blind; open windows are drawn by the day's light (`camera::shade`).
+        Texture::Window => scale(c, 0.92 + 0.08 * value_noise(u * 30.0, v * 2.0, 5)),
         Texture::Sign => sign(m, u, v),
         Texture::Ceiling => {
             // Acoustic tiles with light panels on the light grid.

@@ -26,6 +26,9 @@ pub enum Texture {
     Door,
     Foliage,
     Ceiling,
+    /// A window: glass showing the sky when the day's light has its blinds
+    /// up, else a blind in the material's colour.
+    Window,
 }
 
 /// A surface material: texture family, base colour (linear-ish RGB in [0, 1])
