@@ -225,8 +225,7 @@ fn a_seated_person_is_seen_by_the_camera_and_only_by_the_legs_in_the_scan() {
         );
         assert!(with.angle(i).abs() < 6f32.to_radians());
     }
-    // A standing person at the same spot blocks a body-wide... no: standing
-    // people are legs too; the body above the seat is what the camera sees.
+    // The body above the seat is what the camera sees.
     let a = sim.render_camera_with(&pose, &[], None);
     let b = sim.render_camera_with(&pose, people, None);
     let differ = a
@@ -400,4 +399,63 @@ fn old_datasets_still_open_check_and_evaluate() {
     let e = ds.split("next-day").unwrap_err().to_string();
     assert!(e.contains("no 'next-day' split"), "{e}");
     assert!(evaluate_baseline(Baseline::ScanNeighbour, &ds, "train", "anywhere").is_err());
+}
+
+#[test]
+fn the_sun_is_where_solar_geometry_puts_it() {
+    // Equinox at 45 N, north = map +y: noon sun due south at 45 degrees,
+    // 6:00 on the eastern horizon, 18:00 on the western one.
+    let (d, el) = sim::sun_direction(12.0, 45.0, 90.0);
+    assert!((el.to_degrees() - 45.0).abs() < 1e-6);
+    assert!(d[0].abs() < 1e-6 && d[1] < -0.7 && d[2] > 0.7, "{d:?}");
+    let (d, el) = sim::sun_direction(6.0, 45.0, 90.0);
+    assert!(el.abs() < 1e-6 && d[0] > 0.99, "{d:?}");
+    let (d, _) = sim::sun_direction(18.0, 45.0, 90.0);
+    assert!(d[0] < -0.99, "{d:?}");
+}
+
+#[test]
+fn daylight_through_open_blinds_brightens_the_room_and_night_does_not() {
+    let site = cafe();
+    let day = Day::draw(
+        &site,
+        1,
+        2,
+        Levels {
+            changes: 0.0,
+            busy: 0.0,
+            light: 1.0,
+        },
+    )
+    .unwrap();
+    let sim = Simulator::with_sensors(
+        (*day.site).clone(),
+        CameraSpec::default().scaled(105, 60),
+        LidarSpec::default(),
+    );
+    let draws = |blind: f64| sim::LightDraws {
+        gain: 1.0,
+        zone_off: None,
+        blinds: vec![blind],
+    };
+    // Facing the window wall (south, -y) from the room's middle.
+    let pose = Pose2::new(4.5, 3.5, -std::f64::consts::FRAC_PI_2);
+    let mean = |light: &sim::Lighting| {
+        let img = sim.render_camera_lit(&pose, &[], light, None);
+        img.as_raw().iter().map(|&v| v as f64).sum::<f64>() / img.as_raw().len() as f64
+    };
+    let open = mean(&day.lighting(12.0, &draws(1.0)));
+    let shut = mean(&day.lighting(12.0, &draws(0.0)));
+    let night = mean(&day.lighting(23.5, &draws(1.0)));
+    assert!(
+        open > shut + 2.0,
+        "open blinds at noon {open} vs shut {shut}"
+    );
+    assert!(night < open, "night {night} vs noon {open}");
+    // Lamps dimmed to half: darker than full power with the blinds shut.
+    let dim = sim::LightDraws {
+        gain: 0.5,
+        ..draws(0.0)
+    };
+    assert!(mean(&day.lighting(12.0, &dim)) < shut - 2.0);
 }
