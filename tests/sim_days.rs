@@ -459,3 +459,25 @@ fn daylight_through_open_blinds_brightens_the_room_and_night_does_not() {
     };
     assert!(mean(&day.lighting(12.0, &dim)) < shut - 2.0);
 }
+
+#[test]
+fn site_descriptions_take_day_settings() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/docs/examples/cafe.toml");
+    let cafe = Site::from_toml(Path::new(path)).unwrap();
+    let days = cafe.spec.days.as_ref().unwrap();
+    assert_eq!(days.hours, [8.0, 19.0]);
+    assert_eq!(days.windows.len(), 1);
+    assert_eq!(days.busy.guests_peak, 10.0);
+    assert_eq!(days.busy.seated, 0.65, "unset keys keep their defaults");
+    assert_eq!(days.furniture.table_join, 0.2);
+    assert_eq!(days.furniture.chair_pull, 0.35);
+    // A later day of the example builds, with its window in the world.
+    let d = Day::draw(&cafe, 0, 2, Levels::default()).unwrap();
+    assert_eq!(d.site.spec.glazing.len(), 1);
+    // Unknown keys are errors, as everywhere in the schema.
+    let text = std::fs::read_to_string(path).unwrap() + "\n[days.light]\nlamps_broken = 3\n";
+    let bad = tempfile::NamedTempFile::new().unwrap();
+    std::fs::write(bad.path(), text).unwrap();
+    let e = Site::from_toml(bad.path()).unwrap_err().to_string();
+    assert!(e.contains("lamps_broken"), "{e}");
+}
