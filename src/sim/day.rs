@@ -386,12 +386,11 @@ fn draw_furniture(
     rng: &mut ChaCha8Rng,
 ) -> (SiteSpec, f64) {
     let mut out = spec.clone();
-    // The static part of the world: everything but tables, chairs, extras, plants.
+    // The static part of the world: everything but the tables and chairs
+    // (plants and a site's own extras stay: nothing may land on them).
     let mut bare = spec.clone();
     bare.tables.clear();
     bare.chairs.clear();
-    bare.extras.clear();
-    bare.plants.clear();
     let static_world = super::site::build_world_for(&bare);
     let home = [reference.home[0] as f64, reference.home[1] as f64];
     // Chairs become explicit, tagged with their table.
