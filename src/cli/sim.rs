@@ -118,6 +118,13 @@ pub enum SimCommand {
         /// Output PNG; the scan goes next to it as .csv.
         #[arg(long)]
         out: PathBuf,
+        /// Render on this day (1 = the reference day; later days with their
+        /// furniture and light as `sim generate --days` draws them, no people).
+        #[arg(long, default_value_t = 1)]
+        day: u32,
+        /// Local time of day for a later day's light, hours.
+        #[arg(long, default_value_t = 12.0)]
+        hour: f64,
     },
 }
 
@@ -186,15 +193,27 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
             y,
             yaw_deg,
             out,
+            day,
+            hour,
         } => {
             let s = Site::load(&site.site)?;
             let opts = site.options();
-            let mut sim = sim::Simulator::new(s);
+            if day == 0 || day > 30 || !(0.0..=24.0).contains(&hour) {
+                anyhow::bail!("--day must be in 1..=30 and --hour in 0..=24");
+            }
+            let levels = sim::Levels {
+                changes: opts.changes,
+                busy: opts.busy,
+                light: opts.light,
+            };
+            let d = sim::Day::draw(&s, opts.seed, day, levels)?;
+            let light = d.lighting(hour, &d.light_draws(&mut d.rng(0)));
+            let mut sim = sim::Simulator::new((*d.site).clone());
             sim.camera_noise = opts.camera_noise.clone();
             sim.lidar_noise = opts.lidar_noise.clone();
             let pose = fusionloc::sensor::Pose2::new(x, y, yaw_deg.to_radians());
             let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(opts.seed);
-            let img = sim.render_camera_with(&pose, &[], Some(&mut rng));
+            let img = sim.render_camera_lit(&pose, &[], &light, Some(&mut rng));
             let scan = sim.scan_with(&pose, &[], Some(&mut rng));
             img.save(&out)?;
             let csv = out.with_extension("csv");
