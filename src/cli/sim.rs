@@ -31,6 +31,25 @@ pub struct SiteOpts {
     /// Turn off camera and LiDAR noise.
     #[arg(long)]
     pub no_noise: bool,
+    /// Days the run spans: 1 = the reference day only (as before); with N > 1
+    /// days 1..N-1 train, day N gives the next-day (and anywhere) splits.
+    #[arg(long, default_value_t = 1)]
+    pub days: usize,
+    /// How much the furniture moves from day to day (0 = not at all, 1 = the
+    /// site's settings, docs/SIMULATOR.md).
+    #[arg(long, default_value_t = 1.0)]
+    pub changes: f64,
+    /// How busy the room is on days after the first (0 = nobody but
+    /// --people, 1 = the site's lunch/dinner crowd).
+    #[arg(long, default_value_t = 1.0)]
+    pub busy: f64,
+    /// How much the light changes on days after the first (0 = as on day 1,
+    /// 1 = the site's daylight, dimming and lamps out).
+    #[arg(long, default_value_t = 1.0)]
+    pub light: f64,
+    /// Kidnapped poses on the last day (the anywhere split); needs --days 2+.
+    #[arg(long, default_value_t = 0)]
+    pub anywhere: usize,
 }
 
 impl SiteOpts {
@@ -40,6 +59,11 @@ impl SiteOpts {
             scale: self.scale,
             stride: self.stride,
             people: self.people,
+            days: self.days,
+            changes: self.changes,
+            busy: self.busy,
+            light: self.light,
+            anywhere: self.anywhere,
             ..Default::default()
         };
         if self.no_noise {
@@ -75,6 +99,10 @@ pub enum SimCommand {
         /// Sample frames shown under the map.
         #[arg(long, default_value_t = 4)]
         samples: usize,
+        /// Two days side by side, e.g. `1,3`: each day's map (moved
+        /// furniture, people) over frames from the same poses on both days.
+        #[arg(long, value_delimiter = ',')]
+        compare_days: Option<Vec<u32>>,
     },
     /// Render one camera frame (PNG) and LiDAR scan (CSV) from a map pose.
     Render {
@@ -90,6 +118,13 @@ pub enum SimCommand {
         /// Output PNG; the scan goes next to it as .csv.
         #[arg(long)]
         out: PathBuf,
+        /// Render on this day (1 = the reference day; later days with their
+        /// furniture and light as `sim generate --days` draws them, no people).
+        #[arg(long, default_value_t = 1)]
+        day: u32,
+        /// Local time of day for a later day's light, hours.
+        #[arg(long, default_value_t = 12.0)]
+        hour: f64,
     },
 }
 
@@ -136,9 +171,18 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        SimCommand::Preview { site, out, samples } => {
+        SimCommand::Preview {
+            site,
+            out,
+            samples,
+            compare_days,
+        } => {
             let s = Site::load(&site.site)?;
-            let img = sim::preview::preview(&s, &site.options(), samples)?;
+            let img = match compare_days.as_deref() {
+                Some(&[a, b]) => sim::preview::preview_days(&s, &site.options(), [a, b], samples)?,
+                Some(_) => anyhow::bail!("--compare-days takes two days, e.g. 1,3"),
+                None => sim::preview::preview(&s, &site.options(), samples)?,
+            };
             img.save(&out)?;
             outln!("wrote {}", out.display());
             Ok(())
@@ -149,15 +193,27 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
             y,
             yaw_deg,
             out,
+            day,
+            hour,
         } => {
             let s = Site::load(&site.site)?;
             let opts = site.options();
-            let mut sim = sim::Simulator::new(s);
+            if day == 0 || day > 30 || !(0.0..=24.0).contains(&hour) {
+                anyhow::bail!("--day must be in 1..=30 and --hour in 0..=24");
+            }
+            let levels = sim::Levels {
+                changes: opts.changes,
+                busy: opts.busy,
+                light: opts.light,
+            };
+            let d = sim::Day::draw(&s, opts.seed, day, levels)?;
+            let light = d.lighting(hour, &d.light_draws(&mut d.rng(0)));
+            let mut sim = sim::Simulator::new((*d.site).clone());
             sim.camera_noise = opts.camera_noise.clone();
             sim.lidar_noise = opts.lidar_noise.clone();
             let pose = fusionloc::sensor::Pose2::new(x, y, yaw_deg.to_radians());
             let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(opts.seed);
-            let img = sim.render_camera_with(&pose, &[], Some(&mut rng));
+            let img = sim.render_camera_lit(&pose, &[], &light, Some(&mut rng));
             let scan = sim.scan_with(&pose, &[], Some(&mut rng));
             img.save(&out)?;
             let csv = out.with_extension("csv");
