@@ -12,9 +12,8 @@ use fusionloc::proto::{self, Status};
 use fusionloc::registry::Registry;
 use fusionloc::sensor::ImageFormat;
 use fusionloc::serve::{
-    wire, AdminSettings, App, BackendError, BatchConfig, Limits, LoadMode, LoadPolicy, LoadedModel,
-    ModelLoader, ModelManager, ModelSummary, PoseBackend, PredictorLoader, ServeConfig,
-    ServerState, Service, ZenohSettings,
+    wire, App, BackendError, BatchConfig, Limits, LoadMode, LoadPolicy, LoadedModel, ModelLoader,
+    ModelManager, ModelSummary, PoseBackend, PredictorLoader, ServeConfig, ServerState, Service,
 };
 use prost::Message;
 use serve_common::*;
@@ -54,22 +53,12 @@ async fn a_budget_of_three_models_serves_ten_sites() {
         // loading and a budget of three models (no admin API).
         let endpoint = free_endpoint();
         let cfg = ServeConfig {
-            registry: fusionloc::registry::Location::Local(dir.path().to_path_buf()),
-            preprocess_threads: 2,
-            zenoh: ZenohSettings {
-                listen: vec![endpoint.clone()],
-                ..Default::default()
-            },
-            admin: AdminSettings {
-                listen: String::new(),
-                ..Default::default()
-            },
             loading: LoadPolicy {
                 mode: LoadMode::Lazy,
                 max_loaded_models: Some(BUDGET),
                 ..Default::default()
             },
-            ..Default::default()
+            ..registry_server_config(dir.path(), &endpoint)
         };
         let app = App::start(&cfg, Arc::new(PredictorLoader::cpu()), &[])
             .await

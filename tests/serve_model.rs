@@ -10,9 +10,7 @@ use fusionloc::model::preprocess::PreparedSample;
 use fusionloc::model::{build_model, model_to_bytes, ModelConfig, Predictor, Variant};
 use fusionloc::registry::Registry;
 use fusionloc::sensor::{decode_image, ImageFormat, LaserScan, Pose2};
-use fusionloc::serve::{
-    AdminSettings, App, BatchConfig, PredictorLoader, ServeConfig, ZenohSettings,
-};
+use fusionloc::serve::{App, BatchConfig, PredictorLoader, ServeConfig};
 use serve_common::*;
 use std::sync::Arc;
 use std::time::Duration;
@@ -67,18 +65,8 @@ async fn robots_get_predictor_poses_from_the_registry_model() {
         // root), without the admin API.
         let endpoint = free_endpoint();
         let cfg = ServeConfig {
-            registry: fusionloc::registry::Location::Local(dir.path().to_path_buf()),
-            preprocess_threads: 2,
             batching,
-            zenoh: ZenohSettings {
-                listen: vec![endpoint.clone()],
-                ..Default::default()
-            },
-            admin: AdminSettings {
-                listen: String::new(),
-                ..Default::default()
-            },
-            ..Default::default()
+            ..registry_server_config(dir.path(), &endpoint)
         };
         let app = App::start(&cfg, Arc::new(PredictorLoader::cpu()), &[])
             .await

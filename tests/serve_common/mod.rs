@@ -349,3 +349,24 @@ pub async fn relocalize_bytes(
         _reply: reply,
     }
 }
+
+/// The config of a `fusionloc serve --registry DIR --zenoh-listen ENDPOINT
+/// --no-admin` (for `serve::App::start`); callers change what their test is about.
+pub fn registry_server_config(
+    registry: &std::path::Path,
+    endpoint: &str,
+) -> fusionloc::serve::ServeConfig {
+    fusionloc::serve::ServeConfig {
+        registry: fusionloc::registry::Location::Local(registry.to_path_buf()),
+        preprocess_threads: 2,
+        zenoh: ZenohSettings {
+            listen: vec![endpoint.to_string()],
+            ..Default::default()
+        },
+        admin: fusionloc::serve::AdminSettings {
+            listen: String::new(),
+            ..Default::default()
+        },
+        ..Default::default()
+    }
+}
