@@ -2,31 +2,17 @@
 //! furniture in the scan, seated people, the benchmark splits and old
 //! datasets still opening.
 
+mod sim_common;
+use sim_common::files;
+
 use fusionloc::data::Dataset;
 use fusionloc::sensor::{LaserScan, Pose2};
 use fusionloc::sim::{
     self, CameraSpec, ChairSpec, CounterSpec, Day, GenerateOptions, Levels, LidarSpec, Person,
     Posture, Simulator, Site, SiteSpec, TableSpec,
 };
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeSet;
 use std::path::Path;
-
-fn files(root: &Path) -> BTreeMap<String, Vec<u8>> {
-    let mut out = BTreeMap::new();
-    let mut stack = vec![root.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                let rel = p.strip_prefix(root).unwrap().display().to_string();
-                out.insert(rel, std::fs::read(&p).unwrap());
-            }
-        }
-    }
-    out
-}
 
 /// A small café: a room with four tables of four chairs and a counter.
 fn cafe() -> Site {

@@ -1,26 +1,10 @@
 //! Dataset generation: determinism, trajectories and the written layout.
 
+mod sim_common;
+use sim_common::files;
+
 use fusionloc::data::Dataset;
 use fusionloc::sim::{self, CameraSpec, GenerateOptions, Site, SiteSpec};
-use std::collections::BTreeMap;
-use std::path::Path;
-
-fn files(root: &Path) -> BTreeMap<String, Vec<u8>> {
-    let mut out = BTreeMap::new();
-    let mut stack = vec![root.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                let rel = p.strip_prefix(root).unwrap().display().to_string();
-                out.insert(rel, std::fs::read(&p).unwrap());
-            }
-        }
-    }
-    out
-}
 
 fn opts(seed: u64) -> GenerateOptions {
     GenerateOptions {
