@@ -112,14 +112,9 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RegistryError + '_ {
 
 /// Checks that a site id is safe as a folder name and a Zenoh key chunk.
 pub fn validate_site_id(site: &str) -> Result<(), RegistryError> {
-    crate::proto::keys::validate_id(site).map_err(|_| {
-        // Echoed in replies and logs: keep an absurdly long id short.
-        let mut shown: String = site.chars().take(MAX_SITE_ID_LEN + 1).collect();
-        if shown.len() < site.len() {
-            shown.push_str("...");
-        }
-        RegistryError::InvalidSiteId(shown)
-    })
+    // Echoed in replies and logs: keep an absurdly long id short.
+    crate::proto::keys::validate_id(site)
+        .map_err(|_| RegistryError::InvalidSiteId(crate::proto::keys::shown_id(site)))
 }
 
 /// What the registry records about one stored model version.

@@ -52,14 +52,8 @@ pub enum ModelsError {
 /// Checks a site id before anything is read for it (the one id rule,
 /// `proto::keys`); an absurdly long id is shown shortened.
 pub fn check_site_id(site: &str) -> Result<(), ModelsError> {
-    crate::proto::keys::validate_id(site).map_err(|_| {
-        let max = crate::proto::keys::MAX_ID_LEN;
-        let mut shown: String = site.chars().take(max + 1).collect();
-        if shown.len() < site.len() {
-            shown.push_str("...");
-        }
-        ModelsError::InvalidSiteId(shown)
-    })
+    crate::proto::keys::validate_id(site)
+        .map_err(|_| ModelsError::InvalidSiteId(crate::proto::keys::shown_id(site)))
 }
 
 /// One stored model version, as the lifecycle reports it.

@@ -44,6 +44,16 @@ pub fn validate_id(id: &str) -> Result<(), KeyError> {
     Ok(())
 }
 
+/// An id as an error message may echo it: an absurdly long (untrusted) one
+/// cut after `MAX_ID_LEN + 1` characters, with `...`.
+pub fn shown_id(id: &str) -> String {
+    let mut shown: String = id.chars().take(MAX_ID_LEN + 1).collect();
+    if shown.len() < id.len() {
+        shown.push_str("...");
+    }
+    shown
+}
+
 macro_rules! id_type {
     ($(#[$doc:meta])* $name:ident) => {
         $(#[$doc])*
